@@ -1,0 +1,388 @@
+"""The stereo rig: intrinsics, distortion and extrinsics of a calibrated camera pair.
+
+Conventions (see ``docs/calibration.md``):
+
+* Camera frames are OpenCV's: x right, y down, z forward (optical axis), metres.
+* ``R``, ``T`` map a point from the left camera frame into the right camera frame,
+  ``x_right = R @ x_left + T`` (``cv2.stereoCalibrate``). For a usual rig whose right eye sits
+  ``B`` metres to the right of the left eye, ``T ~ (-B, 0, 0)``.
+* ``T_world_cam`` is the pose of the left (unrectified) camera in the world frame:
+  ``x_world = T_world_cam @ [x_cam, 1]``.
+* Pixel centres are at integer coordinates (OpenCV), so the image spans ``[-0.5, width - 0.5]``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from flowkit.errors import CalibrationError
+
+#: ``"format"`` value of flowkit's own calibration JSON (``schemas/calibration.schema.json``).
+CALIBRATION_FORMAT = "flowkit.stereo_calibration"
+#: Version of that JSON format this module writes and reads.
+CALIBRATION_VERSION = 1
+#: Distortion vector lengths OpenCV accepts: (k1,k2,p1,p2[,k3[,k4,k5,k6[,s1..s4[,tx,ty]]]]).
+VALID_DISTORTION_LENGTHS = (0, 4, 5, 8, 12, 14)
+#: Largest plausible stereo baseline; surgical endoscopes are ~4-6 mm, bench rigs a few cm.
+MAX_BASELINE_M = 0.5
+#: Tolerance on ``R^T R = I`` and ``det R = 1``.
+ROTATION_TOL = 1e-6
+
+
+def calibration_error(source: str, field_name: str, problem: str, fix: str) -> CalibrationError:
+    """Build a ``CalibrationError`` that reads ``<problem> (<source>: <field>); <fix>``."""
+    return CalibrationError(f"{problem} ({source}: {field_name}); {fix}")
+
+
+def _as_matrix(value: Any, shape: tuple[int, ...], *, source: str, field_name: str) -> np.ndarray:
+    """Return ``value`` as a read-only float64 array of ``shape``, or raise naming the field."""
+    try:
+        arr = np.array(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise calibration_error(
+            source, field_name, f"{field_name} is not numeric ({exc})", f"give {field_name} as numbers"
+        ) from None
+    if arr.shape != shape:
+        if arr.size == int(np.prod(shape)) and arr.ndim <= 2:
+            arr = arr.reshape(shape)
+        else:
+            raise calibration_error(
+                source,
+                field_name,
+                f"{field_name} has shape {arr.shape} but must be {shape}",
+                f"give {field_name} as a {'x'.join(map(str, shape))} matrix",
+            )
+    _check_finite(arr, source=source, field_name=field_name)
+    arr = np.ascontiguousarray(arr)
+    arr.flags.writeable = False
+    return arr
+
+
+def _check_finite(arr: np.ndarray, *, source: str, field_name: str) -> None:
+    if not np.all(np.isfinite(arr)):
+        raise calibration_error(
+            source,
+            field_name,
+            f"{field_name} contains NaN or inf",
+            "the calibration file is corrupt or the calibration failed; recalibrate",
+        )
+
+
+def _as_distortion(value: Any, *, source: str, field_name: str) -> np.ndarray:
+    try:
+        arr = np.array(value, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError) as exc:
+        raise calibration_error(
+            source, field_name, f"{field_name} is not numeric ({exc})", f"give {field_name} as numbers"
+        ) from None
+    if arr.size not in VALID_DISTORTION_LENGTHS:
+        raise calibration_error(
+            source,
+            field_name,
+            f"{field_name} has {arr.size} coefficients but OpenCV accepts {VALID_DISTORTION_LENGTHS}",
+            "give (k1, k2, p1, p2[, k3[, k4, k5, k6[, s1, s2, s3, s4[, tx, ty]]]])",
+        )
+    _check_finite(arr, source=source, field_name=field_name)
+    arr.flags.writeable = False
+    return arr
+
+
+def _check_rotation(R: np.ndarray, *, source: str, field_name: str, fix: str) -> None:
+    """Raise unless ``R`` is orthonormal with determinant +1 (to ``ROTATION_TOL``)."""
+    orth_err = float(np.max(np.abs(R.T @ R - np.eye(3))))
+    det = float(np.linalg.det(R))
+    if orth_err > ROTATION_TOL or abs(det - 1.0) > ROTATION_TOL:
+        problem = f"{field_name} is not a rotation matrix (max |R^T R - I| = {orth_err:.2e}, det = {det:.6f}"
+        problem += ", a reflection)" if det < 0 else ")"
+        raise calibration_error(source, field_name, problem, fix)
+
+
+def _check_intrinsics(K: np.ndarray, *, source: str, field_name: str) -> None:
+    fx, fy = K[0, 0], K[1, 1]
+    if not (fx > 0 and fy > 0):
+        raise calibration_error(
+            source,
+            field_name,
+            f"focal length must be positive but {field_name} has fx={fx:g}, fy={fy:g}",
+            f"{field_name} must be [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] in pixels",
+        )
+    if np.max(np.abs(K[2] - (0.0, 0.0, 1.0))) > 1e-9 or abs(K[1, 0]) > 1e-9:
+        raise calibration_error(
+            source,
+            field_name,
+            f"{field_name} is not an intrinsics matrix (last row {K[2].tolist()}, K[1,0]={K[1, 0]:g})",
+            f"{field_name} must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]] in pixels",
+        )
+
+
+def _identity4() -> np.ndarray:
+    return np.eye(4)
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class StereoCalibration:
+    """A calibrated stereo pair, validated on construction.
+
+    Arrays are stored as read-only float64 copies, so a calibration is safe to share and to hash.
+    """
+
+    K1: np.ndarray
+    """(3, 3) float64 left intrinsics ``[[fx, s, cx], [0, fy, cy], [0, 0, 1]]``, pixels."""
+    D1: np.ndarray
+    """(n,) float64 left OpenCV distortion (k1, k2, p1, p2[, k3[, k4, k5, k6 ...]]), n in {0,4,5,8,12,14}."""
+    K2: np.ndarray
+    """(3, 3) float64 right intrinsics, pixels."""
+    D2: np.ndarray
+    """(n,) float64 right OpenCV distortion."""
+    image_size: tuple[int, int]
+    """(width, height) of one eye, pixels."""
+    R: np.ndarray
+    """(3, 3) rotation from the left to the right camera frame: ``x_right = R @ x_left + T``."""
+    T: np.ndarray
+    """(3,) translation from the left to the right camera frame, metres."""
+    T_world_cam: np.ndarray = field(default_factory=_identity4)
+    """(4, 4) pose of the left (unrectified) camera in the world frame."""
+    source: str = "<memory>"
+    """File the values came from; named in error messages."""
+
+    def __post_init__(self) -> None:
+        src = self.source
+        set_ = object.__setattr__
+        for name in ("K1", "K2"):
+            K = _as_matrix(getattr(self, name), (3, 3), source=src, field_name=name)
+            _check_intrinsics(K, source=src, field_name=name)
+            set_(self, name, K)
+        for name in ("D1", "D2"):
+            set_(self, name, _as_distortion(getattr(self, name), source=src, field_name=name))
+        set_(self, "image_size", _as_image_size(self.image_size, source=src))
+
+        R = _as_matrix(self.R, (3, 3), source=src, field_name="R")
+        _check_rotation(
+            R,
+            source=src,
+            field_name="R",
+            fix="R must be the 3x3 left-to-right rotation from stereoCalibrate (not a Rodrigues vector)",
+        )
+        set_(self, "R", R)
+
+        T = _as_matrix(self.T, (3,), source=src, field_name="T")
+        baseline = float(np.linalg.norm(T))
+        if baseline == 0.0:
+            raise calibration_error(
+                src,
+                "T",
+                "baseline |T| is 0",
+                "T must be the left-to-right translation in metres from stereoCalibrate; "
+                "a zero baseline cannot give depth",
+            )
+        if baseline > MAX_BASELINE_M:
+            raise calibration_error(
+                src,
+                "T",
+                f"baseline |T| = {baseline:g} m is larger than {MAX_BASELINE_M} m",
+                "T must be in metres; did you give millimetres? (set T_units: mm in OpenCV files)",
+            )
+        set_(self, "T", T)
+
+        T_wc = _as_matrix(self.T_world_cam, (4, 4), source=src, field_name="T_world_cam")
+        fix = "T_world_cam must be a rigid transform [[R, t], [0, 0, 0, 1]] (rotation, translation in m)"
+        if np.max(np.abs(T_wc[3] - (0.0, 0.0, 0.0, 1.0))) > 1e-9:
+            raise calibration_error(
+                src, "T_world_cam", f"T_world_cam last row is {T_wc[3].tolist()}, not [0, 0, 0, 1]", fix
+            )
+        _check_rotation(T_wc[:3, :3], source=src, field_name="T_world_cam", fix=fix)
+        set_(self, "T_world_cam", T_wc)
+
+    # ------------------------------------------------------------------ queries
+
+    @property
+    def baseline_m(self) -> float:
+        """Distance between the two optical centres, metres (``|T|``)."""
+        return float(np.linalg.norm(self.T))
+
+    @property
+    def width(self) -> int:
+        """Width of one eye, pixels."""
+        return self.image_size[0]
+
+    @property
+    def height(self) -> int:
+        """Height of one eye, pixels."""
+        return self.image_size[1]
+
+    def check_image_size(self, width: int, height: int, *, what: str) -> None:
+        """Raise ``CalibrationError`` unless ``width x height`` matches ``image_size``.
+
+        ``what`` names the image in the message, e.g. ``"left video"`` ->
+        ``left video is 640x480 but calibration says 1280x1024 (calib.yaml: image_size); ...``.
+        """
+        w, h = self.image_size
+        if (int(width), int(height)) == (w, h):
+            return
+        fix = "recalibrate or pass the calibration that matches this recording"
+        if abs(width * h - height * w) <= max(w, h) // 100 + 1:
+            fix += (
+                f" (same aspect ratio: if the video was resized, use calibration.scaled({width}, {height}))"
+            )
+        raise calibration_error(
+            self.source, "image_size", f"{what} is {width}x{height} but calibration says {w}x{h}", fix
+        )
+
+    def fingerprint(self) -> str:
+        """SHA-256 hex digest of the numeric content, for cache keys.
+
+        Values are rounded to 12 significant digits so that a save/load round trip keeps the
+        fingerprint; trailing zero distortion coefficients are dropped (``(k1,k2,p1,p2)`` and
+        ``(k1,k2,p1,p2,0)`` describe the same camera). ``source`` is not part of it.
+        """
+        parts = [f"{CALIBRATION_FORMAT}/{CALIBRATION_VERSION}", "size", *map(str, self.image_size)]
+        for name in ("K1", "D1", "K2", "D2", "R", "T", "T_world_cam"):
+            arr = getattr(self, name).reshape(-1)
+            if name in ("D1", "D2"):
+                nz = np.flatnonzero(arr)
+                arr = arr[: nz[-1] + 1] if nz.size else arr[:0]
+            parts.append(name)
+            parts.extend(_round12(float(x)) for x in arr)
+        return hashlib.sha256(" ".join(parts).encode()).hexdigest()
+
+    def scaled(self, width: int, height: int) -> StereoCalibration:
+        """The same rig seen at another resolution (e.g. a low-res run on resized videos).
+
+        Focal lengths scale by ``width / self.width`` and ``height / self.height``; principal points
+        follow OpenCV's pixel-centre convention (the one ``cv2.resize`` uses):
+        ``cx' = (cx + 0.5) * sx - 0.5``. Distortion, ``R``, ``T`` and ``T_world_cam`` are unchanged.
+        """
+        new_size = _as_image_size((width, height), source=self.source, field_name="scaled(width, height)")
+        sx = new_size[0] / self.image_size[0]
+        sy = new_size[1] / self.image_size[1]
+
+        def scale_K(K: np.ndarray) -> np.ndarray:
+            S = np.array([[sx, 0.0, 0.5 * sx - 0.5], [0.0, sy, 0.5 * sy - 0.5], [0.0, 0.0, 1.0]])
+            return S @ K
+
+        return StereoCalibration(
+            K1=scale_K(self.K1),
+            D1=self.D1,
+            K2=scale_K(self.K2),
+            D2=self.D2,
+            image_size=new_size,
+            R=self.R,
+            T=self.T,
+            T_world_cam=self.T_world_cam,
+            source=f"{self.source} scaled to {new_size[0]}x{new_size[1]}",
+        )
+
+    # ------------------------------------------------------------------ serialisation
+
+    def to_dict(self) -> dict:
+        """flowkit's JSON form (``schemas/calibration.schema.json``), plain lists and numbers."""
+        return {
+            "format": CALIBRATION_FORMAT,
+            "version": CALIBRATION_VERSION,
+            "image_size": list(self.image_size),
+            "left": {"K": self.K1.tolist(), "D": self.D1.tolist()},
+            "right": {"K": self.K2.tolist(), "D": self.D2.tolist()},
+            "R": self.R.tolist(),
+            "T_m": self.T.tolist(),
+            "T_world_cam": self.T_world_cam.tolist(),
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict, *, source: str = "<memory>") -> StereoCalibration:
+        """Build from flowkit's JSON form; ``source`` names the file in error messages."""
+        if not isinstance(d, dict):
+            raise calibration_error(
+                source, "<root>", f"expected a JSON object, got {type(d).__name__}", _FLOWKIT_FIX
+            )
+        fmt = d.get("format")
+        if fmt != CALIBRATION_FORMAT:
+            raise calibration_error(
+                source, "format", f"format is {fmt!r}, not {CALIBRATION_FORMAT!r}", _FLOWKIT_FIX
+            )
+        version = d.get("version")
+        if version != CALIBRATION_VERSION:
+            raise calibration_error(
+                source,
+                "version",
+                f"version {version!r} is not supported (this flowkit reads version {CALIBRATION_VERSION})",
+                "upgrade flowkit or re-export the calibration",
+            )
+
+        def get(*keys: str) -> Any:
+            node: Any = d
+            for i, key in enumerate(keys):
+                if not isinstance(node, dict) or key not in node:
+                    dotted = ".".join(keys[: i + 1])
+                    raise calibration_error(source, dotted, f"missing key {dotted!r}", _FLOWKIT_FIX)
+                node = node[key]
+            return node
+
+        kwargs: dict[str, Any] = {}
+        if "T_world_cam" in d and d["T_world_cam"] is not None:
+            kwargs["T_world_cam"] = d["T_world_cam"]
+        return cls(
+            K1=get("left", "K"),
+            D1=get("left", "D"),
+            K2=get("right", "K"),
+            D2=get("right", "D"),
+            image_size=get("image_size"),
+            R=get("R"),
+            T=get("T_m"),
+            source=source,
+            **kwargs,
+        )
+
+    def save(self, path: Path | str) -> Path:
+        """Write flowkit's calibration JSON to ``path`` atomically (temp file + rename); return the path."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        text = json.dumps(self.to_dict(), indent=2) + "\n"
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+        try:
+            with os.fdopen(fd, "w", encoding="utf-8") as f:
+                f.write(text)
+            os.replace(tmp, path)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
+        return path
+
+    def __repr__(self) -> str:
+        fx, fy = self.K1[0, 0], self.K1[1, 1]
+        return (
+            f"StereoCalibration({self.image_size[0]}x{self.image_size[1]}, fx={fx:.1f}, fy={fy:.1f}, "
+            f"baseline_m={self.baseline_m:.5f}, source={self.source!r})"
+        )
+
+
+_FLOWKIT_FIX = (
+    "write it with StereoCalibration.save() or follow schemas/calibration.schema.json "
+    '({"format": "flowkit.stereo_calibration", "version": 1, "image_size", "left", "right", "R", "T_m"})'
+)
+
+
+def _round12(x: float) -> str:
+    s = f"{x:.11e}"
+    return "0" if float(s) == 0.0 else s  # -0.0 and 0.0 hash alike
+
+
+def _as_image_size(value: Any, *, source: str, field_name: str = "image_size") -> tuple[int, int]:
+    fix = "image_size is (width, height) of one eye in pixels, both positive integers"
+    try:
+        arr = np.asarray(value, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        raise calibration_error(source, field_name, f"{field_name} is {value!r}", fix) from None
+    if arr.size != 2 or not np.all(np.isfinite(arr)) or np.any(arr != np.round(arr)):
+        raise calibration_error(source, field_name, f"{field_name} is {value!r}", fix)
+    w, h = int(arr[0]), int(arr[1])
+    if w <= 0 or h <= 0:
+        raise calibration_error(source, field_name, f"{field_name} is {w}x{h}, not positive", fix)
+    return (w, h)

@@ -1,0 +1,157 @@
+"""The ``flowkit`` command line: a thin typer layer over library calls.
+
+Each command parses options into a config and calls one library function; everything the CLI does,
+Python can do with the same call. Errors for bad input (:class:`flowkit.errors.FlowkitError`) print one
+clear message and exit with status 2; a run where some episode failed exits with status 1.
+"""
+
+from __future__ import annotations
+
+import functools
+import sys
+from pathlib import Path
+from typing import Optional
+
+import typer
+from rich.console import Console
+
+from flowkit.errors import FlowkitError
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, help=__doc__.splitlines()[0] if __doc__ else None,
+                  pretty_exceptions_enable=False)
+console = Console(stderr=True)
+out_console = Console()
+
+
+def _friendly(fn):
+    """Turn FlowkitError into one red line and exit code 2."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        try:
+            return fn(*args, **kwargs)
+        except FlowkitError as exc:
+            console.print(f"[bold red]error:[/] {type(exc).__name__}: {exc}", highlight=False, markup=True)
+            raise typer.Exit(2) from None
+
+    return wrapper
+
+
+@app.command()
+@_friendly
+def extract(
+    input: Path = typer.Argument(..., help="An episode (folder, video, .mcap) or a folder of episodes."),
+    out: Path = typer.Option(..., "--out", "-o", help="Output folder for the LeRobot dataset."),
+    cache: Optional[Path] = typer.Option(None, help="Stage cache folder [default: <out>.flowkit-cache]."),
+    pipeline: str = typer.Option("default", help="Pipeline name in pipelines/ or a YAML path."),
+    set_: list[str] = typer.Option([], "--set", help="Override, e.g. --set disparity.num_disparities=96."),
+    until: Optional[str] = typer.Option(None, help="Stop after this stage."),
+    from_stage: Optional[str] = typer.Option(None, "--from", help="Recompute from this stage on."),
+    force: bool = typer.Option(False, help="Recompute every stage."),
+    workers: int = typer.Option(1, help="Episodes processed in parallel processes."),
+    calibration: Optional[Path] = typer.Option(None, help="Calibration file for every episode."),
+    left_topic: Optional[str] = typer.Option(None, help="MCAP left image topic (auto-detected)."),
+    right_topic: Optional[str] = typer.Option(None, help="MCAP right image topic (auto-detected)."),
+    stamp_tolerance: Optional[float] = typer.Option(None, help="MCAP stereo pairing tolerance, seconds."),
+    task: Optional[str] = typer.Option(None, help="Task string for every episode of the dataset."),
+    rerun: bool = typer.Option(False, "--rerun", help="Stream every stage to a rerun viewer."),
+    save: Optional[Path] = typer.Option(None, "--save", help="Save a rerun recording (.rrd) of every stage."),
+    no_dataset: bool = typer.Option(False, "--no-dataset", help="Only fill the stage cache."),
+    verify: str = typer.Option("full", help="Cache verification: full (sha256) or size."),
+) -> None:
+    """Extract contact flow from stereo recordings into a LeRobot dataset (every stage cached, resumable)."""
+    from flowkit.cli.progress import RichExtractProgress, summary_table
+    from flowkit.etl.runner import ExtractOptions, extract as run_extract, resume_command
+
+    opts = ExtractOptions(input=input, out=out, cache=cache, pipeline=pipeline, overrides=tuple(set_),
+                          until=until, from_stage=from_stage, force=force, workers=workers,
+                          calibration=calibration, left_topic=left_topic, right_topic=right_topic,
+                          stamp_tolerance_s=stamp_tolerance, rerun_save=save, rerun_spawn=rerun,
+                          write_dataset=not no_dataset, task=task, verify=verify)
+    progress = RichExtractProgress(console)
+    try:
+        report = run_extract(opts, progress=progress)
+    finally:
+        progress.stop()
+    out_console.print(summary_table(report))
+    for e in report.episodes:
+        for w in e.warnings:
+            console.print(f"[yellow]warning[/] [{e.episode}] {w}", highlight=False)
+    out_console.print(f"stage cache: {report.cache_dir}")
+    if report.dataset is not None:
+        out_console.print(f"dataset: {report.out}")
+    if report.rerun_path is not None:
+        out_console.print(f"rerun recording: {report.rerun_path}  (open with: rerun {report.rerun_path})")
+    if not report.ok:
+        for e in report.failed:
+            console.print(f"[bold red]failed[/] {e.episode} ({e.path}): {e.error}", highlight=False)
+        console.print(f"fix the input(s) above, then resume with:\n  {resume_command(opts)}", highlight=False)
+        raise typer.Exit(1)
+
+
+@app.command()
+@_friendly
+def inspect(
+    path: Path = typer.Argument(..., help="A dataset (--out folder) or a stage cache."),
+    what: Optional[str] = typer.Argument(None, help="'episode' to view one episode."),
+    index: Optional[str] = typer.Argument(None, help="Episode index (0-based) or name."),
+    stage: list[str] = typer.Option([], "--stage", help="Only these stages (cache view)."),
+    save: Optional[Path] = typer.Option(None, "--save", help="Write an .rrd instead of spawning a viewer."),
+) -> None:
+    """Show extracted outputs without recomputing: a summary, or one episode in rerun."""
+    from flowkit.viz.inspect import inspect_path
+
+    if what is not None and what != "episode":
+        raise typer.BadParameter(f"expected 'episode', got {what!r}: flowkit inspect PATH episode 3")
+    if what == "episode" and index is None:
+        raise typer.BadParameter("give an episode index or name: flowkit inspect PATH episode 3")
+    result = inspect_path(path, episode=index, stages=tuple(stage), save=save)
+    if result.table is not None:
+        out_console.print(result.table)
+    if result.rrd is not None:
+        out_console.print(f"rerun recording: {result.rrd}  (open with: rerun {result.rrd})")
+
+
+@app.command()
+def stages() -> None:
+    """List the registered stage implementations and their config fields."""
+    import dataclasses
+
+    from rich.table import Table
+
+    from flowkit.etl.registry import available, get_stage
+
+    table = Table(title="registered stages")
+    for col in ("stage", "impl", "version", "config (default)"):
+        table.add_column(col)
+    for name, impl in available():
+        cls = get_stage(name, impl)
+        fields = ", ".join(f"{f.name}={f.default!r}" for f in dataclasses.fields(cls.config_cls))
+        table.add_row(name, impl, cls.version, fields)
+    out_console.print(table)
+
+
+def _register_optional_commands() -> None:
+    """Commands whose modules may be absent in a partial install register when importable."""
+    import importlib
+
+    for mod in ("flowkit.cli.dataset_cmds", "flowkit.cli.train_cmds", "flowkit.cli.sim_cmds",
+                "flowkit.cli.deploy_cmds"):
+        try:
+            m = importlib.import_module(mod)
+        except ModuleNotFoundError as exc:
+            if exc.name != mod:
+                raise
+            continue
+        m.register(app, _friendly)
+
+
+_register_optional_commands()
+
+
+def main() -> None:  # pragma: no cover
+    app()
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,148 @@
+"""Pipelines: which implementation fills each stage slot, with which config (``pipelines/*.yaml``).
+
+A pipeline file::
+
+    name: default
+    dataset: {horizon: 16}          # options for the dataset writer
+    stages:
+      rectify:   {impl: opencv, config: {alpha: 0.0}}
+      disparity: {impl: sgbm, config: {num_disparities: 64}}
+
+Stages run in file order; each stage's inputs must come earlier. Any value can be overridden from the
+command line with ``--set disparity.num_disparities=96`` or ``--set disparity.impl=sgbm``.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from flowkit.errors import ConfigError
+from flowkit.etl.registry import get_stage
+from flowkit.etl.stage import Stage, StageConfig
+
+SPECIAL_INPUTS = ("frames", "prompts")
+PIPELINES_DIR = Path(__file__).resolve().parents[2] / "pipelines"
+
+
+@dataclass(frozen=True)
+class StageSpec:
+    """One slot of a pipeline: the implementation class and its validated config."""
+
+    name: str
+    impl: str
+    cls: type[Stage]
+    config: StageConfig
+
+    def build(self) -> Stage:
+        """An instance of the implementation with this config."""
+        return self.cls(self.config)
+
+
+@dataclass(frozen=True)
+class Pipeline:
+    """An ordered, validated list of stages plus the dataset writer's options."""
+
+    name: str
+    stages: tuple[StageSpec, ...]
+    dataset: dict[str, Any] = field(default_factory=dict)
+    source: str = "<memory>"
+
+    @property
+    def stage_names(self) -> list[str]:
+        return [s.name for s in self.stages]
+
+    def index(self, name: str) -> int:
+        """Position of stage ``name``; a ConfigError lists the stages when it is not in the pipeline."""
+        try:
+            return self.stage_names.index(name)
+        except ValueError:
+            raise ConfigError(f"stage {name!r} is not in pipeline {self.name!r} ({self.source}); "
+                              f"stages: {self.stage_names}") from None
+
+    def resolved(self) -> dict[str, Any]:
+        """The fully resolved pipeline (every config field), as saved next to the outputs."""
+        return {
+            "name": self.name,
+            "source": self.source,
+            "dataset": dict(self.dataset),
+            "stages": {s.name: {"impl": s.impl, "version": s.cls.version, "config": s.config.to_dict()}
+                       for s in self.stages},
+        }
+
+
+def find_pipeline(name_or_path: str | Path) -> Path:
+    """A pipeline file by path, or by name in the project's ``pipelines/`` folder."""
+    p = Path(name_or_path)
+    if p.exists():
+        return p
+    cand = PIPELINES_DIR / f"{name_or_path}.yaml"
+    if cand.exists():
+        return cand
+    known = sorted(x.stem for x in PIPELINES_DIR.glob("*.yaml")) if PIPELINES_DIR.exists() else []
+    raise ConfigError(f"pipeline {name_or_path!r} not found: no such file, and not one of {known} in {PIPELINES_DIR}")
+
+
+def load_pipeline(name_or_path: str | Path = "default", overrides: list[str] | tuple[str, ...] = ()) -> Pipeline:
+    """Read a pipeline file, apply ``section.field=value`` overrides and validate every stage config."""
+    path = find_pipeline(name_or_path)
+    try:
+        raw = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{path}: not valid YAML: {exc}") from exc
+    if not isinstance(raw, dict) or not isinstance(raw.get("stages"), dict):
+        raise ConfigError(f"{path}: expected a mapping with a 'stages' mapping; see pipelines/default.yaml")
+    return pipeline_from_dict(raw, source=str(path), overrides=overrides)
+
+
+def apply_overrides(raw: dict[str, Any], overrides: list[str] | tuple[str, ...]) -> dict[str, Any]:
+    """Apply ``stage.field=value`` / ``stage.impl=name`` / ``dataset.field=value`` to a raw pipeline dict."""
+    raw = copy.deepcopy(raw)
+    for item in overrides:
+        if "=" not in item or "." not in item.split("=", 1)[0]:
+            raise ConfigError(f"override {item!r}: expected SECTION.FIELD=VALUE, e.g. disparity.num_disparities=96")
+        lhs, value_text = item.split("=", 1)
+        section, fieldname = lhs.split(".", 1)
+        try:
+            value = yaml.safe_load(value_text) if value_text != "" else ""
+        except yaml.YAMLError:
+            value = value_text
+        if section == "dataset":
+            raw.setdefault("dataset", {})[fieldname] = value
+            continue
+        stages = raw.setdefault("stages", {})
+        if section not in stages:
+            raise ConfigError(f"override {item!r}: stage {section!r} is not in the pipeline; stages: {list(stages)}")
+        entry = stages[section] or {}
+        if fieldname == "impl":
+            entry["impl"] = value
+        else:
+            entry.setdefault("config", {})[fieldname] = value
+        stages[section] = entry
+    return raw
+
+
+def pipeline_from_dict(raw: dict[str, Any], *, source: str = "<memory>",
+                       overrides: list[str] | tuple[str, ...] = ()) -> Pipeline:
+    """Build and validate a :class:`Pipeline` from its dict form (as in the YAML file)."""
+    raw = apply_overrides(raw, overrides)
+    specs: list[StageSpec] = []
+    seen: list[str] = []
+    for name, entry in raw["stages"].items():
+        entry = entry or {}
+        if not isinstance(entry, dict) or "impl" not in entry:
+            raise ConfigError(f"{source}: stages.{name} needs an 'impl' (e.g. impl: sgbm)")
+        cls = get_stage(name, str(entry["impl"]))
+        config = cls.config_cls.from_dict(entry.get("config"), where=f"{source}: stages.{name}.config")
+        for inp in cls.inputs:
+            if inp not in SPECIAL_INPUTS and inp not in seen:
+                raise ConfigError(f"{source}: stage {name} ({entry['impl']}) reads {inp!r}, which must come "
+                                  f"earlier in the pipeline; order: {list(raw['stages'])}")
+        specs.append(StageSpec(name=name, impl=str(entry["impl"]), cls=cls, config=config))
+        seen.append(name)
+    return Pipeline(name=str(raw.get("name", Path(source).stem)), stages=tuple(specs),
+                    dataset=dict(raw.get("dataset") or {}), source=source)

@@ -1,0 +1,521 @@
+"""The extraction runner: discovers episodes, runs the pipeline's stages with caching, reports.
+
+The runner owns everything that is not numerical: opening recordings and calibrations, streaming
+rectified frames, cache lookups and atomic writes (:mod:`flowkit.etl.cache`), progress bars, episode
+parallelism and the final summary. Stages stay pure (:mod:`flowkit.etl.stage`).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import multiprocessing as mp
+import os
+import time
+import traceback
+from collections.abc import Callable, Iterator
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from flowkit.errors import ConfigError, FlowkitError, InputError, StageError
+from flowkit.etl.cache import CacheEntry, RunLock, StageCache, stable_json, stage_key
+from flowkit.etl.context import EpisodeContext
+from flowkit.etl.pipeline import Pipeline, load_pipeline
+from flowkit.etl.stage import EpisodeStage, FrameStage, StageOutput
+
+ProgressFn = Callable[[str, str, int, int], None]  # (episode, stage, done, total)
+
+
+@dataclass(frozen=True, kw_only=True)
+class ExtractOptions:
+    """Everything ``flowkit extract`` needs; the CLI only fills this in."""
+
+    input: Path
+    """An episode (folder, video, MCAP) or a folder of episodes."""
+    out: Path
+    """Output folder: the LeRobot dataset is written here; the stage cache lives beside it."""
+    cache: Path | None = None
+    """Stage cache folder; default ``<out>.flowkit-cache`` beside ``out`` (outside the dataset, so LeRobot
+    neither reads nor uploads it)."""
+    pipeline: str | Path = "default"
+    """Pipeline name in ``pipelines/`` or a YAML path."""
+    overrides: tuple[str, ...] = ()
+    """``stage.field=value`` overrides of the pipeline."""
+    until: str | None = None
+    """Stop after this stage."""
+    from_stage: str | None = None
+    """Recompute this stage and every later one, even when cached."""
+    force: bool = False
+    """Recompute every stage."""
+    workers: int = 1
+    """Episodes processed in parallel processes."""
+    calibration: Path | None = None
+    """Calibration file for every episode, instead of the one found next to each recording."""
+    left_topic: str | None = None
+    """MCAP left image topic (auto-detected when None)."""
+    right_topic: str | None = None
+    """MCAP right image topic (auto-detected when None)."""
+    stamp_tolerance_s: float | None = None
+    """MCAP left/right pairing tolerance (default: half the median frame period)."""
+    verify: str = "full"
+    """Cache verification: ``full`` (sha256 of every file) or ``size``."""
+    rerun_save: Path | None = None
+    """Save a rerun recording of every stage of every episode to this .rrd file."""
+    rerun_spawn: bool = False
+    """Stream to a rerun viewer (spawned) while running."""
+    write_dataset: bool = True
+    """Write the LeRobot dataset into ``out`` when the pipeline has the stages it needs."""
+    task: str | None = None
+    """Task string for every episode (default: meta.json of the recording, else the folder name)."""
+
+    def __post_init__(self) -> None:
+        if self.workers < 1:
+            raise ConfigError(f"--workers must be >= 1, got {self.workers}")
+        if self.verify not in ("full", "size"):
+            raise ConfigError(f"verify must be 'full' or 'size', got {self.verify!r}")
+        if self.until and self.from_stage and self.until == self.from_stage:
+            pass
+
+    @property
+    def cache_dir(self) -> Path:
+        return Path(self.cache) if self.cache is not None else default_cache_dir(self.out)
+
+
+def default_cache_dir(out: Path) -> Path:
+    """The default stage cache of an output folder: ``<out>.flowkit-cache`` next to it."""
+    out = Path(out).absolute()
+    return out.parent / f"{out.name}.flowkit-cache"
+
+
+@dataclass
+class StageRun:
+    """How one stage went on one episode."""
+
+    stage: str
+    status: str  # "computed" | "cached"
+    seconds: float = 0.0
+    frames: int = 0
+    warnings: list[str] = field(default_factory=list)
+
+
+@dataclass
+class EpisodeResult:
+    """How one episode went."""
+
+    episode: str
+    path: str
+    ok: bool
+    num_frames: int = 0
+    stages: list[StageRun] = field(default_factory=list)
+    error: str | None = None
+    warnings: list[str] = field(default_factory=list)
+    seconds: float = 0.0
+
+
+@dataclass
+class ExtractReport:
+    """The outcome of :func:`extract`."""
+
+    episodes: list[EpisodeResult]
+    cache_dir: Path
+    out: Path
+    pipeline: dict[str, Any]
+    dataset: Any = None
+    rerun_path: Path | None = None
+
+    @property
+    def ok(self) -> bool:
+        return all(e.ok for e in self.episodes)
+
+    @property
+    def failed(self) -> list[EpisodeResult]:
+        return [e for e in self.episodes if not e.ok]
+
+
+# --------------------------------------------------------------------------------------------- episode
+
+
+def _prompts_for(source, episode: str):
+    path = source.prompts_path()
+    if path is None:
+        return None, None
+    from flowkit.etl.prompts import load_prompts  # the extraction stages' prompt format
+
+    digest = hashlib.sha256(Path(path).read_bytes()).hexdigest()
+    return load_prompts(Path(path), episode=episode), digest
+
+
+def _calibration_for(source, opts: ExtractOptions):
+    from flowkit.calib.loaders import load_calibration
+
+    if opts.calibration is not None:
+        return load_calibration(Path(opts.calibration))
+    path = source.calibration_path()
+    if path is not None:
+        return load_calibration(Path(path))
+    if source.spec.kind == "mcap":
+        return load_calibration(Path(source.spec.path if source.spec.path.is_file() else source.spec.files[0]))
+    raise InputError(
+        f"episode {source.spec.name}: no calibration found next to {source.spec.path} "
+        "(expected calibration.json, calibration.yaml, calib.yaml, stereo.yaml or a left/right camera_info "
+        "pair); put one there or pass --calibration FILE"
+    )
+
+
+def _read_meta(source) -> dict[str, Any]:
+    d = source.spec.path if source.spec.path.is_dir() else source.spec.path.parent
+    p = d / "meta.json"
+    if p.exists():
+        try:
+            return json.loads(p.read_text())
+        except json.JSONDecodeError as exc:
+            raise InputError(f"{p}: not valid JSON ({exc}); fix or remove it") from exc
+    return {}
+
+
+class _FrameFeeder:
+    """Streams rectified frames (re-decoded, or from a cached rectify entry) plus upstream per-frame slices."""
+
+    def __init__(self, source, rect, num_frames: int, cached_frames: CacheEntry | None):
+        self.source = source
+        self.rect = rect
+        self.num_frames = num_frames
+        self.cached = cached_frames
+
+    def frames(self, per_frame: dict[str, np.ndarray], want_images: bool) -> Iterator[dict[str, np.ndarray]]:
+        if want_images and self.cached is not None:
+            left_all = self.cached.load("left")
+            right_all = self.cached.load("right")
+            images = ((left_all[t], right_all[t]) for t in range(self.num_frames))
+        elif want_images:
+            images = (self.rect.rectify(f.left, f.right) for f in self.source.frames())
+        else:
+            images = (None for _ in range(self.num_frames))
+        t = -1
+        for t, pair in enumerate(images):
+            if t >= self.num_frames:
+                raise InputError(f"episode {self.source.spec.name}: the recording yields more frames than "
+                                 f"the {self.num_frames} it declared ({self.source.spec.path})")
+            item: dict[str, np.ndarray] = {}
+            if pair is not None:
+                item["left"], item["right"] = pair
+            for k, arr in per_frame.items():
+                item[k] = arr[t]
+            yield item
+        if t + 1 != self.num_frames:
+            raise InputError(
+                f"episode {self.source.spec.name}: the recording declared {self.num_frames} frames but only "
+                f"{t + 1} could be decoded ({self.source.spec.path}); the file is probably truncated: re-export it"
+            )
+
+
+def run_episode(spec, pipeline: Pipeline, opts: ExtractOptions, progress: ProgressFn | None = None) -> EpisodeResult:
+    """Run the pipeline on one episode, reusing valid cache entries. Never raises for episode errors."""
+    t0 = time.perf_counter()
+    result = EpisodeResult(episode=spec.name, path=str(spec.path), ok=False)
+    stage_name = None
+    try:
+        from flowkit.calib.rectify import compute_rectification
+        from flowkit.io import open_source
+
+        source = open_source(spec, left_topic=opts.left_topic, right_topic=opts.right_topic,
+                             stamp_tolerance_s=opts.stamp_tolerance_s)
+        result.warnings.extend(getattr(source, "warnings", []))
+        num_frames = len(source)
+        if num_frames == 0:
+            raise InputError(f"episode {spec.name}: {spec.path} holds no frames; remove it or re-record it")
+        result.num_frames = num_frames
+        calib = _calibration_for(source, opts)
+        w, h = source.image_size
+        calib.check_image_size(w, h, what=f"episode {spec.name} left image")
+        alpha = 0.0
+        if "rectify" in pipeline.stage_names:
+            alpha = float(pipeline.stages[pipeline.index("rectify")].config.alpha)
+        rect = compute_rectification(calib, alpha=alpha)
+        prompts, prompts_digest = None, None
+        if any("prompts" in s.cls.inputs for s in pipeline.stages):
+            prompts, prompts_digest = _prompts_for(source, spec.name)
+        ctx = EpisodeContext(episode=spec.name, num_frames=num_frames, fps=float(source.fps),
+                             image_size=(int(w), int(h)), calibration=calib, rect=rect, prompts=prompts,
+                             meta=_read_meta(source))
+        cache = StageCache(opts.cache_dir)
+        cache.clean_stale(spec.name)
+        _write_episode_record(cache, spec, source, calib, opts, ctx)
+        frames_key = hashlib.sha256(stable_json({
+            "source": source.fingerprint(), "calibration": calib.fingerprint(), "alpha": alpha,
+            "kind": spec.kind, "topics": [opts.left_topic, opts.right_topic], "tol": opts.stamp_tolerance_s,
+        }).encode()).hexdigest()
+        keys: dict[str, str] = {"frames": frames_key}
+        if prompts_digest is not None:
+            keys["prompts"] = prompts_digest
+        entries: dict[str, CacheEntry] = {}
+        last = pipeline.index(opts.until) if opts.until else len(pipeline.stages) - 1
+        first_forced = 0 if opts.force else (pipeline.index(opts.from_stage) if opts.from_stage else None)
+        feeder = _FrameFeeder(source, rect, num_frames, None)
+        for i, spec_stage in enumerate(pipeline.stages[: last + 1]):
+            stage_name = spec_stage.name
+            cls = spec_stage.cls
+            reads = [n for n in cls.inputs] + [n for n in cls.optional_inputs if n in pipeline.stage_names[:i]]
+            for n in reads:
+                if n == "prompts" and prompts is None:
+                    raise InputError(
+                        f"episode {spec.name}: stage {stage_name} needs frame-0 prompts but there is no "
+                        f"prompts.json next to {spec.path}; write one (see schemas/prompts.schema.json)")
+            input_keys = {n: keys[n] for n in reads}
+            key = stage_key(stage=stage_name, impl=spec_stage.impl, version=cls.version,
+                            config=spec_stage.config.to_dict(), inputs=input_keys)
+            forced = first_forced is not None and i >= first_forced
+            if not forced:
+                entry, why = cache.lookup(spec.name, stage_name, key, verify=opts.verify)
+                if why:
+                    result.warnings.append(why)
+                if entry is not None:
+                    keys[stage_name] = key
+                    entries[stage_name] = entry
+                    result.stages.append(StageRun(stage_name, "cached", warnings=entry.manifest.get("warnings", [])))
+                    if stage_name == "rectify" and "left" in entry.manifest["arrays"]:
+                        feeder.cached = entry
+                    continue
+            ts = time.perf_counter()
+            entry, out = _compute_stage(spec_stage, ctx, cache, entries, reads, feeder, key, input_keys,
+                                        progress=(lambda d, n, s=stage_name: progress(spec.name, s, d, n))
+                                        if progress else None)
+            keys[stage_name] = key
+            entries[stage_name] = entry
+            if stage_name == "rectify" and "left" in entry.manifest["arrays"]:
+                feeder.cached = entry
+            result.stages.append(StageRun(stage_name, "computed", seconds=time.perf_counter() - ts,
+                                          frames=num_frames, warnings=list(out.warnings)))
+            result.warnings.extend(f"{stage_name}: {w}" for w in out.warnings)
+        stage_name = None
+        result.ok = True
+    except FlowkitError as exc:
+        result.error = str(exc) if stage_name is None or isinstance(exc, StageError) else f"stage {stage_name}: {exc}"
+    except Exception as exc:  # an unexpected failure: report it with its traceback, keep going
+        tb = traceback.format_exc(limit=6)
+        result.error = f"stage {stage_name or '-'}: unexpected {type(exc).__name__}: {exc}\n{tb}"
+    result.seconds = time.perf_counter() - t0
+    return result
+
+
+def _write_episode_record(cache: StageCache, spec, source, calib, opts: ExtractOptions, ctx) -> None:
+    """``episodes/<ep>/episode.json``: where the recording is, so inspect can re-decode its frames."""
+    d = cache.root / "episodes" / spec.name
+    d.mkdir(parents=True, exist_ok=True)
+    rec = {"episode": spec.name, "path": str(Path(spec.path).absolute()), "kind": spec.kind,
+           "files": [str(Path(f).absolute()) for f in spec.files], "num_frames": ctx.num_frames, "fps": ctx.fps,
+           "image_size": list(ctx.image_size), "calibration": calib.to_dict(), "calibration_source": calib.source,
+           "left_topic": opts.left_topic, "right_topic": opts.right_topic, "meta": ctx.meta}
+    _atomic_write_text(d / "episode.json", json.dumps(rec, indent=1, sort_keys=True, default=str) + "\n")
+
+
+def _compute_stage(spec_stage, ctx, cache: StageCache, entries: dict[str, CacheEntry], reads: list[str],
+                   feeder: _FrameFeeder, key: str, input_keys: dict[str, str],
+                   progress: Callable[[int, int], None] | None) -> tuple[CacheEntry, StageOutput]:
+    stage = spec_stage.build()
+    inputs = {n: entries[n].load_all() for n in reads if n in entries}
+    writer = cache.writer(ctx.episode, spec_stage.name)
+    try:
+        per_frame_names: list[str] = []
+        if isinstance(stage, FrameStage):
+            per_frame = {}
+            for n in reads:
+                if n in entries:
+                    for a in entries[n].manifest.get("per_frame", []):
+                        per_frame[f"{n}.{a}"] = inputs[n][a]
+            frames = feeder.frames(per_frame, want_images="frames" in reads)
+            outs: dict[str, np.ndarray] = {}
+            T = ctx.num_frames
+            t = -1
+            for t, item in enumerate(stage.process_frames(ctx, inputs, frames)):
+                if t >= T:
+                    raise StageError(f"yielded more than {T} frames", episode=ctx.episode, stage=spec_stage.name)
+                if t == 0:
+                    for name, arr in item.items():
+                        arr = np.asarray(arr)
+                        outs[name] = writer.open_frames(name, T, arr.shape, arr.dtype)
+                        per_frame_names.append(name)
+                elif set(item) != set(outs):
+                    raise StageError(f"frame {t} returned arrays {sorted(item)} but frame 0 returned "
+                                     f"{sorted(outs)}", episode=ctx.episode, stage=spec_stage.name)
+                for name, arr in item.items():
+                    outs[name][t] = arr
+                if progress is not None and (t % 5 == 0 or t == T - 1):
+                    progress(t + 1, T)
+            if t + 1 != T:
+                raise StageError(f"yielded {t + 1} frames for a {T}-frame episode", episode=ctx.episode,
+                                 stage=spec_stage.name)
+            extra, out = stage.finalize(ctx)
+            for name, arr in extra.items():
+                writer.put(name, np.asarray(arr))
+        elif isinstance(stage, EpisodeStage):
+            arrays, out = stage.process(ctx, inputs)
+            for name, arr in arrays.items():
+                writer.put(name, np.asarray(arr))
+            if progress is not None:
+                progress(ctx.num_frames, ctx.num_frames)
+        else:  # pragma: no cover - contract violation
+            raise TypeError(f"{type(stage).__name__} is neither a FrameStage nor an EpisodeStage")
+        manifest = {
+            "episode": ctx.episode, "stage": spec_stage.name, "impl": spec_stage.impl,
+            "stage_version": stage.version, "key": key, "config": spec_stage.config.to_dict(),
+            "inputs": input_keys, "num_frames": ctx.num_frames, "per_frame": per_frame_names,
+            "meta": out.meta, "warnings": list(out.warnings),
+        }
+        entry = writer.commit(manifest)
+    except BaseException:
+        writer.abort()
+        raise
+    return entry, out
+
+
+# ------------------------------------------------------------------------------------------ many episodes
+
+
+def _worker_init(threads: int) -> None:
+    try:
+        import cv2
+
+        cv2.setNumThreads(threads)
+    except Exception:  # pragma: no cover
+        pass
+
+
+def _run_in_worker(spec, pipeline_dict, opts: ExtractOptions, queue) -> EpisodeResult:
+    from flowkit.etl.pipeline import pipeline_from_dict
+
+    pipeline = pipeline_from_dict(pipeline_dict["raw"], source=pipeline_dict["source"])
+
+    def progress(ep, stage, done, total):
+        queue.put((ep, stage, done, total))
+
+    return run_episode(spec, pipeline, opts, progress)
+
+
+def extract(opts: ExtractOptions, *, progress: Any = None) -> ExtractReport:
+    """Run ``flowkit extract``: every stage of the pipeline on every episode under ``opts.input``.
+
+    ``progress`` is an object with ``start(episodes, stages)``, ``update(episode, stage, done, total)``
+    and ``episode_done(result)`` (the CLI passes rich progress bars); None runs quietly. Failing episodes
+    are reported in the result and do not stop the others.
+    """
+    from flowkit.io import discover_episodes
+
+    pipeline = load_pipeline(opts.pipeline, opts.overrides)
+    for name in (opts.until, opts.from_stage):
+        if name:
+            pipeline.index(name)
+    specs = discover_episodes(Path(opts.input))
+    cache_dir = opts.cache_dir
+    out = Path(opts.out)
+    if out.exists() and out.resolve() == cache_dir.resolve():
+        raise ConfigError("--cache must differ from --out: the dataset and the stage cache live apart")
+    results: list[EpisodeResult] = []
+    with RunLock(cache_dir / ".lock", f"stage cache {cache_dir}"):
+        (cache_dir / "episodes").mkdir(parents=True, exist_ok=True)
+        resolved = pipeline.resolved()
+        _atomic_write_text(cache_dir / "pipeline.resolved.json", json.dumps(resolved, indent=1, sort_keys=True) + "\n")
+        if progress is not None:
+            progress.start([s.name for s in specs], pipeline.stage_names[: (pipeline.index(opts.until) + 1)
+                                                                         if opts.until else None])
+        if opts.workers == 1 or len(specs) == 1:
+            _worker_init(os.cpu_count() or 1)
+            for spec in specs:
+                cb = (lambda ep, st, d, n: progress.update(ep, st, d, n)) if progress is not None else None
+                res = run_episode(spec, pipeline, opts, cb)
+                results.append(res)
+                if progress is not None:
+                    progress.episode_done(res)
+        else:
+            results = _extract_parallel(specs, pipeline, opts, progress)
+        report = ExtractReport(episodes=results, cache_dir=cache_dir, out=out, pipeline=resolved)
+        if opts.rerun_save is not None or opts.rerun_spawn:
+            from flowkit.viz.cache import log_extraction
+
+            report.rerun_path = log_extraction(report, save=opts.rerun_save, spawn=opts.rerun_spawn)
+        if opts.write_dataset and _pipeline_makes_dataset(pipeline, opts):
+            from flowkit.dataset.from_cache import write_dataset_from_cache
+
+            report.dataset = write_dataset_from_cache(report, pipeline, opts, specs)
+    return report
+
+
+def _pipeline_makes_dataset(pipeline: Pipeline, opts: ExtractOptions) -> bool:
+    needed = {"pointclouds", "contact", "splines", "tools", "lift3d"}
+    if not needed <= set(pipeline.stage_names):
+        return False
+    if opts.until and pipeline.index(opts.until) < max(pipeline.index(n) for n in needed):
+        return False
+    try:
+        import flowkit.dataset.from_cache  # noqa: F401
+    except ModuleNotFoundError:
+        return False
+    return True
+
+
+def _extract_parallel(specs, pipeline: Pipeline, opts: ExtractOptions, progress) -> list[EpisodeResult]:
+    ctx = mp.get_context("spawn")
+    threads = max(1, (os.cpu_count() or 1) // opts.workers)
+    raw = {"raw": _pipeline_raw(pipeline), "source": pipeline.source}
+    results: list[EpisodeResult] = []
+    with ctx.Manager() as manager:
+        queue = manager.Queue()
+        with ProcessPoolExecutor(max_workers=opts.workers, mp_context=ctx, initializer=_worker_init,
+                                 initargs=(threads,)) as pool:
+            futures = {pool.submit(_run_in_worker, s, raw, opts, queue): s for s in specs}
+            pending = set(futures)
+            while pending:
+                while not queue.empty():
+                    ep, st, d, n = queue.get()
+                    if progress is not None:
+                        progress.update(ep, st, d, n)
+                done = [f for f in pending if f.done()]
+                for f in done:
+                    pending.discard(f)
+                    spec = futures[f]
+                    try:
+                        res = f.result()
+                    except Exception as exc:  # a worker died (e.g. killed)
+                        res = EpisodeResult(episode=spec.name, path=str(spec.path), ok=False,
+                                            error=f"worker process failed: {type(exc).__name__}: {exc}")
+                    results.append(res)
+                    if progress is not None:
+                        progress.episode_done(res)
+                if pending:
+                    time.sleep(0.05)
+    order = {s.name: i for i, s in enumerate(specs)}
+    results.sort(key=lambda r: order[r.episode])
+    return results
+
+
+def _pipeline_raw(pipeline: Pipeline) -> dict[str, Any]:
+    return {"name": pipeline.name, "dataset": pipeline.dataset,
+            "stages": {s.name: {"impl": s.impl, "config": s.config.to_dict()} for s in pipeline.stages}}
+
+
+def _atomic_write_text(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def resume_command(opts: ExtractOptions) -> str:
+    """The exact command that resumes this extraction (printed on failure)."""
+    parts = ["flowkit", "extract", str(opts.input), "--out", str(opts.out)]
+    if opts.cache is not None:
+        parts += ["--cache", str(opts.cache)]
+    if str(opts.pipeline) != "default":
+        parts += ["--pipeline", str(opts.pipeline)]
+    for o in opts.overrides:
+        parts += ["--set", o]
+    if opts.until:
+        parts += ["--until", opts.until]
+    if opts.workers != 1:
+        parts += ["--workers", str(opts.workers)]
+    if opts.calibration:
+        parts += ["--calibration", str(opts.calibration)]
+    return " ".join(parts)

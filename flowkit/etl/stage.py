@@ -1,0 +1,202 @@
+"""The stage contract of flowkit's extraction pipeline.
+
+A stage is a named slot of the pipeline (``disparity``) filled by a registered implementation
+(``sgbm``). An implementation declares a ``version``, a frozen config dataclass, the upstream stages it
+reads and the arrays it writes. Stages are pure: they take arrays and a config and return arrays; the
+runner (:mod:`flowkit.etl.runner`) owns reading inputs, caching, atomic writes, progress and parallelism.
+
+Two shapes of stage exist:
+
+- :class:`EpisodeStage` maps whole-episode arrays to whole-episode arrays (small: tracks, contact).
+- :class:`FrameStage` maps a stream of per-frame inputs to a stream of per-frame outputs; the runner
+  writes each yielded frame into a memory-mapped ``(T, ...)`` array so a long video never sits in memory.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import typing
+from abc import ABC, abstractmethod
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+import numpy as np
+
+from flowkit.errors import ConfigError
+
+Arrays = dict[str, np.ndarray]
+
+
+@dataclass(frozen=True, kw_only=True)
+class StageConfig:
+    """Base of every stage's frozen config. Subclasses validate their fields in ``__post_init__``.
+
+    Field docstrings (a string literal right after the field) are the ``--help`` text. A config holds only
+    JSON-serialisable values (numbers, strings, bools, tuples, None) so it can be hashed into a cache key.
+    """
+
+    def to_dict(self) -> dict[str, Any]:
+        """The config as plain JSON-serialisable values (tuples become lists)."""
+
+        def plain(v: Any) -> Any:
+            if isinstance(v, tuple | list):
+                return [plain(x) for x in v]
+            if isinstance(v, dict):
+                return {str(k): plain(x) for k, x in v.items()}
+            return v
+
+        return {f.name: plain(getattr(self, f.name)) for f in dataclasses.fields(self)}
+
+    @classmethod
+    def from_dict(cls, values: Mapping[str, Any] | None, *, where: str = "config") -> StageConfig:
+        """Build from a mapping (e.g. a YAML section); unknown or mistyped fields raise :class:`ConfigError`.
+
+        ``where`` names the source for the message, e.g. ``pipelines/default.yaml: stages.disparity``.
+        """
+        values = dict(values or {})
+        known = {f.name: f for f in dataclasses.fields(cls)}
+        unknown = sorted(set(values) - set(known))
+        if unknown:
+            raise ConfigError(
+                f"{where}: unknown field(s) {unknown} for {cls.__name__}; known fields: {sorted(known)}"
+            )
+        hints = typing.get_type_hints(cls)
+        coerced: dict[str, Any] = {}
+        for name, value in values.items():
+            coerced[name] = _coerce(value, hints.get(name), f"{where}.{name}")
+        try:
+            return cls(**coerced)
+        except ConfigError:
+            raise
+        except (TypeError, ValueError) as exc:
+            raise ConfigError(f"{where}: {exc}") from exc
+
+    def replace(self, **changes: Any) -> StageConfig:
+        """A copy with ``changes`` applied (validated again)."""
+        return dataclasses.replace(self, **changes)
+
+
+def _coerce(value: Any, hint: Any, where: str) -> Any:
+    """Coerce YAML/CLI values to the annotated type: lists to tuples, ints to floats, strings to numbers."""
+    if hint is None:
+        return value
+    origin = typing.get_origin(hint)
+    args = typing.get_args(hint)
+    if origin in (typing.Union, getattr(__import__("types"), "UnionType", None)):
+        if value is None and type(None) in args:
+            return None
+        for a in args:
+            if a is type(None):
+                continue
+            try:
+                return _coerce(value, a, where)
+            except ConfigError:
+                continue
+        raise ConfigError(f"{where}: cannot use {value!r} as {hint}")
+    if origin is tuple:
+        if isinstance(value, str):
+            value = [v for v in value.replace("x", ",").split(",") if v.strip()]
+        if not isinstance(value, list | tuple):
+            raise ConfigError(f"{where}: expected a list, got {value!r}")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_coerce(v, args[0], where) for v in value)
+        if args and len(args) != len(value):
+            raise ConfigError(f"{where}: expected {len(args)} values, got {len(value)}: {value!r}")
+        return tuple(_coerce(v, a, where) for v, a in zip(value, args or [None] * len(value), strict=True))
+    if hint is bool:
+        if isinstance(value, bool):
+            return value
+        if isinstance(value, str) and value.lower() in ("true", "false", "1", "0", "yes", "no"):
+            return value.lower() in ("true", "1", "yes")
+        raise ConfigError(f"{where}: expected true or false, got {value!r}")
+    if hint is int:
+        if isinstance(value, bool):
+            raise ConfigError(f"{where}: expected an integer, got {value!r}")
+        try:
+            if isinstance(value, float) and not value.is_integer():
+                raise ValueError
+            return int(value)
+        except (TypeError, ValueError):
+            raise ConfigError(f"{where}: expected an integer, got {value!r}") from None
+    if hint is float:
+        if isinstance(value, bool):
+            raise ConfigError(f"{where}: expected a number, got {value!r}")
+        try:
+            return float(value)
+        except (TypeError, ValueError):
+            raise ConfigError(f"{where}: expected a number, got {value!r}") from None
+    if hint is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{where}: expected a string, got {value!r}")
+        return value
+    return value
+
+
+@dataclass
+class StageOutput:
+    """What a stage returns besides its arrays: JSON-serialisable metadata and warnings for the user."""
+
+    meta: dict[str, Any] = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
+
+
+class Stage(ABC):
+    """Base of every stage implementation. Subclasses set the class variables and register themselves.
+
+    Class variables:
+        name: the pipeline slot (``"disparity"``); impl: the implementation (``"sgbm"``), stable, written
+        into every manifest; version: bump when outputs change for the same config; config_cls: the frozen
+        config dataclass; inputs: upstream slots whose outputs are read (``"frames"`` is the rectified
+        stereo frame stream the runner provides, ``"prompts"`` the frame-0 prompts in ``ctx.prompts``);
+        optional_inputs: slots read when the pipeline has them (e.g. masks as a disparity region of
+        interest); outputs: names of the arrays written.
+    """
+
+    name: ClassVar[str]
+    impl: ClassVar[str]
+    version: ClassVar[str]
+    config_cls: ClassVar[type[StageConfig]]
+    inputs: ClassVar[tuple[str, ...]] = ()
+    optional_inputs: ClassVar[tuple[str, ...]] = ()
+    outputs: ClassVar[tuple[str, ...]] = ()
+
+    def __init__(self, config: StageConfig | None = None):
+        self.config = config if config is not None else self.config_cls()
+        if not isinstance(self.config, self.config_cls):
+            raise ConfigError(
+                f"stage {self.name}: {self.impl} expects {self.config_cls.__name__}, "
+                f"got {type(self.config).__name__}"
+            )
+
+
+class EpisodeStage(Stage):
+    """A stage over whole-episode arrays."""
+
+    @abstractmethod
+    def process(self, ctx: Any, inputs: Mapping[str, Arrays]) -> tuple[Arrays, StageOutput]:
+        """Compute this stage's arrays.
+
+        ``ctx`` is the :class:`flowkit.etl.context.EpisodeContext` (calibration, rectification, prompts,
+        fps, frame count); ``inputs[slot][array]`` are upstream arrays (read-only, possibly memory-mapped).
+        Returns the arrays named in ``outputs`` and a :class:`StageOutput`.
+        """
+
+
+class FrameStage(Stage):
+    """A stage over a stream of frames; per-frame outputs are stacked by the runner into ``(T, ...)``."""
+
+    @abstractmethod
+    def process_frames(
+        self, ctx: Any, inputs: Mapping[str, Arrays], frames: Iterator[Arrays]
+    ) -> Iterator[Arrays]:
+        """Yield one dict of per-frame arrays (the names in ``outputs``) for each item of ``frames``.
+
+        Each item of ``frames`` holds ``left``/``right`` (rectified RGB uint8, (H, W, 3)) when the stage
+        lists ``"frames"`` among its inputs, and the frame's slice ``<slot>.<array>`` of every per-frame
+        upstream array it reads. Every frame's arrays must have the same shapes and dtypes.
+        """
+
+    def finalize(self, ctx: Any) -> tuple[Arrays, StageOutput]:
+        """Whole-episode arrays and metadata to add after the last frame (default: none)."""
+        return {}, StageOutput()

@@ -1,0 +1,39 @@
+#!/usr/bin/env bash
+# Create .venv when missing and install flowkit with everything it needs (used by `make demo` / `make test`).
+set -euo pipefail
+VENV="${VENV:-.venv}"
+PY="${PYTHON:-python3}"
+
+if ! "$PY" -c 'import sys; sys.exit(0 if sys.version_info >= (3, 11) else 1)' 2>/dev/null; then
+  echo "flowkit needs Python >= 3.11; found: $("$PY" --version 2>&1). Install it, or run: make PYTHON=python3.11 test" >&2
+  exit 1
+fi
+
+# open3d needs the system library libusb-1.0.
+if ! ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then
+  if command -v apt-get >/dev/null 2>&1 && [ "$(id -u)" = "0" ]; then
+    echo "installing libusb-1.0-0 (needed by open3d) with apt-get"
+    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libusb-1.0-0 >/dev/null
+  elif command -v apt-get >/dev/null 2>&1 && command -v sudo >/dev/null 2>&1; then
+    echo "installing libusb-1.0-0 (needed by open3d) with sudo apt-get"
+    sudo apt-get update -qq && sudo DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libusb-1.0-0 >/dev/null
+  else
+    echo "open3d needs the system library libusb-1.0 (Debian/Ubuntu: apt-get install libusb-1.0-0;" \
+         "Fedora: dnf install libusbx; macOS: brew install libusb). Install it and re-run." >&2
+    exit 1
+  fi
+fi
+
+if [ ! -x "$VENV/bin/python" ]; then
+  echo "creating $VENV"
+  "$PY" -m venv "$VENV"
+fi
+"$VENV/bin/python" -m pip install -q --upgrade pip >/dev/null 2>&1 || true
+# lerobot 0.4.4 (Python 3.11) needs torch < 2.11; pin a release that is known to resolve and run on the CPU.
+if ! "$VENV/bin/python" -c 'import torch, torchvision' >/dev/null 2>&1; then
+  "$VENV/bin/python" -m pip install -q 'torch==2.9.1' 'torchvision==0.24.1'
+fi
+"$VENV/bin/python" -m pip install -q -e '.[dev]'
+"$VENV/bin/python" -c 'import flowkit, lerobot, open3d, cv2, pybullet, rerun, mcap_ros2' \
+  || { echo "flowkit's dependencies did not import; see the messages above" >&2; exit 1; }
+touch "$VENV/.flowkit-installed"

@@ -1,0 +1,50 @@
+"""The thin CLI: exit codes and messages for good and bad input."""
+
+from __future__ import annotations
+
+from typer.testing import CliRunner
+
+from flowkit.cli.main import app
+from flowkit.testing.synthetic import SyntheticStereoSpec, write_frame_dir_episode
+
+runner = CliRunner()
+SPEC = SyntheticStereoSpec(width=96, height=72, num_frames=3, fx_px=80.0)
+
+
+def test_extract_then_inspect(tmp_path):
+    write_frame_dir_episode(tmp_path / "in" / "ep", SPEC)
+    r = runner.invoke(app, ["extract", str(tmp_path / "in"), "--out", str(tmp_path / "ds"), "--until", "depth"])
+    assert r.exit_code == 0, r.output
+    assert "ok" in r.output
+    r = runner.invoke(app, ["inspect", str(tmp_path / "ds")])
+    assert r.exit_code == 0 and "ep" in r.output and "disparity" in r.output
+    rrd = tmp_path / "ep.rrd"
+    r = runner.invoke(app, ["inspect", str(tmp_path / "ds"), "episode", "0", "--stage", "disparity", "--save", str(rrd)])
+    assert r.exit_code == 0, r.output
+    assert rrd.exists() and rrd.stat().st_size > 1000
+    r = runner.invoke(app, ["inspect", str(tmp_path / "ds"), "episode", "5", "--save", str(rrd)])
+    assert r.exit_code == 2 and "out of range" in r.output
+
+
+def test_bad_input_exit_code_and_message(tmp_path):
+    (tmp_path / "empty").mkdir()
+    r = runner.invoke(app, ["extract", str(tmp_path / "empty"), "--out", str(tmp_path / "ds")])
+    assert r.exit_code == 2
+    assert "InputError" in r.output and str(tmp_path / "empty") in r.output.replace("\n", "")
+    r = runner.invoke(app, ["extract", str(tmp_path / "empty"), "--out", str(tmp_path / "ds"), "--set", "disparity.block_size=4"])
+    assert r.exit_code == 2 and "block_size" in r.output
+
+
+def test_failed_episode_exit_code_and_resume_hint(tmp_path):
+    write_frame_dir_episode(tmp_path / "in" / "good", SPEC)
+    write_frame_dir_episode(tmp_path / "in" / "bad", SPEC)
+    (tmp_path / "in" / "bad" / "calibration.json").write_text("{not json")
+    r = runner.invoke(app, ["extract", str(tmp_path / "in"), "--out", str(tmp_path / "ds"), "--until", "depth"])
+    assert r.exit_code == 1
+    out = r.output.replace("\n", "")
+    assert "calibration.json" in out and "resume with" in out
+
+
+def test_stages_lists_the_registry():
+    r = runner.invoke(app, ["stages"])
+    assert r.exit_code == 0 and "sgbm" in r.output

@@ -1,0 +1,84 @@
+"""The SGBM disparity stage: known answers on synthetic pairs and on real Middlebury data."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from flowkit.errors import ConfigError
+from flowkit.etl.stages.depth import depth_from_disparity, points_from_depth
+from flowkit.etl.stages.disparity import SGBMConfig, compute_disparity
+from flowkit.testing.synthetic import SyntheticStereoSpec, disparity_field, render_frames
+
+# Measured with benchmarks/bench_stereo.py (docs/benchmarks.md): 6.1 % bad pixels (|err| > 2 px) among
+# valid pixels with ground truth, 86.5 % of ground-truth pixels valid. Guards sit a little above/below.
+MOTORCYCLE_BAD_RATE_MAX = 0.07
+MOTORCYCLE_DENSITY_MIN = 0.84
+
+
+def test_motorcycle_bad_pixel_rate():
+    skdata = pytest.importorskip("skimage.data")
+    left, right, gt = skdata.stereo_motorcycle()
+    disp, valid = compute_disparity(left, right, SGBMConfig())
+    has_gt = np.isfinite(gt)
+    err = np.abs(disp - gt)
+    bad = np.mean(err[has_gt & valid] > 2.0)
+    density = np.mean(valid[has_gt])
+    assert bad <= MOTORCYCLE_BAD_RATE_MAX, f"bad-pixel rate {bad:.4f}"
+    assert density >= MOTORCYCLE_DENSITY_MIN, f"density {density:.4f}"
+
+
+def test_sub_pixel_disparity_on_a_slanted_plane():
+    spec = SyntheticStereoSpec(width=160, height=120, num_frames=1, fx_px=140.0, disparity_px=12.3, slope_u=0.015)
+    (left, right), = render_frames(spec)
+    disp, valid = compute_disparity(left, right, SGBMConfig(num_disparities=32))
+    gt = disparity_field(spec)
+    region = valid[:, 40:]
+    assert region.mean() > 0.8
+    err = np.abs(disp - gt)[:, 40:][region]
+    assert np.median(err) < 0.25  # sub-pixel, not integer disparities
+    assert np.mean(np.abs(disp[valid] - np.round(disp[valid])) > 0.01) > 0.3
+
+
+def test_roi_restricts_matching_and_matches_full_frame_inside():
+    spec = SyntheticStereoSpec(width=160, height=120, num_frames=1, fx_px=140.0)
+    (left, right), = render_frames(spec)
+    cfg = SGBMConfig(num_disparities=32)
+    full, _ = compute_disparity(left, right, cfg)
+    roi = (70, 30, 140, 90)
+    part, valid = compute_disparity(left, right, cfg, roi=roi)
+    assert not valid[:30].any() and not valid[:, :70].any() and not valid[90:].any()
+    inside = np.isfinite(full[30:90, 70:140]) & np.isfinite(part[30:90, 70:140])
+    assert inside.mean() > 0.8
+    assert np.median(np.abs(full[30:90, 70:140][inside] - part[30:90, 70:140][inside])) < 0.1
+
+
+def test_explicit_left_right_check_only_removes_pixels():
+    spec = SyntheticStereoSpec(width=160, height=120, num_frames=1, fx_px=140.0)
+    (left, right), = render_frames(spec)
+    a, va = compute_disparity(left, right, SGBMConfig(num_disparities=32))
+    b, vb = compute_disparity(left, right, SGBMConfig(num_disparities=32, lr_check_px=1.0))
+    assert not (vb & ~va).any()
+    assert vb.mean() > 0.5 * va.mean()
+
+
+def test_depth_known_answer_and_points():
+    d = np.array([[10.0, 0.0], [np.nan, 20.0]], np.float32)
+    z = depth_from_disparity(d, 500.0, 0.005)
+    assert z[0, 0] == pytest.approx(0.25) and z[1, 1] == pytest.approx(0.125)
+    assert np.isnan(z[0, 1]) and np.isnan(z[1, 0])
+    K = np.array([[500.0, 0, 1.0], [0, 500.0, 0.0], [0, 0, 1]])
+    p = points_from_depth(np.full((2, 2), 0.5, np.float32), K)
+    assert p[0, 0] == pytest.approx([(-1.0) / 500 * 0.5, 0.0, 0.5])
+    T = np.eye(4)
+    T[:3, 3] = [1.0, 2.0, 3.0]
+    assert points_from_depth(np.full((2, 2), 0.5, np.float32), K, T)[1, 1] == pytest.approx([1.0, 2.0 + 0.5 / 500, 3.5])
+
+
+def test_bad_sgbm_config():
+    with pytest.raises(ConfigError, match="num_disparities"):
+        SGBMConfig(num_disparities=20)
+    with pytest.raises(ConfigError, match="p2"):
+        SGBMConfig(p1=100, p2=50)
+    with pytest.raises(ConfigError, match="mode"):
+        SGBMConfig(mode="fast")

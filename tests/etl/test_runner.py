@@ -1,0 +1,170 @@
+"""The stage runner: caching, invalidation, resume after SIGKILL, corruption, locking, failures."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from flowkit.errors import ConfigError, InputError, LockError
+from flowkit.etl.cache import RunLock
+from flowkit.etl.runner import ExtractOptions, default_cache_dir, extract
+from flowkit.testing.synthetic import SyntheticStereoSpec, disparity_field, write_frame_dir_episode
+
+from .conftest import SMALL, tree_bytes
+
+
+def _statuses(report, episode):
+    e = next(x for x in report.episodes if x.episode == episode)
+    return {s.stage: s.status for s in e.stages}
+
+
+def test_second_run_is_fully_cached(episodes, tmp_path):
+    opts = ExtractOptions(input=episodes, out=tmp_path / "ds")
+    r1 = extract(opts)
+    assert r1.ok, [e.error for e in r1.episodes]
+    assert _statuses(r1, "ep_a") == {"rectify": "computed", "disparity": "computed", "depth": "computed"}
+    before = tree_bytes(opts.cache_dir)
+    r2 = extract(opts)
+    assert _statuses(r2, "ep_a") == {"rectify": "cached", "disparity": "cached", "depth": "cached"}
+    assert tree_bytes(opts.cache_dir) == before
+    assert opts.cache_dir == default_cache_dir(tmp_path / "ds")
+    assert not (tmp_path / "ds").exists() or not any((tmp_path / "ds").rglob("*.npy"))
+
+
+def test_config_change_recomputes_that_stage_and_later_only(episodes, tmp_path):
+    opts = ExtractOptions(input=episodes, out=tmp_path / "ds")
+    extract(opts)
+    r = extract(ExtractOptions(input=episodes, out=tmp_path / "ds", overrides=("disparity.block_size=7",)))
+    assert _statuses(r, "ep_a") == {"rectify": "cached", "disparity": "computed", "depth": "computed"}
+    r = extract(ExtractOptions(input=episodes, out=tmp_path / "ds",
+                               overrides=("disparity.block_size=7", "depth.max_depth_m=1.5")))
+    assert _statuses(r, "ep_a") == {"rectify": "cached", "disparity": "cached", "depth": "computed"}
+
+
+def test_until_and_from(episodes, tmp_path):
+    r = extract(ExtractOptions(input=episodes, out=tmp_path / "ds", until="disparity"))
+    assert _statuses(r, "ep_a") == {"rectify": "computed", "disparity": "computed"}
+    r = extract(ExtractOptions(input=episodes, out=tmp_path / "ds", from_stage="disparity"))
+    assert _statuses(r, "ep_a") == {"rectify": "cached", "disparity": "computed", "depth": "computed"}
+    r = extract(ExtractOptions(input=episodes, out=tmp_path / "ds", force=True))
+    assert set(_statuses(r, "ep_a").values()) == {"computed"}
+    with pytest.raises(ConfigError, match="not in pipeline"):
+        extract(ExtractOptions(input=episodes, out=tmp_path / "ds", until="nonsense"))
+
+
+def test_disparity_and_depth_known_answer(tmp_path):
+    write_frame_dir_episode(tmp_path / "in" / "ep", SMALL)
+    r = extract(ExtractOptions(input=tmp_path / "in", out=tmp_path / "ds"))
+    assert r.ok
+    d = np.load(r.cache_dir / "episodes/ep/disparity/disparity_px.npy")
+    z = np.load(r.cache_dir / "episodes/ep/depth/depth_m.npy")
+    gt = disparity_field(SMALL)
+    err = np.abs(d[0] - gt)
+    # SGBM cannot match the leftmost num_disparities (64) columns; the rest must be dense.
+    assert np.isfinite(d[0][:, 70:]).mean() > 0.8
+    assert not np.isfinite(d[0][:, :60]).any()
+    assert np.nanmedian(err) < 0.3
+    zgt = SMALL.fx_px * SMALL.baseline_m / gt
+    assert np.nanmedian(np.abs(z[0] - zgt) / zgt) < 0.03
+    assert d.dtype == np.float32 and d.shape == (SMALL.num_frames, SMALL.height, SMALL.width)
+
+
+def test_corrupt_entry_is_recomputed_with_a_warning(episodes, tmp_path):
+    opts = ExtractOptions(input=episodes, out=tmp_path / "ds")
+    extract(opts)
+    clean = tree_bytes(opts.cache_dir)
+    f = opts.cache_dir / "episodes/ep_a/disparity/disparity_px.npy"
+    data = bytearray(f.read_bytes())
+    data[-5] ^= 0xFF
+    f.write_bytes(bytes(data))
+    r = extract(opts)
+    e = next(x for x in r.episodes if x.episode == "ep_a")
+    assert any("corrupt" in w for w in e.warnings)
+    assert _statuses(r, "ep_a")["disparity"] == "computed"
+    assert tree_bytes(opts.cache_dir) == clean
+    # A truncated file and a missing manifest are detected too.
+    f.write_bytes(f.read_bytes()[:100])
+    (opts.cache_dir / "episodes/ep_b/depth/manifest.json").unlink()
+    r = extract(opts)
+    warnings = [w for e in r.episodes for w in e.warnings]
+    assert any("truncated" in w for w in warnings) and any("no manifest" in w for w in warnings)
+    assert tree_bytes(opts.cache_dir) == clean
+
+
+def test_second_run_while_one_holds_the_lock_refuses(episodes, tmp_path):
+    opts = ExtractOptions(input=episodes, out=tmp_path / "ds")
+    with RunLock(opts.cache_dir / ".lock", "test"):
+        with pytest.raises(LockError, match="in use by another flowkit process"):
+            extract(opts)
+
+
+def test_a_failing_episode_does_not_stop_the_others(episodes, tmp_path):
+    (episodes / "ep_b" / "calibration.json").unlink()
+    r = extract(ExtractOptions(input=episodes, out=tmp_path / "ds"))
+    assert not r.ok
+    bad = next(x for x in r.episodes if x.episode == "ep_b")
+    assert "no calibration found" in bad.error and "--calibration" in bad.error
+    good = next(x for x in r.episodes if x.episode == "ep_a")
+    assert good.ok
+    assert not (r.cache_dir / "episodes/ep_b/disparity").exists()
+
+
+def test_calibration_size_mismatch_is_reported(episodes, tmp_path):
+    calib = json.loads((episodes / "ep_a" / "calibration.json").read_text())
+    calib["image_size"] = [256, 192]
+    (episodes / "ep_a" / "calibration.json").write_text(json.dumps(calib))
+    r = extract(ExtractOptions(input=episodes, out=tmp_path / "ds"))
+    bad = next(x for x in r.episodes if x.episode == "ep_a")
+    assert not bad.ok and "128x96" in bad.error and "image_size" in bad.error
+
+
+def test_workers_two_gives_the_same_outputs(episodes, tmp_path):
+    r1 = extract(ExtractOptions(input=episodes, out=tmp_path / "a"))
+    r2 = extract(ExtractOptions(input=episodes, out=tmp_path / "b", workers=2))
+    assert r1.ok and r2.ok
+    assert tree_bytes(r1.cache_dir / "episodes") == tree_bytes(r2.cache_dir / "episodes")
+
+
+def test_killed_run_resumes_to_byte_identical_outputs(tmp_path):
+    spec = SyntheticStereoSpec(width=160, height=120, num_frames=40, fx_px=140.0, disparity_px=12.0)
+    write_frame_dir_episode(tmp_path / "in" / "ep", spec)
+    clean = extract(ExtractOptions(input=tmp_path / "in", out=tmp_path / "clean"))
+    assert clean.ok
+    cache = tmp_path / "killed.cache"
+    cmd = [sys.executable, "-m", "flowkit.cli.main", "extract", str(tmp_path / "in"), "--out",
+           str(tmp_path / "killed"), "--cache", str(cache), "--no-dataset"]
+    # Kill while the disparity entry is being written (its temporary folder exists), then resume.
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 60
+    killed_mid_stage = False
+    while time.time() < deadline and proc.poll() is None:
+        ep = cache / "episodes" / "ep"
+        if ep.exists() and any(p.name.startswith(".disparity.tmp-") or p.name.startswith(".depth.tmp-")
+                               for p in ep.iterdir()):
+            os.kill(proc.pid, signal.SIGKILL)
+            killed_mid_stage = True
+            break
+        time.sleep(0.002)
+    proc.wait()
+    assert killed_mid_stage, "the run finished before it could be killed; make the episode longer"
+    assert not (cache / "episodes/ep/depth/manifest.json").exists()
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert tree_bytes(cache / "episodes") == tree_bytes(clean.cache_dir / "episodes")
+
+
+def test_empty_and_unrecognisable_inputs_are_clear_errors(tmp_path):
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(InputError, match="empty"):
+        extract(ExtractOptions(input=tmp_path / "empty", out=tmp_path / "ds"))
+    with pytest.raises(InputError):
+        extract(ExtractOptions(input=tmp_path / "missing", out=tmp_path / "ds"))
+    assert not (tmp_path / "ds").exists()
