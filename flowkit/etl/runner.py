@@ -327,7 +327,7 @@ def _compute_stage(spec_stage, ctx, cache: StageCache, entries: dict[str, CacheE
                 if n in entries:
                     for a in entries[n].manifest.get("per_frame", []):
                         per_frame[f"{n}.{a}"] = inputs[n][a]
-            frames = feeder.frames(per_frame, want_images="frames" in reads)
+            frames = feeder.frames(per_frame, want_images=stage.reads_frames())
             outs: dict[str, np.ndarray] = {}
             T = ctx.num_frames
             t = -1

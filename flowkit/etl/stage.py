@@ -170,6 +170,11 @@ class Stage(ABC):
             )
 
 
+    def reads_frames(self) -> bool:
+        """Whether the runner must decode and rectify frames for this stage (``"frames"`` in inputs)."""
+        return "frames" in self.inputs
+
+
 class EpisodeStage(Stage):
     """A stage over whole-episode arrays."""
 

@@ -45,6 +45,10 @@ class RectifyStage(FrameStage):
     inputs = ("frames",)
     outputs = ("K_rect", "Q", "R1", "R2", "P1", "P2", "T_world_rect", "baseline_m")
 
+    def reads_frames(self) -> bool:
+        # Without frame caching nothing per-frame is written: skip decoding entirely.
+        return self.config.cache_frames
+
     def process_frames(self, ctx, inputs: Mapping[str, Arrays], frames: Iterator[Arrays]) -> Iterator[Arrays]:
         for frame in frames:
             if self.config.cache_frames:

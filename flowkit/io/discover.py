@@ -1,0 +1,174 @@
+"""Finding stereo episodes on disk and opening them.
+
+:func:`discover_episodes` turns a path (one episode, or a folder of episodes) into :class:`EpisodeSpec`
+values without decoding anything; :func:`open_source` opens one as a :class:`StereoSource` through the
+source registry. The accepted forms are described in ``docs/inputs.md`` and in ``ACCEPTED_FORMS``.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from pathlib import Path
+
+from flowkit.errors import InputError
+from flowkit.io.paths import (
+    IMAGE_SUFFIXES,
+    SBS_WORDS,
+    VIDEO_SUFFIXES,
+    is_hidden,
+    is_image,
+    is_mcap,
+    is_video,
+    name_words,
+    natural_key,
+    natural_sorted,
+)
+from flowkit.io.source import EpisodeSpec, StereoSource, source_factory
+
+ACCEPTED_FORMS = (
+    "accepted stereo recordings: (1) an episode folder with two videos named left/right "
+    f"(e.g. left.mp4 + right.mp4; {'/'.join(VIDEO_SUFFIXES)}); (2) one side-by-side video (left half | right "
+    "half): a video file given directly, a folder holding exactly one video, or a video whose name contains "
+    f"'sbs' or 'stereo'; (3) an episode folder with left/ and right/ folders of {'/'.join(IMAGE_SUFFIXES)} "
+    "frames; (4) an .mcap file with ROS 2 sensor_msgs/msg/Image or CompressedImage topics; or a folder whose "
+    "entries are such episodes (see docs/inputs.md)"
+)
+
+
+def _visible(folder: Path) -> list[Path]:
+    return natural_sorted([p for p in folder.iterdir() if not is_hidden(p)])
+
+
+def _side_videos(videos: list[Path], side: str) -> list[Path]:
+    other = "right" if side == "left" else "left"
+    return [v for v in videos if side in name_words(v) and other not in name_words(v)]
+
+
+def classify_episode_dir(folder: Path, *, check_subfolders: bool = True) -> EpisodeSpec | None:
+    """The episode stored in ``folder`` itself, or None when ``folder`` is not one episode.
+
+    Checked in order: ``left/`` + ``right/`` frame folders; one left and one right video (names containing
+    the word ``left``/``right``); then, only when no sub-folder is itself an episode (so that a folder of
+    episodes holding one loose video stays a folder of episodes): exactly one ``.mcap`` file (and no
+    videos); exactly one video; exactly one video whose name contains ``sbs`` or ``stereo``.
+    """
+    left_dir, right_dir = folder / "left", folder / "right"
+    if left_dir.is_dir() and right_dir.is_dir():
+        lefts = natural_sorted([p for p in left_dir.iterdir() if is_image(p)])
+        rights = natural_sorted([p for p in right_dir.iterdir() if is_image(p)])
+        if not lefts and not rights:
+            raise InputError(
+                f"{folder}: left/ and right/ hold no {'/'.join(IMAGE_SUFFIXES)} frames; add the "
+                f"frames or remove the folders"
+            )
+        return EpisodeSpec(name=folder.name, path=folder, kind="frame_dirs", files=tuple(lefts + rights))
+    entries = _visible(folder)
+    videos = [p for p in entries if is_video(p)]
+    mcaps = [p for p in entries if is_mcap(p)]
+    lefts, rights = _side_videos(videos, "left"), _side_videos(videos, "right")
+    if len(lefts) == 1 and len(rights) == 1:
+        return EpisodeSpec(name=folder.name, path=folder, kind="video_pair", files=(lefts[0], rights[0]))
+    if check_subfolders and any(
+        p.is_dir() and classify_episode_dir(p, check_subfolders=False) is not None for p in entries
+    ):
+        return None
+    if len(mcaps) == 1 and not videos:
+        return EpisodeSpec(name=folder.name, path=folder, kind="mcap", files=(mcaps[0],))
+    if len(videos) == 1 and not mcaps:
+        return EpisodeSpec(name=folder.name, path=folder, kind="sbs", files=(videos[0],))
+    sbs = [v for v in videos if name_words(v) & set(SBS_WORDS)]
+    if len(sbs) == 1 and not mcaps:
+        return EpisodeSpec(name=folder.name, path=folder, kind="sbs", files=(sbs[0],))
+    return None
+
+
+def _file_episode(path: Path) -> EpisodeSpec | None:
+    if is_mcap(path):
+        return EpisodeSpec(name=path.stem, path=path, kind="mcap", files=(path,))
+    if is_video(path):
+        return EpisodeSpec(name=path.stem, path=path, kind="sbs", files=(path,))
+    return None
+
+
+def _unique_names(specs: list[EpisodeSpec]) -> list[EpisodeSpec]:
+    """Rename file episodes whose stem collides with another episode (``ep1.mp4`` -> ``ep1_mp4``)."""
+    counts = Counter(s.name for s in specs)
+    out = []
+    for s in specs:
+        if counts[s.name] > 1 and s.path.is_file():
+            s = EpisodeSpec(
+                name=f"{s.path.stem}_{s.path.suffix.lstrip('.').lower()}",
+                path=s.path,
+                kind=s.kind,
+                files=s.files,
+            )
+        out.append(s)
+    dupes = sorted(n for n, c in Counter(s.name for s in out).items() if c > 1)
+    if dupes:
+        paths = [str(s.path) for s in out if s.name in dupes]
+        raise InputError(f"episode names are not unique ({dupes}): {paths}; rename one of them")
+    return out
+
+
+def discover_episodes(path: Path) -> list[EpisodeSpec]:
+    """Episodes at ``path``: one episode (file or folder), or a folder of episodes, naturally sorted.
+
+    Nothing is decoded; :func:`open_source` does the checks that need the data. Within a folder of
+    episodes each entry is one episode: a sub-folder in one of the episode forms, an ``.mcap`` file or a
+    side-by-side video; other entries (sidecar files such as ``calibration.json``, unrecognised folders)
+    are skipped. Raises :class:`InputError` on a missing path, an empty folder, or when nothing is
+    recognisable (the message lists the accepted forms).
+    """
+    path = Path(path)
+    if not path.exists():
+        raise InputError(
+            f"{path}: input not found; pass an episode folder, a video/.mcap file or a folder of episodes"
+        )
+    if path.is_file():
+        spec = _file_episode(path)
+        if spec is None:
+            raise InputError(
+                f"{path}: not a stereo recording (unsupported file type {path.suffix!r}); {ACCEPTED_FORMS}"
+            )
+        return [spec]
+    try:
+        entries = _visible(path)
+    except OSError as exc:
+        raise InputError(f"{path}: cannot list folder ({exc}); check its permissions") from exc
+    if not entries:
+        raise InputError(f"{path}: folder is empty; {ACCEPTED_FORMS}")
+    spec = classify_episode_dir(path)
+    if spec is not None:
+        return [spec]
+    specs: list[EpisodeSpec] = []
+    for entry in entries:
+        child = classify_episode_dir(entry) if entry.is_dir() else _file_episode(entry)
+        if child is not None:
+            specs.append(child)
+    if not specs:
+        found = ", ".join(e.name + ("/" if e.is_dir() else "") for e in entries[:12])
+        more = f" and {len(entries) - 12} more" if len(entries) > 12 else ""
+        raise InputError(f"{path}: no stereo recording found (entries: {found}{more}); {ACCEPTED_FORMS}")
+    specs.sort(key=lambda s: (natural_key(s.name), str(s.path)))
+    return _unique_names(specs)
+
+
+def open_source(
+    spec: EpisodeSpec,
+    *,
+    left_topic: str | None = None,
+    right_topic: str | None = None,
+    stamp_tolerance_s: float | None = None,
+    fps: float | None = None,
+) -> StereoSource:
+    """Open the episode ``spec`` as a lazily streamed :class:`StereoSource` (registered by ``spec.kind``).
+
+    ``left_topic``/``right_topic``/``stamp_tolerance_s`` apply to MCAP episodes (topics are auto-detected
+    when omitted; the tolerance defaults to half the median frame period); ``fps`` sets the frame rate of
+    frame-folder episodes (else ``fps.txt``, else 30 with a warning). Options that do not apply to the
+    episode's kind are ignored. Raises :class:`InputError` when the recording is unreadable or inconsistent.
+    """
+    # Every source takes all options and ignores those that do not apply to it.
+    return source_factory(spec.kind)(
+        spec, left_topic=left_topic, right_topic=right_topic, stamp_tolerance_s=stamp_tolerance_s, fps=fps
+    )
