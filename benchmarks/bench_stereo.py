@@ -119,7 +119,7 @@ def end_to_end(root: Path, n_frames: int, n_episodes: int) -> None:
     for workers in (1, 2):
         out = root / f"out_w{workers}"
         t = time.perf_counter()
-        rep = extract(ExtractOptions(input=root, out=out, workers=workers, until="depth"))
+        rep = extract(ExtractOptions(pipeline="stereo", input=root, out=out, workers=workers, until="depth"))
         wall = time.perf_counter() - t
         assert rep.ok, [e.error for e in rep.episodes]
         per = {}

@@ -13,7 +13,7 @@ SPEC = SyntheticStereoSpec(width=96, height=72, num_frames=3, fx_px=80.0)
 
 def test_extract_then_inspect(tmp_path):
     write_frame_dir_episode(tmp_path / "in" / "ep", SPEC)
-    r = runner.invoke(app, ["extract", str(tmp_path / "in"), "--out", str(tmp_path / "ds"), "--until", "depth"])
+    r = runner.invoke(app, ["extract", str(tmp_path / "in"), "--out", str(tmp_path / "ds"), "--pipeline", "stereo"])
     assert r.exit_code == 0, r.output
     assert "ok" in r.output
     r = runner.invoke(app, ["inspect", str(tmp_path / "ds")])
@@ -31,7 +31,7 @@ def test_bad_input_exit_code_and_message(tmp_path):
     r = runner.invoke(app, ["extract", str(tmp_path / "empty"), "--out", str(tmp_path / "ds")])
     assert r.exit_code == 2
     assert "InputError" in r.output and str(tmp_path / "empty") in r.output.replace("\n", "")
-    r = runner.invoke(app, ["extract", str(tmp_path / "empty"), "--out", str(tmp_path / "ds"), "--set", "disparity.block_size=4"])
+    r = runner.invoke(app, ["extract", str(tmp_path / "empty"), "--out", str(tmp_path / "ds"), "--pipeline", "stereo", "--set", "disparity.block_size=4"])
     assert r.exit_code == 2 and "block_size" in r.output
 
 
@@ -39,7 +39,7 @@ def test_failed_episode_exit_code_and_resume_hint(tmp_path):
     write_frame_dir_episode(tmp_path / "in" / "good", SPEC)
     write_frame_dir_episode(tmp_path / "in" / "bad", SPEC)
     (tmp_path / "in" / "bad" / "calibration.json").write_text("{not json")
-    r = runner.invoke(app, ["extract", str(tmp_path / "in"), "--out", str(tmp_path / "ds"), "--until", "depth"])
+    r = runner.invoke(app, ["extract", str(tmp_path / "in"), "--out", str(tmp_path / "ds"), "--pipeline", "stereo"])
     assert r.exit_code == 1
     out = r.output.replace("\n", "")
     assert "calibration.json" in out and "resume with" in out

@@ -46,7 +46,7 @@ def test_each_input_form_extracts(tmp_path, form):
         li, ri = _infos(SPEC)
         write_stereo_mcap(d / "ep.mcap", [(t / SPEC.fps, l, r) for t, (l, r) in enumerate(frames)],
                           left_info=li, right_info=ri, compressed=False)
-    r = extract(ExtractOptions(input=tmp_path / "in", out=tmp_path / "ds", until="depth"))
+    r = extract(ExtractOptions(pipeline="stereo", input=tmp_path / "in", out=tmp_path / "ds", until="depth"))
     assert r.ok, r.episodes[0].error
     assert r.episodes[0].num_frames == SPEC.num_frames
     # Lossy codecs move a few pixels; the disparity must stay sub-pixel.
@@ -61,7 +61,7 @@ def test_mismatched_frame_counts_fail_that_episode_only(tmp_path):
     good = tmp_path / "in" / "good"
     write_video_pair(good, [f[0] for f in frames], [f[1] for f in frames], SPEC.fps)
     (good / "calibration.json").write_text(json.dumps(calibration_dict(SPEC)))
-    r = extract(ExtractOptions(input=tmp_path / "in", out=tmp_path / "ds", until="depth"))
+    r = extract(ExtractOptions(pipeline="stereo", input=tmp_path / "in", out=tmp_path / "ds", until="depth"))
     res = {e.episode: e for e in r.episodes}
     assert res["good"].ok and not res["bad"].ok
     assert "5" in res["bad"].error and "3" in res["bad"].error and "left" in res["bad"].error
@@ -72,4 +72,4 @@ def test_unrecognisable_folder(tmp_path):
     (tmp_path / "in").mkdir()
     (tmp_path / "in" / "notes.txt").write_text("hello")
     with pytest.raises(InputError):
-        extract(ExtractOptions(input=tmp_path / "in", out=tmp_path / "ds"))
+        extract(ExtractOptions(pipeline="stereo", input=tmp_path / "in", out=tmp_path / "ds"))

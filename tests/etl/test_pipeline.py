@@ -12,7 +12,8 @@ from flowkit.etl.stages.disparity import SGBMConfig, SGBMDisparityStage
 
 def test_default_pipeline_resolves_with_every_field():
     p = load_pipeline("default")
-    assert p.stage_names[:3] == ["rectify", "disparity", "depth"]
+    assert p.stage_names == ["rectify", "masks", "disparity", "depth", "queries", "tracks2d", "lift3d",
+                             "splines", "tools", "contact", "pointclouds"]
     resolved = p.resolved()
     assert resolved["stages"]["disparity"]["impl"] == "sgbm"
     assert resolved["stages"]["disparity"]["config"]["num_disparities"] == 64

@@ -27,7 +27,7 @@ def _statuses(report, episode):
 
 
 def test_second_run_is_fully_cached(episodes, tmp_path):
-    opts = ExtractOptions(input=episodes, out=tmp_path / "ds")
+    opts = ExtractOptions(pipeline="stereo", input=episodes, out=tmp_path / "ds")
     r1 = extract(opts)
     assert r1.ok, [e.error for e in r1.episodes]
     assert _statuses(r1, "ep_a") == {"rectify": "computed", "disparity": "computed", "depth": "computed"}
@@ -40,29 +40,29 @@ def test_second_run_is_fully_cached(episodes, tmp_path):
 
 
 def test_config_change_recomputes_that_stage_and_later_only(episodes, tmp_path):
-    opts = ExtractOptions(input=episodes, out=tmp_path / "ds")
+    opts = ExtractOptions(pipeline="stereo", input=episodes, out=tmp_path / "ds")
     extract(opts)
-    r = extract(ExtractOptions(input=episodes, out=tmp_path / "ds", overrides=("disparity.block_size=7",)))
+    r = extract(ExtractOptions(pipeline="stereo", input=episodes, out=tmp_path / "ds", overrides=("disparity.block_size=7",)))
     assert _statuses(r, "ep_a") == {"rectify": "cached", "disparity": "computed", "depth": "computed"}
-    r = extract(ExtractOptions(input=episodes, out=tmp_path / "ds",
+    r = extract(ExtractOptions(pipeline="stereo", input=episodes, out=tmp_path / "ds",
                                overrides=("disparity.block_size=7", "depth.max_depth_m=1.5")))
     assert _statuses(r, "ep_a") == {"rectify": "cached", "disparity": "cached", "depth": "computed"}
 
 
 def test_until_and_from(episodes, tmp_path):
-    r = extract(ExtractOptions(input=episodes, out=tmp_path / "ds", until="disparity"))
+    r = extract(ExtractOptions(pipeline="stereo", input=episodes, out=tmp_path / "ds", until="disparity"))
     assert _statuses(r, "ep_a") == {"rectify": "computed", "disparity": "computed"}
-    r = extract(ExtractOptions(input=episodes, out=tmp_path / "ds", from_stage="disparity"))
+    r = extract(ExtractOptions(pipeline="stereo", input=episodes, out=tmp_path / "ds", from_stage="disparity"))
     assert _statuses(r, "ep_a") == {"rectify": "cached", "disparity": "computed", "depth": "computed"}
-    r = extract(ExtractOptions(input=episodes, out=tmp_path / "ds", force=True))
+    r = extract(ExtractOptions(pipeline="stereo", input=episodes, out=tmp_path / "ds", force=True))
     assert set(_statuses(r, "ep_a").values()) == {"computed"}
     with pytest.raises(ConfigError, match="not in pipeline"):
-        extract(ExtractOptions(input=episodes, out=tmp_path / "ds", until="nonsense"))
+        extract(ExtractOptions(pipeline="stereo", input=episodes, out=tmp_path / "ds", until="nonsense"))
 
 
 def test_disparity_and_depth_known_answer(tmp_path):
     write_frame_dir_episode(tmp_path / "in" / "ep", SMALL)
-    r = extract(ExtractOptions(input=tmp_path / "in", out=tmp_path / "ds"))
+    r = extract(ExtractOptions(pipeline="stereo", input=tmp_path / "in", out=tmp_path / "ds"))
     assert r.ok
     d = np.load(r.cache_dir / "episodes/ep/disparity/disparity_px.npy")
     z = np.load(r.cache_dir / "episodes/ep/depth/depth_m.npy")
@@ -78,7 +78,7 @@ def test_disparity_and_depth_known_answer(tmp_path):
 
 
 def test_corrupt_entry_is_recomputed_with_a_warning(episodes, tmp_path):
-    opts = ExtractOptions(input=episodes, out=tmp_path / "ds")
+    opts = ExtractOptions(pipeline="stereo", input=episodes, out=tmp_path / "ds")
     extract(opts)
     clean = tree_bytes(opts.cache_dir)
     f = opts.cache_dir / "episodes/ep_a/disparity/disparity_px.npy"
@@ -100,7 +100,7 @@ def test_corrupt_entry_is_recomputed_with_a_warning(episodes, tmp_path):
 
 
 def test_second_run_while_one_holds_the_lock_refuses(episodes, tmp_path):
-    opts = ExtractOptions(input=episodes, out=tmp_path / "ds")
+    opts = ExtractOptions(pipeline="stereo", input=episodes, out=tmp_path / "ds")
     with RunLock(opts.cache_dir / ".lock", "test"):
         with pytest.raises(LockError, match="in use by another flowkit process"):
             extract(opts)
@@ -108,7 +108,7 @@ def test_second_run_while_one_holds_the_lock_refuses(episodes, tmp_path):
 
 def test_a_failing_episode_does_not_stop_the_others(episodes, tmp_path):
     (episodes / "ep_b" / "calibration.json").unlink()
-    r = extract(ExtractOptions(input=episodes, out=tmp_path / "ds"))
+    r = extract(ExtractOptions(pipeline="stereo", input=episodes, out=tmp_path / "ds"))
     assert not r.ok
     bad = next(x for x in r.episodes if x.episode == "ep_b")
     assert "no calibration found" in bad.error and "--calibration" in bad.error
@@ -121,14 +121,14 @@ def test_calibration_size_mismatch_is_reported(episodes, tmp_path):
     calib = json.loads((episodes / "ep_a" / "calibration.json").read_text())
     calib["image_size"] = [256, 192]
     (episodes / "ep_a" / "calibration.json").write_text(json.dumps(calib))
-    r = extract(ExtractOptions(input=episodes, out=tmp_path / "ds"))
+    r = extract(ExtractOptions(pipeline="stereo", input=episodes, out=tmp_path / "ds"))
     bad = next(x for x in r.episodes if x.episode == "ep_a")
     assert not bad.ok and "128x96" in bad.error and "image_size" in bad.error
 
 
 def test_workers_two_gives_the_same_outputs(episodes, tmp_path):
-    r1 = extract(ExtractOptions(input=episodes, out=tmp_path / "a"))
-    r2 = extract(ExtractOptions(input=episodes, out=tmp_path / "b", workers=2))
+    r1 = extract(ExtractOptions(pipeline="stereo", input=episodes, out=tmp_path / "a"))
+    r2 = extract(ExtractOptions(pipeline="stereo", input=episodes, out=tmp_path / "b", workers=2))
     assert r1.ok and r2.ok
     assert tree_bytes(r1.cache_dir / "episodes") == tree_bytes(r2.cache_dir / "episodes")
 
@@ -136,11 +136,11 @@ def test_workers_two_gives_the_same_outputs(episodes, tmp_path):
 def test_killed_run_resumes_to_byte_identical_outputs(tmp_path):
     spec = SyntheticStereoSpec(width=160, height=120, num_frames=40, fx_px=140.0, disparity_px=12.0)
     write_frame_dir_episode(tmp_path / "in" / "ep", spec)
-    clean = extract(ExtractOptions(input=tmp_path / "in", out=tmp_path / "clean"))
+    clean = extract(ExtractOptions(pipeline="stereo", input=tmp_path / "in", out=tmp_path / "clean"))
     assert clean.ok
     cache = tmp_path / "killed.cache"
     cmd = [sys.executable, "-m", "flowkit.cli.main", "extract", str(tmp_path / "in"), "--out",
-           str(tmp_path / "killed"), "--cache", str(cache), "--no-dataset"]
+           str(tmp_path / "killed"), "--cache", str(cache), "--no-dataset", "--pipeline", "stereo"]
     # Kill while the disparity entry is being written (its temporary folder exists), then resume.
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 60
@@ -164,7 +164,7 @@ def test_killed_run_resumes_to_byte_identical_outputs(tmp_path):
 def test_empty_and_unrecognisable_inputs_are_clear_errors(tmp_path):
     (tmp_path / "empty").mkdir()
     with pytest.raises(InputError, match="empty"):
-        extract(ExtractOptions(input=tmp_path / "empty", out=tmp_path / "ds"))
+        extract(ExtractOptions(pipeline="stereo", input=tmp_path / "empty", out=tmp_path / "ds"))
     with pytest.raises(InputError):
-        extract(ExtractOptions(input=tmp_path / "missing", out=tmp_path / "ds"))
+        extract(ExtractOptions(pipeline="stereo", input=tmp_path / "missing", out=tmp_path / "ds"))
     assert not (tmp_path / "ds").exists()

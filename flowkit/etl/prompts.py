@@ -1,0 +1,282 @@
+"""Frame-0 annotator prompts: where the object and each tool's jaw are, in RAW left-image pixels.
+
+``prompts.json`` (``schemas`` of the form below; one per episode, next to the recording)::
+
+    {"format": "flowkit.prompts", "version": 1, "frame": 0,
+     "object": {"points": [[u, v], ...], "box": [u0, v0, u1, v1], "negative_points": [[u, v], ...]},
+     "tools": [{"name": "psm1", "jaw_tips": [[u, v], [u, v]], "jaw_base": [u, v]}, ...]}
+
+``object.points`` (at least one) are positive clicks on the object; ``box`` (optional) encloses it;
+``negative_points`` (optional) are clicks on the background. Each tool gives the two jaw-branch tips and
+the jaw base (the clevis / joint where the branches meet). Coordinates are RAW (distorted, unrectified)
+left-image pixels, pixel centres at integers; :meth:`Prompts.to_rectified` maps them into the rectified
+left image the stages work in. Only ``frame: 0`` is supported: every stage starts at the first frame.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from flowkit.errors import InputError
+
+PROMPTS_FORMAT = "flowkit.prompts"
+PROMPTS_VERSION = 1
+
+UV = tuple[float, float]
+
+_EXAMPLE = (
+    '{"format": "flowkit.prompts", "version": 1, "frame": 0, "object": {"points": [[u, v]]}, '
+    '"tools": [{"name": "psm1", "jaw_tips": [[u, v], [u, v]], "jaw_base": [u, v]}]}'
+)
+
+
+@dataclass(frozen=True, kw_only=True)
+class ObjectPrompt:
+    """Prompt of the manipulated object in the prompt frame.
+
+    ``points``: positive clicks, (u, v) pixels. ``box``: optional ``(u0, v0, u1, v1)`` pixels, u0 < u1,
+    v0 < v1. ``negative_points``: background clicks, (u, v) pixels.
+    """
+
+    points: tuple[UV, ...]
+    box: tuple[float, float, float, float] | None = None
+    negative_points: tuple[UV, ...] = ()
+
+    def points_array(self) -> np.ndarray:
+        """(P, 2) float64 positive clicks, pixels."""
+        return np.asarray(self.points, dtype=np.float64).reshape(-1, 2)
+
+    def negative_array(self) -> np.ndarray:
+        """(P', 2) float64 negative clicks, pixels."""
+        return np.asarray(self.negative_points, dtype=np.float64).reshape(-1, 2)
+
+
+@dataclass(frozen=True, kw_only=True)
+class ToolPrompt:
+    """Prompt of one tool's jaw: ``jaw_tips`` (tip of branch 1, tip of branch 2) and ``jaw_base``, pixels."""
+
+    name: str
+    jaw_tips: tuple[UV, UV]
+    jaw_base: UV
+
+    def keypoints(self) -> np.ndarray:
+        """(3, 2) float64 jaw keypoints in flowkit's order: tip 1, tip 2, base; pixels."""
+        return np.asarray([*self.jaw_tips, self.jaw_base], dtype=np.float64)
+
+
+@dataclass(frozen=True, kw_only=True)
+class Prompts:
+    """All prompts of one episode. ``space`` says which image the pixels refer to: ``"raw"`` or
+    ``"rectified"`` (left camera in both cases). ``source`` names the file for error messages."""
+
+    object: ObjectPrompt
+    tools: tuple[ToolPrompt, ...] = ()
+    frame: int = 0
+    space: str = "raw"
+    source: str = "<memory>"
+    episode: str = "<unknown>"
+
+    @property
+    def tool_names(self) -> tuple[str, ...]:
+        """Tool names in prompt order; tool ``i`` is bit ``i`` of the masks stage's ``tool_mask``."""
+        return tuple(t.name for t in self.tools)
+
+    def check_inside(self, width: int, height: int) -> None:
+        """Raise :class:`InputError` unless every prompt pixel lies inside a ``width x height`` image.
+
+        The image spans ``[-0.5, width - 0.5] x [-0.5, height - 0.5]`` (pixel centres at integers).
+        """
+        def check(what: str, uv: np.ndarray) -> None:
+            for u, v in np.asarray(uv, dtype=np.float64).reshape(-1, 2):
+                if not (-0.5 <= u <= width - 0.5 and -0.5 <= v <= height - 0.5):
+                    raise InputError(
+                        f"{self.source} (episode {self.episode}): {what} ({u:g}, {v:g}) is outside the "
+                        f"{width}x{height} {self.space} left image; give (u, v) pixels of the left image "
+                        f"at frame {self.frame} (u in [0, {width - 1}], v in [0, {height - 1}])"
+                    )
+
+        check("object.points", self.object.points_array())
+        check("object.negative_points", self.object.negative_array())
+        if self.object.box is not None:
+            u0, v0, u1, v1 = self.object.box
+            check("object.box", np.array([[u0, v0], [u1, v1]]))
+        for i, tool in enumerate(self.tools):
+            check(f"tools[{i}] ({tool.name}) jaw keypoints", tool.keypoints())
+
+    def to_rectified(self, calibration: Any, rect: Any) -> Prompts:
+        """The same prompts in RECTIFIED left-image pixels (a no-op when already rectified).
+
+        Uses ``cv2.undistortPoints(pts, K1, D1, R=R1, P=P1)``; a box maps to the bounding box of its
+        four mapped corners.
+        """
+        if self.space == "rectified":
+            return self
+        import cv2
+
+        K1 = np.asarray(calibration.K1, dtype=np.float64)
+        D1 = np.asarray(calibration.D1, dtype=np.float64)
+        R1 = np.asarray(rect.R1, dtype=np.float64)
+        P1 = np.asarray(rect.P1, dtype=np.float64)
+
+        def m(uv: np.ndarray) -> np.ndarray:
+            uv = np.asarray(uv, dtype=np.float64).reshape(-1, 1, 2)
+            if uv.shape[0] == 0:
+                return uv.reshape(0, 2)
+            return cv2.undistortPoints(uv, K1, D1, R=R1, P=P1).reshape(-1, 2)
+
+        def tup(a: np.ndarray) -> tuple[UV, ...]:
+            return tuple((float(u), float(v)) for u, v in a)
+
+        box = None
+        if self.object.box is not None:
+            u0, v0, u1, v1 = self.object.box
+            c = m(np.array([[u0, v0], [u1, v0], [u0, v1], [u1, v1]]))
+            box = (float(c[:, 0].min()), float(c[:, 1].min()), float(c[:, 0].max()), float(c[:, 1].max()))
+        obj = ObjectPrompt(
+            points=tup(m(self.object.points_array())),
+            box=box,
+            negative_points=tup(m(self.object.negative_array())),
+        )
+        tools = []
+        for t in self.tools:
+            kp = m(t.keypoints())
+            tools.append(ToolPrompt(name=t.name, jaw_tips=(tuple(kp[0]), tuple(kp[1])), jaw_base=tuple(kp[2])))
+        return replace(self, object=obj, tools=tuple(tools), space="rectified")
+
+    # ------------------------------------------------------------------ serialisation
+
+    def to_dict(self) -> dict[str, Any]:
+        """flowkit's ``prompts.json`` form (raw-space prompts only round-trip as raw)."""
+        obj: dict[str, Any] = {"points": [list(p) for p in self.object.points]}
+        if self.object.box is not None:
+            obj["box"] = list(self.object.box)
+        if self.object.negative_points:
+            obj["negative_points"] = [list(p) for p in self.object.negative_points]
+        return {
+            "format": PROMPTS_FORMAT,
+            "version": PROMPTS_VERSION,
+            "frame": self.frame,
+            "object": obj,
+            "tools": [
+                {"name": t.name, "jaw_tips": [list(p) for p in t.jaw_tips], "jaw_base": list(t.jaw_base)}
+                for t in self.tools
+            ],
+        }
+
+    @classmethod
+    def from_dict(cls, d: Any, *, source: str = "<memory>", episode: str = "<unknown>") -> Prompts:
+        """Parse the ``prompts.json`` form; :class:`InputError` names the file, episode, field and fix."""
+
+        def fail(field_name: str, problem: str, fix: str = f"write it as {_EXAMPLE}") -> InputError:
+            return InputError(f"{source} (episode {episode}): {field_name}: {problem}; {fix}")
+
+        if not isinstance(d, dict):
+            raise fail("<root>", f"expected a JSON object, got {type(d).__name__}")
+        if d.get("format", PROMPTS_FORMAT) != PROMPTS_FORMAT:
+            raise fail("format", f"is {d.get('format')!r}, not {PROMPTS_FORMAT!r}")
+        if d.get("version", PROMPTS_VERSION) != PROMPTS_VERSION:
+            raise fail(
+                "version",
+                f"version {d.get('version')!r} is not supported",
+                f"this flowkit reads version {PROMPTS_VERSION}",
+            )
+        frame = d.get("frame", 0)
+        if frame != 0:
+            raise fail("frame", f"is {frame!r}", "prompts must be given on frame 0 (the first frame)")
+
+        def uv(value: Any, field_name: str) -> UV:
+            try:
+                arr = np.asarray(value, dtype=np.float64)
+            except (TypeError, ValueError):
+                raise fail(field_name, f"{value!r} is not a [u, v] pair of numbers") from None
+            if arr.shape != (2,) or not np.all(np.isfinite(arr)):
+                raise fail(field_name, f"{value!r} is not a [u, v] pair of finite numbers")
+            return (float(arr[0]), float(arr[1]))
+
+        def uv_list(value: Any, field_name: str) -> tuple[UV, ...]:
+            if not isinstance(value, list):
+                raise fail(field_name, f"expected a list of [u, v] pairs, got {value!r}")
+            return tuple(uv(p, f"{field_name}[{i}]") for i, p in enumerate(value))
+
+        obj = d.get("object")
+        if not isinstance(obj, dict):
+            raise fail(
+                "object",
+                "missing" if obj is None else f"expected an object, got {obj!r}",
+                'add "object": {"points": [[u, v], ...]} with at least one click on the object',
+            )
+        points = uv_list(obj.get("points", []), "object.points")
+        if not points:
+            raise fail(
+                "object.points",
+                "no positive point on the object",
+                'add "points": [[u, v], ...] with at least one click on the object at frame 0',
+            )
+        box = None
+        if obj.get("box") is not None:
+            b = obj["box"]
+            try:
+                barr = np.asarray(b, dtype=np.float64)
+            except (TypeError, ValueError):
+                barr = np.zeros(0)
+            if barr.shape != (4,) or not np.all(np.isfinite(barr)) or barr[0] >= barr[2] or barr[1] >= barr[3]:
+                raise fail("object.box", f"{b!r} is not [u0, v0, u1, v1] with u0 < u1 and v0 < v1")
+            box = tuple(float(x) for x in barr)
+        negatives = uv_list(obj.get("negative_points", []) or [], "object.negative_points")
+
+        tools_raw = d.get("tools", []) or []
+        if not isinstance(tools_raw, list):
+            raise fail("tools", f"expected a list, got {tools_raw!r}")
+        tools = []
+        names: set[str] = set()
+        for i, t in enumerate(tools_raw):
+            where = f"tools[{i}]"
+            if not isinstance(t, dict):
+                raise fail(where, f"expected an object, got {t!r}")
+            name = t.get("name", f"tool{i}")
+            if not isinstance(name, str) or not name:
+                raise fail(f"{where}.name", f"{name!r} is not a non-empty string")
+            if name in names:
+                raise fail(f"{where}.name", f"tool name {name!r} is used twice", "give each tool its own name")
+            names.add(name)
+            tips = uv_list(t.get("jaw_tips", []), f"{where}.jaw_tips")
+            if len(tips) != 2:
+                raise fail(f"{where}.jaw_tips", f"has {len(tips)} points", "give the two jaw-branch tips")
+            if "jaw_base" not in t:
+                raise fail(f"{where}.jaw_base", "missing", "give the jaw base (where the branches meet)")
+            tools.append(ToolPrompt(name=name, jaw_tips=(tips[0], tips[1]), jaw_base=uv(t["jaw_base"], f"{where}.jaw_base")))
+        if len(tools) > 8:
+            raise fail("tools", f"{len(tools)} tools given", "at most 8 tools are supported (tool_mask is uint8 bits)")
+        return cls(
+            object=ObjectPrompt(points=points, box=box, negative_points=negatives),
+            tools=tuple(tools),
+            frame=0,
+            space="raw",
+            source=source,
+            episode=episode,
+        )
+
+
+def load_prompts(path: Path, *, episode: str) -> Prompts:
+    """Read and validate ``prompts.json`` at ``path`` for ``episode``.
+
+    Raises :class:`InputError` naming the file, the episode and the fix for a missing file, invalid JSON,
+    a missing object prompt or malformed fields. Check the coordinates against the image with
+    :meth:`Prompts.check_inside`.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(
+            f"{path} (episode {episode}): prompts file not found; write prompts.json next to the recording "
+            f"(format: {_EXAMPLE})"
+        )
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise InputError(f"{path} (episode {episode}): not valid JSON ({exc}); fix the file (format: {_EXAMPLE})") from None
+    return Prompts.from_dict(data, source=str(path), episode=episode)

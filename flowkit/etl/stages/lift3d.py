@@ -1,0 +1,150 @@
+"""``lift3d``: the 2D query tracks lifted to 3D in the canonical object frame (paper Sec. III-A/B).
+
+``lift3d: stereo``: each tracked pixel ``(u, v)`` takes the disparity ``d`` bilinearly sampled at it
+(invalid neighbours ignored), ``z = fx B / d``, ``x_rect = z K_rect^-1 (u, v, 1)``, then
+``x_world = T_world_rect x_rect`` and ``x_obj = x_world - origin_world_m``. The object frame
+``T_world_obj = (I, center(^wP_0))`` has the world's orientation and its origin at the centroid of the
+initial object point cloud ``^wP_0``: all frame-0 object-mask pixels (minus tools) with valid depth,
+back-projected into the world.
+
+The per-query visibility ``v_t^i`` of Eq. (4) is 1 only when the query is tracked at ``t``, its disparity
+is valid, and its depth agrees with the median depth of the ``(2r+1)^2`` window around it within
+``depth_tol_mm`` (with at least ``min_valid_fraction`` of the window valid).
+
+Outputs:
+
+- ``queries_obj_m``: (T, K, 3) float32, metres, object frame; NaN where ``visibility`` is False.
+- ``visibility``: (T, K) bool, ``v_t^i``.
+- ``origin_world_m``: (3,) float64, metres, world frame: the object frame's origin.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from flowkit.errors import ConfigError, StageError
+from flowkit.etl.registry import register_stage
+from flowkit.etl.stage import Arrays, EpisodeStage, StageConfig, StageOutput
+from flowkit.geometry.frames import backproject, object_origin_world, transform_points
+from flowkit.geometry.lifting import LiftParams, lift_points
+
+
+@dataclass(frozen=True, kw_only=True)
+class Lift3dStereoConfig(StageConfig):
+    """Inverse projection with the rectified intrinsics and the stereo disparity."""
+
+    window_radius_px: int = 2
+    """Half-size r of the depth-consistency window ((2r+1)^2 pixels)."""
+    depth_tol_mm: float = 5.0
+    """Largest |z - median(window z)| of a visible query, millimetres."""
+    min_valid_fraction: float = 0.5
+    """Smallest fraction of the window with valid depth for a visible query."""
+
+    def __post_init__(self) -> None:
+        if self.window_radius_px < 0:
+            raise ConfigError(f"Lift3dStereoConfig.window_radius_px must be >= 0, got {self.window_radius_px!r}")
+        if not self.depth_tol_mm > 0:
+            raise ConfigError(f"Lift3dStereoConfig.depth_tol_mm must be > 0 (mm), got {self.depth_tol_mm!r}")
+        if not 0.0 <= self.min_valid_fraction <= 1.0:
+            raise ConfigError(
+                f"Lift3dStereoConfig.min_valid_fraction must be in [0, 1], got {self.min_valid_fraction!r}"
+            )
+
+    def lift_params(self) -> LiftParams:
+        """The same rule in metres, for :func:`flowkit.geometry.lifting.lift_points`."""
+        return LiftParams(
+            window_radius_px=self.window_radius_px,
+            depth_tol_m=self.depth_tol_mm * 1e-3,
+            min_valid_fraction=self.min_valid_fraction,
+        )
+
+
+def initial_object_origin(ctx: Any, object_mask0: np.ndarray, tool_mask0: np.ndarray | None, depth0_m: np.ndarray) -> np.ndarray:
+    """``center(^wP_0)``: centroid in the world of the frame-0 object pixels with valid depth, (3,) metres.
+
+    ``object_mask0``/``tool_mask0``: (H, W) frame-0 masks; ``depth0_m``: (H, W) frame-0 depth, metres.
+    Raises :class:`StageError` naming the episode when no object pixel has valid depth.
+    """
+    mask = np.asarray(object_mask0) > 0
+    if tool_mask0 is not None:
+        mask &= np.asarray(tool_mask0) == 0
+    depth = np.asarray(depth0_m, dtype=np.float64)
+    mask &= np.isfinite(depth) & (depth > 0)
+    if not mask.any():
+        raise StageError(
+            "the frame-0 object mask has no pixel with valid depth, so the object frame (centroid of the "
+            "initial point cloud) is undefined; check the masks and disparity stages",
+            episode=ctx.episode,
+            stage="lift3d",
+        )
+    vs, us = np.nonzero(mask)
+    p_rect = backproject(np.stack([us, vs], axis=1).astype(np.float64), depth[vs, us], ctx.rect.K_rect)
+    return object_origin_world(transform_points(ctx.rect.T_world_rect, p_rect))
+
+
+@register_stage
+class Lift3dStereo(EpisodeStage):
+    """``lift3d: stereo``: tracks2d + disparity -> object-frame 3D query trajectories and v_t^i."""
+
+    name = "lift3d"
+    impl = "stereo"
+    version = "1"
+    config_cls = Lift3dStereoConfig
+    inputs = ("tracks2d", "disparity", "depth", "masks")
+    outputs = ("queries_obj_m", "visibility", "origin_world_m")
+
+    def process(self, ctx: Any, inputs: Mapping[str, Arrays]) -> tuple[Arrays, StageOutput]:
+        """Lift ``tracks2d.tracks_uv`` (T, K, 2) with ``disparity.disparity_px`` and ``depth.depth_m`` (T, H, W)."""
+        tracks = np.asarray(inputs["tracks2d"]["tracks_uv"], dtype=np.float64)
+        tracked = np.asarray(inputs["tracks2d"]["visible"], dtype=bool)
+        disp = inputs["disparity"]["disparity_px"]
+        depth = inputs["depth"]["depth_m"]
+        masks = inputs["masks"]
+        T, K = tracks.shape[:2]
+        if disp.shape[0] != T or depth.shape[0] != T:
+            raise StageError(
+                f"tracks2d has {T} frames but disparity has {disp.shape[0]} and depth {depth.shape[0]}; rerun "
+                "the upstream stages on the same episode",
+                episode=ctx.episode,
+                stage=self.name,
+            )
+        origin = initial_object_origin(
+            ctx, masks["object_mask"][0], masks["tool_mask"][0] if "tool_mask" in masks else None, depth[0]
+        )
+        params = self.config.lift_params()
+        out = np.full((T, K, 3), np.nan, dtype=np.float32)
+        vis = np.zeros((T, K), dtype=bool)
+        for t in range(T):  # one frame of the (possibly memory-mapped) maps at a time
+            p, v = lift_points(
+                tracks[t],
+                tracked[t],
+                np.asarray(disp[t]),
+                np.asarray(depth[t]),
+                K_rect=ctx.rect.K_rect,
+                baseline_m=ctx.rect.baseline_m,
+                T_world_rect=ctx.rect.T_world_rect,
+                origin_world_m=origin,
+                params=params,
+            )
+            out[t] = p
+            vis[t] = v
+        if not vis.any():
+            raise StageError(
+                "no query has a valid, consistent depth in any frame (every query lost); check the disparity "
+                "stage on the object and the tracks2d stage, or raise lift3d.depth_tol_mm",
+                episode=ctx.episode,
+                stage=self.name,
+            )
+        warnings = []
+        never = np.flatnonzero(~vis.any(axis=0))
+        if never.size:
+            warnings.append(
+                f"episode {ctx.episode}: {never.size} of {K} queries never have valid depth (queries {never.tolist()[:10]}"
+                f"{'...' if never.size > 10 else ''})"
+            )
+        meta = {"visible_fraction": float(vis.mean()), "origin_world_m": origin.tolist()}
+        return {"queries_obj_m": out, "visibility": vis, "origin_world_m": origin}, StageOutput(meta=meta, warnings=warnings)

@@ -1,0 +1,508 @@
+"""``masks``: per-frame object and tool masks from frame-0 prompts (paper Sec. III-B, segmentation).
+
+Implementations:
+
+- ``masks: classical`` (default, CPU, no weights): frame 0 is segmented from the prompts (tools by a
+  grey/metallic colour model grown from their jaw prompts, the object by GrabCut seeded by its box and
+  clicks with the tools as background), then each frame's masks are warped into the next frame with dense
+  optical flow and refined there (GrabCut in a band around the warped object mask, colour-model
+  reclassification around each warped tool mask). See ``docs/extraction.md``.
+- ``masks: sam2``: SAM2's video predictor, when the ``sam2`` package and a local checkpoint exist.
+
+Outputs per frame ``t`` (stacked by the runner into ``(T, ...)``):
+
+- ``object_mask``: (T, H, W) uint8, 1 on visible object pixels, 0 elsewhere; left rectified image.
+- ``tool_mask``: (T, H, W) uint8 bit field, bit ``i`` set on pixels of tool ``i`` (prompt order).
+- ``roi``: (T, 4) int32 ``(u0, v0, u1, v1)`` pixels, ``u1``/``v1`` exclusive: bounding box of object and
+  tools dilated by ``roi_margin_px`` and clipped to the image (the whole image when both are empty); the
+  region of interest of the ``disparity`` stage.
+"""
+
+from __future__ import annotations
+
+import shutil
+import tempfile
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from flowkit.errors import ConfigError, InputError, PluginUnavailableError, StageError
+from flowkit.etl.prompts import Prompts
+from flowkit.etl.registry import register_stage
+from flowkit.etl.stage import Arrays, FrameStage, StageConfig, StageOutput
+
+MAX_TOOLS = 8  # tool_mask is a uint8 bit field
+
+
+def rectified_prompts(ctx: Any, stage: str) -> Prompts:
+    """``ctx.prompts`` checked against the image and mapped into rectified left-image pixels.
+
+    Raises :class:`InputError` naming the episode when the episode has no prompts or a prompt lies
+    outside the raw or rectified image.
+    """
+    prompts = ctx.prompts
+    if prompts is None:
+        raise InputError(
+            f"episode {ctx.episode}: stage {stage} needs frame-0 prompts but the episode has none; "
+            "write prompts.json next to the recording (see flowkit.etl.prompts)"
+        )
+    width, height = ctx.image_size
+    prompts.check_inside(width, height)
+    rect = prompts.to_rectified(ctx.calibration, ctx.rect)
+    if rect is not prompts:
+        try:
+            rect.check_inside(width, height)
+        except InputError as exc:
+            raise InputError(
+                f"{exc} (after rectification: the prompt falls in the part of the raw image that "
+                "rectification crops away; move it inwards)"
+            ) from None
+    return rect
+
+
+def _check_nonneg(cfg: Any, *names: str) -> None:
+    for n in names:
+        v = getattr(cfg, n)
+        if v < 0:
+            raise ConfigError(f"{type(cfg).__name__}.{n} must be >= 0, got {v!r}")
+
+
+def _disk(r: int) -> np.ndarray:
+    return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+
+
+def _dilate(mask: np.ndarray, r: int) -> np.ndarray:
+    return cv2.dilate(mask.astype(np.uint8), _disk(r)) > 0 if r > 0 else mask.astype(bool)
+
+
+def _erode(mask: np.ndarray, r: int) -> np.ndarray:
+    return cv2.erode(mask.astype(np.uint8), _disk(r)) > 0 if r > 0 else mask.astype(bool)
+
+
+def _components_touching(mask: np.ndarray, seeds: np.ndarray) -> np.ndarray:
+    """Union of the 8-connected components of ``mask`` that contain at least one ``seeds`` pixel."""
+    n, labels = cv2.connectedComponents(mask.astype(np.uint8), connectivity=8)
+    if n <= 1:
+        return np.zeros(mask.shape, dtype=bool)
+    keep = np.unique(labels[seeds & mask])
+    keep = keep[keep > 0]
+    return np.isin(labels, keep)
+
+
+def _bbox(mask: np.ndarray, margin: int, shape: tuple[int, int]) -> tuple[int, int, int, int] | None:
+    """(u0, v0, u1, v1), exclusive ends, of ``mask`` dilated by ``margin`` and clipped; None if empty."""
+    vs, us = np.nonzero(mask)
+    if us.size == 0:
+        return None
+    h, w = shape
+    return (
+        max(int(us.min()) - margin, 0),
+        max(int(vs.min()) - margin, 0),
+        min(int(us.max()) + 1 + margin, w),
+        min(int(vs.max()) + 1 + margin, h),
+    )
+
+
+def _points_mask(shape: tuple[int, int], uv: np.ndarray, radius: int) -> np.ndarray:
+    m = np.zeros(shape, dtype=np.uint8)
+    for u, v in np.asarray(uv).reshape(-1, 2):
+        cv2.circle(m, (round(u), round(v)), int(radius), 1, -1)
+    return m > 0
+
+
+@dataclass(frozen=True, kw_only=True)
+class MasksClassicalConfig(StageConfig):
+    """Prompt-driven classical segmentation and flow propagation. Lengths in pixels of the rectified image."""
+
+    grabcut_iters: int = 4
+    """GrabCut iterations per frame (frame 0 and every refinement)."""
+    seed_radius_px: int = 3
+    """Radius of the disk around each object click (and each jaw keypoint) taken as sure foreground."""
+    object_color_tol: float = 30.0
+    """Without a box: pixels within this CIELAB distance of the clicks' mean colour, connected to a click,
+    form GrabCut's probable-foreground start region."""
+    tool_max_saturation: int = 80
+    """Tools are grey/metallic: a tool pixel has HSV saturation <= this (0..255)."""
+    tool_color_tol: float = 35.0
+    """A tool pixel lies within this CIELAB distance of the mean colour under the tool's jaw prompts."""
+    band_px: int = 4
+    """Half-width of the band around a warped mask that refinement may relabel, pixels."""
+    flow: str = "farneback"
+    """Dense optical flow used to warp masks to the next frame: ``farneback`` or ``dis``."""
+    roi_margin_px: int = 16
+    """Margin added around object and tools for ``roi``, pixels."""
+    min_object_px: int = 16
+    """Frame-0 object masks smaller than this many pixels count as empty (StageError)."""
+
+    def __post_init__(self) -> None:
+        _check_nonneg(self, "seed_radius_px", "band_px", "roi_margin_px", "min_object_px")
+        if self.grabcut_iters < 1:
+            raise ConfigError(f"MasksClassicalConfig.grabcut_iters must be >= 1, got {self.grabcut_iters!r}")
+        if not 0 <= self.tool_max_saturation <= 255:
+            raise ConfigError(
+                f"MasksClassicalConfig.tool_max_saturation must be in [0, 255], got {self.tool_max_saturation!r}"
+            )
+        for n in ("object_color_tol", "tool_color_tol"):
+            if not getattr(self, n) > 0:
+                raise ConfigError(f"MasksClassicalConfig.{n} must be > 0, got {getattr(self, n)!r}")
+        if self.flow not in ("farneback", "dis"):
+            raise ConfigError(f"MasksClassicalConfig.flow must be 'farneback' or 'dis', got {self.flow!r}")
+
+
+class _ToolModel:
+    """Colour model of one tool: mean CIELAB colour of its grey pixels under the jaw prompts."""
+
+    def __init__(self, mean_lab: np.ndarray):
+        self.mean_lab = mean_lab
+
+    def candidates(self, lab: np.ndarray, grey: np.ndarray, tol: float) -> np.ndarray:
+        return grey & (np.linalg.norm(lab - self.mean_lab, axis=-1) <= tol)
+
+
+@register_stage
+class MasksClassical(FrameStage):
+    """``masks: classical``: GrabCut + colour models at frame 0, optical-flow propagation after."""
+
+    name = "masks"
+    impl = "classical"
+    version = "1"
+    config_cls = MasksClassicalConfig
+    inputs = ("frames", "prompts")
+    outputs = ("object_mask", "tool_mask", "roi")
+
+    def process_frames(self, ctx: Any, inputs: Mapping[str, Arrays], frames: Iterator[Arrays]) -> Iterator[Arrays]:
+        """Yield ``object_mask`` (H, W) uint8, ``tool_mask`` (H, W) uint8 bits, ``roi`` (4,) int32 per frame."""
+        prompts = rectified_prompts(ctx, self.name)  # raise before the first frame is read
+        self._warnings: list[str] = []
+        self._empty_from: int | None = None
+        return self._run(ctx, prompts, frames)
+
+    def finalize(self, ctx: Any) -> tuple[Arrays, StageOutput]:
+        """Warnings (object lost) gathered while streaming."""
+        warnings = list(getattr(self, "_warnings", []))
+        if getattr(self, "_empty_from", None) is not None:
+            warnings.append(
+                f"episode {ctx.episode}: the object mask is empty from frame {self._empty_from} on "
+                "(object left the view or the propagation lost it); check the prompts or use masks: sam2"
+            )
+        return {}, StageOutput(warnings=warnings)
+
+    # ------------------------------------------------------------------ frame loop
+
+    def _run(self, ctx: Any, prompts: Prompts, frames: Iterator[Arrays]) -> Iterator[Arrays]:
+        cfg = self.config
+        prev_gray = None
+        obj_full = None  # object incl. parts hidden under tools; what is warped to the next frame
+        tool_masks: list[np.ndarray] = []
+        models: list[_ToolModel] = []
+        for t, item in enumerate(frames):
+            rgb = np.asarray(item["left"])
+            h, w = rgb.shape[:2]
+            gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+            lab = cv2.cvtColor(rgb, cv2.COLOR_RGB2Lab).astype(np.float32)
+            hsv = cv2.cvtColor(rgb, cv2.COLOR_RGB2HSV)
+            grey = hsv[..., 1] <= cfg.tool_max_saturation
+            if t == 0:
+                tool_masks, models = self._tools_frame0(ctx, prompts, lab, grey)
+                tools_any = np.zeros((h, w), dtype=bool)
+                for m in tool_masks:
+                    tools_any |= m
+                obj = self._object_frame0(ctx, prompts, rgb, lab, tools_any)
+                obj_full = obj.copy()
+            else:
+                flow = self._flow(gray, prev_gray)
+                tool_masks = [
+                    self._refine_tool(_warp(m, flow), model, lab, grey) for m, model in zip(tool_masks, models)
+                ]
+                tools_any = np.zeros((h, w), dtype=bool)
+                for m in tool_masks:
+                    tools_any |= m
+                # Visible object pixels follow the dense flow; the part hidden under a tool follows the
+                # object's median motion, since the flow there is the tool's.
+                warped = _warp(obj_full, flow)
+                seen = warped & ~tools_any
+                if tools_any.any() and seen.any():
+                    motion = -np.median(flow[seen], axis=0)  # object motion prev -> cur, pixels
+                    warped = np.where(tools_any, _shift(obj_full, motion), warped)
+                obj = self._refine_object(rgb, warped, tools_any)
+                obj_full = obj | (warped & tools_any)
+                if not obj.any() and self._empty_from is None:
+                    self._empty_from = t
+            prev_gray = gray
+            tool_bits = np.zeros((h, w), dtype=np.uint8)
+            for i, m in enumerate(tool_masks):
+                tool_bits[m] |= np.uint8(1 << i)
+            box = _bbox(obj | tools_any, cfg.roi_margin_px, (h, w)) or (0, 0, w, h)
+            yield {
+                "object_mask": obj.astype(np.uint8),
+                "tool_mask": tool_bits,
+                "roi": np.asarray(box, dtype=np.int32),
+            }
+
+    def _flow(self, gray: np.ndarray, prev_gray: np.ndarray) -> np.ndarray:
+        """(H, W, 2) flow from the current frame to the previous one: ``prev(x + flow(x)) ~ cur(x)``."""
+        if self.config.flow == "dis":
+            dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
+            return dis.calc(gray, prev_gray, None)
+        return cv2.calcOpticalFlowFarneback(gray, prev_gray, None, 0.5, 3, 15, 3, 5, 1.2, 0)
+
+    # ------------------------------------------------------------------ tools
+
+    def _tools_frame0(
+        self, ctx: Any, prompts: Prompts, lab: np.ndarray, grey: np.ndarray
+    ) -> tuple[list[np.ndarray], list[_ToolModel]]:
+        cfg = self.config
+        h, w = grey.shape
+        masks, models = [], []
+        for tool in prompts.tools:
+            kp = tool.keypoints()
+            seeds = np.zeros((h, w), dtype=np.uint8)
+            base = (round(kp[2, 0]), round(kp[2, 1]))
+            for tip in kp[:2]:
+                cv2.line(seeds, base, (round(tip[0]), round(tip[1])), 1, max(1, cfg.seed_radius_px // 2 * 2 + 1))
+            seeds = (seeds > 0) | _points_mask((h, w), kp, cfg.seed_radius_px)
+            under = seeds & grey
+            if not under.any():
+                raise StageError(
+                    f"tool {tool.name!r}: no grey/metallic pixel under its jaw prompts (HSV saturation <= "
+                    f"{cfg.tool_max_saturation}); move the jaw prompts onto the tool or raise "
+                    "masks.tool_max_saturation",
+                    episode=ctx.episode,
+                    stage=self.name,
+                )
+            model = _ToolModel(lab[under].mean(axis=0))
+            cand = model.candidates(lab, grey, cfg.tool_color_tol)
+            mask = _components_touching(cand, seeds)
+            mask = cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_CLOSE, _disk(1)) > 0
+            masks.append(mask)
+            models.append(model)
+        return masks, models
+
+    def _refine_tool(self, warped: np.ndarray, model: _ToolModel, lab: np.ndarray, grey: np.ndarray) -> np.ndarray:
+        """Reclassify the band around a warped tool mask with the tool's colour model."""
+        cfg = self.config
+        if not warped.any():
+            return warped
+        region = _dilate(warped, cfg.band_px) & model.candidates(lab, grey, cfg.tool_color_tol)
+        mask = _components_touching(region, _erode(warped, 1) if _erode(warped, 1).any() else warped)
+        return cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_CLOSE, _disk(1)) > 0
+
+    # ------------------------------------------------------------------ object
+
+    def _object_frame0(
+        self, ctx: Any, prompts: Prompts, rgb: np.ndarray, lab: np.ndarray, tools_any: np.ndarray
+    ) -> np.ndarray:
+        cfg = self.config
+        h, w = tools_any.shape
+        pos = prompts.object.points_array()
+        seeds = _points_mask((h, w), pos, cfg.seed_radius_px) & ~tools_any
+        neg = _points_mask((h, w), prompts.object.negative_array(), cfg.seed_radius_px)
+        gc = np.full((h, w), cv2.GC_BGD, dtype=np.uint8)
+        if prompts.object.box is not None:
+            u0, v0, u1, v1 = prompts.object.box
+            r0, r1 = max(int(np.floor(v0)), 0), min(int(np.ceil(v1)) + 1, h)
+            c0, c1 = max(int(np.floor(u0)), 0), min(int(np.ceil(u1)) + 1, w)
+            gc[r0:r1, c0:c1] = cv2.GC_PR_FGD
+        else:
+            gc[:] = cv2.GC_PR_BGD
+            if seeds.any():
+                mean = lab[seeds].mean(axis=0)
+                near = np.linalg.norm(lab - mean, axis=-1) <= cfg.object_color_tol
+                gc[_components_touching(near & ~tools_any, seeds)] = cv2.GC_PR_FGD
+        gc[neg | tools_any] = cv2.GC_BGD
+        gc[seeds] = cv2.GC_FGD
+        mask = self._grabcut(rgb, gc)
+        mask &= ~tools_any
+        if seeds.any():
+            kept = _components_touching(mask, seeds)
+            mask = kept if kept.any() else mask
+        if int(mask.sum()) < cfg.min_object_px:
+            raise StageError(
+                f"the object prompt (points {pos.round(1).tolist()}"
+                + (f", box {list(prompts.object.box)}" if prompts.object.box is not None else "")
+                + f") yields an empty object mask ({int(mask.sum())} px) at frame 0; move the prompt onto "
+                "the object (clicks inside it, a box around it, not on a tool)",
+                episode=ctx.episode,
+                stage=self.name,
+            )
+        return mask
+
+    def _refine_object(self, rgb: np.ndarray, warped: np.ndarray, tools_any: np.ndarray) -> np.ndarray:
+        """GrabCut restricted to a band of ``band_px`` around the warped object mask."""
+        cfg = self.config
+        if not warped.any():
+            return warped
+        sure_fg = _erode(warped, cfg.band_px) & ~tools_any
+        outer = _dilate(warped, cfg.band_px)
+        gc = np.full(warped.shape, cv2.GC_BGD, dtype=np.uint8)
+        gc[outer] = cv2.GC_PR_BGD
+        gc[warped] = cv2.GC_PR_FGD
+        gc[sure_fg] = cv2.GC_FGD
+        gc[tools_any] = cv2.GC_BGD
+        mask = self._grabcut(rgb, gc, crop=_bbox(outer, 2 * cfg.band_px + 2, warped.shape))
+        mask &= ~tools_any
+        return _components_touching(mask, warped & mask) if mask.any() else mask
+
+    def _grabcut(self, rgb: np.ndarray, gc: np.ndarray, crop: tuple[int, int, int, int] | None = None) -> np.ndarray:
+        """GrabCut with an initial label image (cv2.GC_*); returns the (probable) foreground as bool."""
+        h, w = gc.shape
+        u0, v0, u1, v1 = crop if crop is not None else (0, 0, w, h)
+        sub = np.ascontiguousarray(gc[v0:v1, u0:u1])
+        img = np.ascontiguousarray(rgb[v0:v1, u0:u1])
+        fg = (sub == cv2.GC_FGD) | (sub == cv2.GC_PR_FGD)
+        bg = (sub == cv2.GC_BGD) | (sub == cv2.GC_PR_BGD)
+        out = np.zeros((h, w), dtype=bool)
+        if not fg.any():
+            return out
+        if bg.any() and fg.sum() >= 2 and bg.sum() >= 2:
+            bgd = np.zeros((1, 65), np.float64)
+            fgd = np.zeros((1, 65), np.float64)
+            try:
+                cv2.grabCut(img, sub, None, bgd, fgd, self.config.grabcut_iters, cv2.GC_INIT_WITH_MASK)
+            except cv2.error:
+                pass  # degenerate colour statistics (e.g. a flat image): keep the initial labels
+        out[v0:v1, u0:u1] = (sub == cv2.GC_FGD) | (sub == cv2.GC_PR_FGD)
+        return out
+
+
+def _shift(mask: np.ndarray, duv: np.ndarray) -> np.ndarray:
+    """Translate a bool mask by ``duv`` = (du, dv) pixels (bilinear, threshold 0.5)."""
+    h, w = mask.shape
+    M = np.float32([[1, 0, duv[0]], [0, 1, duv[1]]])
+    return cv2.warpAffine(mask.astype(np.float32), M, (w, h), flags=cv2.INTER_LINEAR) > 0.5
+
+
+def _warp(mask: np.ndarray, flow: np.ndarray) -> np.ndarray:
+    """Warp a previous-frame bool mask into the current frame with backward flow (current -> previous)."""
+    h, w = mask.shape
+    gx, gy = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+    mx = gx + flow[..., 0]
+    my = gy + flow[..., 1]
+    out = cv2.remap(mask.astype(np.float32), mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    return out > 0.5
+
+
+# ---------------------------------------------------------------------------------------------- SAM2
+
+
+@dataclass(frozen=True, kw_only=True)
+class MasksSam2Config(StageConfig):
+    """SAM2 video predictor. Needs the ``sam2`` package and a local checkpoint (no download)."""
+
+    checkpoint: str = ""
+    """Path of the SAM2 checkpoint (``sam2.1_hiera_large.pt``)."""
+    model_cfg: str = "configs/sam2.1/sam2.1_hiera_l.yaml"
+    """SAM2 model config name matching the checkpoint (resolved by SAM2's hydra config search path)."""
+    device: str = "cuda"
+    """Torch device, ``cuda`` or ``cpu``."""
+    roi_margin_px: int = 16
+    """Margin added around object and tools for ``roi``, pixels."""
+
+    def __post_init__(self) -> None:
+        _check_nonneg(self, "roi_margin_px")
+        if not self.model_cfg:
+            raise ConfigError("MasksSam2Config.model_cfg must name a SAM2 config, got ''")
+
+
+@register_stage
+class MasksSam2(FrameStage):
+    """``masks: sam2``: object id 1 = the object, ids 2.. = the tools, prompted on frame 0."""
+
+    name = "masks"
+    impl = "sam2"
+    version = "1"
+    config_cls = MasksSam2Config
+    inputs = ("frames", "prompts")
+    outputs = ("object_mask", "tool_mask", "roi")
+
+    def _check_available(self) -> None:
+        cfg = self.config
+        try:
+            import sam2  # noqa: F401
+        except ImportError:
+            raise PluginUnavailableError(
+                "masks: sam2 needs the 'sam2' package (pip install 'git+https://github.com/facebookresearch/"
+                "sam2'), which is not installed; use masks: classical or install SAM2"
+            ) from None
+        if not cfg.checkpoint or not Path(cfg.checkpoint).is_file():
+            raise PluginUnavailableError(
+                f"masks: sam2 checkpoint {cfg.checkpoint!r} not found (masks.checkpoint); download a SAM2 "
+                "checkpoint and set masks.checkpoint to its path, or use masks: classical"
+            )
+
+    def process_frames(self, ctx: Any, inputs: Mapping[str, Arrays], frames: Iterator[Arrays]) -> Iterator[Arrays]:
+        """Same outputs as ``masks: classical``; refuses with :class:`PluginUnavailableError` up front."""
+        self._check_available()
+        prompts = rectified_prompts(ctx, self.name)
+        return self._run(ctx, prompts, frames)
+
+    def _run(self, ctx: Any, prompts: Prompts, frames: Iterator[Arrays]) -> Iterator[Arrays]:  # pragma: no cover
+        import torch
+        from sam2.build_sam import build_sam2_video_predictor
+
+        cfg = self.config
+        # SAM2's video predictor reads a folder of JPEG frames named by index.
+        tmp = Path(tempfile.mkdtemp(prefix=f"flowkit-sam2-{ctx.episode}-"))
+        try:
+            n = 0
+            for t, item in enumerate(frames):
+                cv2.imwrite(str(tmp / f"{t:05d}.jpg"), cv2.cvtColor(np.asarray(item["left"]), cv2.COLOR_RGB2BGR))
+                n += 1
+            w, h = ctx.image_size
+            predictor = build_sam2_video_predictor(cfg.model_cfg, cfg.checkpoint, device=cfg.device)
+            with torch.inference_mode():
+                state = predictor.init_state(video_path=str(tmp), offload_video_to_cpu=True)
+                pts = prompts.object.points_array()
+                neg = prompts.object.negative_array()
+                all_pts = np.concatenate([pts, neg]).astype(np.float32)
+                labels = np.concatenate([np.ones(len(pts)), np.zeros(len(neg))]).astype(np.int32)
+                box = None if prompts.object.box is None else np.asarray(prompts.object.box, dtype=np.float32)
+                predictor.add_new_points_or_box(state, frame_idx=0, obj_id=1, points=all_pts, labels=labels, box=box)
+                for i, tool in enumerate(prompts.tools):
+                    kp = tool.keypoints().astype(np.float32)
+                    predictor.add_new_points_or_box(
+                        state, frame_idx=0, obj_id=2 + i, points=kp, labels=np.ones(3, dtype=np.int32)
+                    )
+                results: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+                for frame_idx, obj_ids, mask_logits in predictor.propagate_in_video(state):
+                    obj = np.zeros((h, w), dtype=bool)
+                    bits = np.zeros((h, w), dtype=np.uint8)
+                    for k, oid in enumerate(obj_ids):
+                        m = (mask_logits[k] > 0.0).cpu().numpy().reshape(h, w)
+                        if oid == 1:
+                            obj = m
+                        else:
+                            bits[m] |= np.uint8(1 << (oid - 2))
+                    results[int(frame_idx)] = (obj & (bits == 0), bits)
+            if not results.get(0, (np.zeros(1, bool),))[0].any():
+                raise StageError(
+                    "SAM2 returns an empty object mask at frame 0 for the object prompt; move the prompt onto "
+                    "the object",
+                    episode=ctx.episode,
+                    stage=self.name,
+                )
+            for t in range(n):
+                obj, bits = results[t]
+                box = _bbox(obj | (bits > 0), cfg.roi_margin_px, (h, w)) or (0, 0, w, h)
+                yield {"object_mask": obj.astype(np.uint8), "tool_mask": bits, "roi": np.asarray(box, np.int32)}
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
+
+
+def frame_array(item: Mapping[str, Any], inputs: Mapping[str, Arrays], slot: str, name: str, t: int) -> np.ndarray:
+    """Frame ``t``'s slice of the upstream per-frame array ``<slot>.<name>`` inside a FrameStage.
+
+    The runner puts it in the frame item under ``"<slot>.<name>"``; when it does not (e.g. a test that
+    passes whole arrays), the whole ``inputs[slot][name]`` is indexed at ``t``.
+    """
+    key = f"{slot}.{name}"
+    if key in item:
+        return np.asarray(item[key])
+    try:
+        return np.asarray(inputs[slot][name][t])
+    except (KeyError, IndexError):
+        raise StageError(f"input {key} is missing for frame {t}; run the {slot} stage first") from None

@@ -1,0 +1,489 @@
+"""``tracks2d``: 2D tracks of the object queries and of each tool's jaw keypoints (paper Sec. III-B).
+
+``tracks2d: lk`` (default, CPU): frame-to-frame pyramidal Lucas-Kanade (``cv2.calcOpticalFlowPyrLK``)
+with a forward-backward check. A query is *lost* when LK fails, the forward-backward error exceeds
+``fb_threshold_px``, it leaves the image, or the current frame's tool mask (dilated by ``tool_margin_px``)
+covers its new or its previous position: a tool over the object occludes it, and LK would otherwise
+follow the tool.
+
+Re-acquisition (``reacquire: true``): for a lost query, the queries that are visible both now and at the
+frame the lost one was last seen define a local affine motion (least squares over its ``neighbors``
+nearest such neighbours, at least ``min_neighbors``; below 3 their mean translation); the lost query's last position mapped by that
+motion is the prediction. It is accepted only when the prediction is off the tools and the normalised
+cross-correlation (NCC) of the patch saved when it was last seen, searched within ``search_radius_px`` of
+the prediction, peaks at ``>= ncc_min``; the peak (sub-pixel by a parabola fit) is the new position.
+Jaw keypoints are re-acquired the same way, predicted by the mean motion of the tool's other visible
+keypoints, or by the motion of the tool mask's centroid when all three are lost.
+
+Outputs per frame (stacked into ``(T, ...)``), all in the left rectified image, pixels:
+
+- ``tracks_uv``: (T, K, 2) float32, NaN when lost. ``visible``: (T, K) bool.
+- ``tool_kp_uv``: (T, n_tools, 3, 2) float32, keypoints (tip 1, tip 2, base), NaN when lost.
+- ``tool_kp_visible``: (T, n_tools, 3) bool.
+
+Plugins ``tracks2d: cotracker`` (CoTracker3 offline predictor) and ``tracks2d: litetracker`` refuse with
+:class:`PluginUnavailableError` when their package or checkpoint is missing.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from flowkit.errors import ConfigError, PluginUnavailableError, StageError
+from flowkit.etl.registry import register_stage
+from flowkit.etl.stage import Arrays, FrameStage, StageConfig, StageOutput
+from flowkit.etl.stages.masks import frame_array, rectified_prompts
+
+
+@dataclass(frozen=True, kw_only=True)
+class TracksLkConfig(StageConfig):
+    """Pyramidal Lucas-Kanade with forward-backward check and NCC-verified re-acquisition."""
+
+    win_size_px: int = 15
+    """LK window side, pixels (odd)."""
+    max_level: int = 3
+    """LK pyramid levels above the full-resolution image."""
+    fb_threshold_px: float = 1.0
+    """Largest forward-backward error of a kept track, pixels."""
+    tool_margin_px: int = 2
+    """A query within this many pixels of a tool mask counts as occluded, pixels."""
+    track_ncc_min: float = 0.7
+    """A tracked point is lost when the NCC between its patch in the previous frame and its patch at the
+    new position drops below this (catches LK being dragged by a tool edge), in [-1, 1]."""
+    reacquire: bool = True
+    """Re-acquire lost points (neighbour-motion prediction + NCC verification)."""
+    neighbors: int = 8
+    """Neighbours used for the local affine prediction of a lost query."""
+    min_neighbors: int = 2
+    """Fewest neighbours for a prediction (3 or more: affine map; fewer: their mean translation)."""
+    patch_radius_px: int = 5
+    """Half-size of the NCC template, pixels (template side 2r+1)."""
+    search_radius_px: int = 4
+    """NCC search half-size around the prediction, pixels."""
+    ncc_min: float = 0.85
+    """Smallest NCC peak accepted for re-acquisition, in [-1, 1]."""
+
+    def __post_init__(self) -> None:
+        if self.win_size_px < 3 or self.win_size_px % 2 == 0:
+            raise ConfigError(f"TracksLkConfig.win_size_px must be odd and >= 3, got {self.win_size_px!r}")
+        for n in ("max_level", "tool_margin_px", "search_radius_px"):
+            if getattr(self, n) < 0:
+                raise ConfigError(f"TracksLkConfig.{n} must be >= 0, got {getattr(self, n)!r}")
+        if not self.fb_threshold_px > 0:
+            raise ConfigError(f"TracksLkConfig.fb_threshold_px must be > 0, got {self.fb_threshold_px!r}")
+        if self.min_neighbors < 1 or self.neighbors < self.min_neighbors:
+            raise ConfigError(
+                f"TracksLkConfig needs 1 <= min_neighbors <= neighbors, got min_neighbors={self.min_neighbors!r}, "
+                f"neighbors={self.neighbors!r}"
+            )
+        if self.patch_radius_px < 1:
+            raise ConfigError(f"TracksLkConfig.patch_radius_px must be >= 1, got {self.patch_radius_px!r}")
+        for n in ("ncc_min", "track_ncc_min"):
+            if not -1.0 <= getattr(self, n) <= 1.0:
+                raise ConfigError(f"TracksLkConfig.{n} must be in [-1, 1], got {getattr(self, n)!r}")
+
+
+class _PointSet:
+    """Tracking state of M points: history of positions, visibility and last-seen templates."""
+
+    def __init__(self, uv0: np.ndarray, visible0: np.ndarray, gray0: np.ndarray, patch: int):
+        self.patch = patch
+        self.uv = np.where(visible0[:, None], uv0, np.nan).astype(np.float64)
+        self.visible = visible0.copy()
+        self.history_uv = [self.uv.copy()]
+        self.last_seen = np.where(visible0, 0, -1)
+        self.last_uv = self.uv.copy()
+        self.templates: list[np.ndarray | None] = [None] * len(uv0)
+        for k in np.flatnonzero(visible0):
+            self.templates[k] = _patch(gray0, self.uv[k], patch)
+
+    def commit(self, gray: np.ndarray, t: int) -> None:
+        """Record frame ``t``; refresh last-seen positions and templates of the visible points."""
+        self.uv[~self.visible] = np.nan
+        self.history_uv.append(self.uv.copy())
+        vis = np.flatnonzero(self.visible)
+        self.last_seen[vis] = t
+        self.last_uv[vis] = self.uv[vis]
+        for k in vis:
+            self.templates[k] = _patch(gray, self.uv[k], self.patch)
+
+
+def _patch(gray: np.ndarray, uv: np.ndarray, r: int) -> np.ndarray:
+    return cv2.getRectSubPix(gray, (2 * r + 1, 2 * r + 1), (float(uv[0]), float(uv[1]))).astype(np.float32)
+
+
+def _inside(uv: np.ndarray, w: int, h: int, margin: float = 0.0) -> np.ndarray:
+    return (
+        np.all(np.isfinite(uv), axis=-1)
+        & (uv[..., 0] >= margin)
+        & (uv[..., 0] <= w - 1 - margin)
+        & (uv[..., 1] >= margin)
+        & (uv[..., 1] <= h - 1 - margin)
+    )
+
+
+def _in_mask(mask: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """True where the pixel nearest ``uv`` is set in ``mask``; False for NaN / outside."""
+    h, w = mask.shape
+    out = np.zeros(uv.shape[0], dtype=bool)
+    ok = _inside(uv, w, h, -0.5)
+    if np.any(ok):
+        ui = np.clip(np.rint(uv[ok, 0]).astype(np.int64), 0, w - 1)
+        vi = np.clip(np.rint(uv[ok, 1]).astype(np.int64), 0, h - 1)
+        out[ok] = mask[vi, ui]
+    return out
+
+
+def _ncc(a: np.ndarray, b: np.ndarray) -> float:
+    """Zero-mean normalised cross-correlation of two equal-size patches; 1.0 when both are flat."""
+    a = a - a.mean()
+    b = b - b.mean()
+    den = float(np.sqrt((a * a).sum() * (b * b).sum()))
+    if den < 1e-6:
+        return 1.0 if float((a * a).sum() + (b * b).sum()) < 1e-6 else 0.0
+    return float((a * b).sum() / den)
+
+
+def _ncc_search(gray: np.ndarray, template: np.ndarray, center: np.ndarray, s: int) -> tuple[np.ndarray, float]:
+    """Best NCC match of ``template`` within ``s`` px of ``center``; (uv, score), sub-pixel."""
+    r = template.shape[0] // 2
+    if float(template.std()) < 1e-3:
+        return center, -1.0  # textureless: NCC undefined, never re-acquire from it
+    side = 2 * (r + s) + 1
+    window = cv2.getRectSubPix(gray, (side, side), (float(center[0]), float(center[1]))).astype(np.float32)
+    scores = cv2.matchTemplate(window, template, cv2.TM_CCOEFF_NORMED)  # (2s+1, 2s+1)
+    iy, ix = np.unravel_index(int(np.argmax(scores)), scores.shape)
+    best = float(scores[iy, ix])
+
+    def parabola(a: float, b: float, c: float) -> float:
+        den = a - 2 * b + c
+        return 0.0 if abs(den) < 1e-9 else float(np.clip(0.5 * (a - c) / den, -0.5, 0.5))
+
+    dx = parabola(scores[iy, ix - 1], best, scores[iy, ix + 1]) if 0 < ix < scores.shape[1] - 1 else 0.0
+    dy = parabola(scores[iy - 1, ix], best, scores[iy + 1, ix]) if 0 < iy < scores.shape[0] - 1 else 0.0
+    return center + np.array([ix - s + dx, iy - s + dy]), best
+
+
+@register_stage
+class TracksLk(FrameStage):
+    """``tracks2d: lk``: LK + forward-backward check, tool-occlusion loss, NCC-verified re-acquisition."""
+
+    name = "tracks2d"
+    impl = "lk"
+    version = "1"
+    config_cls = TracksLkConfig
+    inputs = ("frames", "masks", "queries", "prompts")
+    outputs = ("tracks_uv", "visible", "tool_kp_uv", "tool_kp_visible")
+
+    def process_frames(self, ctx: Any, inputs: Mapping[str, Arrays], frames: Iterator[Arrays]) -> Iterator[Arrays]:
+        """Track ``queries.queries_uv`` (K, 2) and the prompts' jaw keypoints through ``frames``."""
+        prompts = rectified_prompts(ctx, self.name)
+        queries = np.asarray(inputs["queries"]["queries_uv"], dtype=np.float64).reshape(-1, 2)
+        if queries.shape[0] == 0:
+            raise StageError("queries.queries_uv is empty; rerun the queries stage", episode=ctx.episode, stage=self.name)
+        tool_kp0 = np.stack([t.keypoints() for t in prompts.tools]) if prompts.tools else np.zeros((0, 3, 2))
+        self._all_lost: list[int] = []
+        self._reacquired = 0
+        self._lost_events = 0
+        self._num_frames = 0
+        self._kp_never: list[str] = []
+        return self._run(ctx, inputs, frames, queries, tool_kp0, prompts.tool_names)
+
+    def finalize(self, ctx: Any) -> tuple[Arrays, StageOutput]:
+        """Warnings naming the episode for frames where every query is lost."""
+        warnings = []
+        if self._all_lost:
+            runs = _runs(self._all_lost)
+            warnings.append(
+                f"episode {ctx.episode}: every query is lost at frames {runs} (tool occlusion or tracking "
+                "failure); those frames have no flow or contact evidence"
+            )
+        meta = {"lost_events": self._lost_events, "reacquired": self._reacquired, "frames": self._num_frames}
+        return {}, StageOutput(meta=meta, warnings=warnings)
+
+    def _run(
+        self,
+        ctx: Any,
+        inputs: Mapping[str, Arrays],
+        frames: Iterator[Arrays],
+        queries: np.ndarray,
+        tool_kp0: np.ndarray,
+        tool_names: tuple[str, ...],
+    ) -> Iterator[Arrays]:
+        cfg = self.config
+        n_tools = tool_kp0.shape[0]
+        lk = {
+            "winSize": (cfg.win_size_px, cfg.win_size_px),
+            "maxLevel": cfg.max_level,
+            "criteria": (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01),
+        }
+        kernel = cv2.getStructuringElement(
+            cv2.MORPH_ELLIPSE, (2 * cfg.tool_margin_px + 1, 2 * cfg.tool_margin_px + 1)
+        )
+        prev = None
+        q = kp = None
+        centroids: list[np.ndarray] = []  # per frame (n_tools, 2) tool-mask centroids, NaN when absent
+        for t, item in enumerate(frames):
+            gray = cv2.cvtColor(np.asarray(item["left"]), cv2.COLOR_RGB2GRAY)
+            h, w = gray.shape
+            tool_bits = frame_array(item, inputs, "masks", "tool_mask", t)
+            tools_any = tool_bits > 0
+            tools_near = cv2.dilate(tools_any.astype(np.uint8), kernel) > 0 if cfg.tool_margin_px else tools_any
+            centroids.append(_centroids(tool_bits, n_tools))
+            if t == 0:
+                vis0 = _inside(queries, w, h, -0.5) & ~_in_mask(tools_near, queries)
+                if not vis0.any():
+                    raise StageError(
+                        "every query is covered by a tool or outside the image at frame 0; rerun queries "
+                        "with the tool masks, or move the prompts",
+                        episode=ctx.episode,
+                        stage=self.name,
+                    )
+                q = _PointSet(queries, vis0, gray, cfg.patch_radius_px)
+                kp_flat = tool_kp0.reshape(-1, 2)
+                kp = _PointSet(kp_flat, _inside(kp_flat, w, h, -0.5), gray, cfg.patch_radius_px)
+            else:
+                self._step(prev, gray, q, lk, occluder=tools_near)
+                self._step(prev, gray, kp, lk, occluder=None)
+                if cfg.reacquire:
+                    self._reacquire_queries(gray, q, tools_near)
+                    self._reacquire_keypoints(gray, kp, n_tools, centroids)
+                q.commit(gray, t)
+                kp.commit(gray, t)
+            if not q.visible.any():
+                self._all_lost.append(t)
+            prev = gray
+            self._num_frames += 1
+            yield {
+                "tracks_uv": q.uv.astype(np.float32),
+                "visible": q.visible.copy(),
+                "tool_kp_uv": kp.uv.reshape(n_tools, 3, 2).astype(np.float32),
+                "tool_kp_visible": kp.visible.reshape(n_tools, 3).copy(),
+            }
+
+    def _step(self, prev: np.ndarray, gray: np.ndarray, ps: _PointSet, lk: dict, *, occluder: np.ndarray | None) -> None:
+        """LK prev -> gray for the visible points of ``ps`` with the forward-backward check."""
+        idx = np.flatnonzero(ps.visible)
+        if idx.size == 0:
+            return
+        h, w = gray.shape
+        p0 = ps.uv[idx].astype(np.float32).reshape(-1, 1, 2)
+        p1, st1, _ = cv2.calcOpticalFlowPyrLK(prev, gray, p0, None, **lk)
+        p0b, st2, _ = cv2.calcOpticalFlowPyrLK(gray, prev, p1, None, **lk)
+        p1 = p1.reshape(-1, 2).astype(np.float64)
+        fb = np.linalg.norm(p0b.reshape(-1, 2) - p0.reshape(-1, 2), axis=1)
+        ok = (st1.ravel() == 1) & (st2.ravel() == 1) & (fb <= self.config.fb_threshold_px) & _inside(p1, w, h)
+        if occluder is not None:
+            # Occluded when the tool now covers the new position, or the old one: a tool sliding over a
+            # point drags LK along with it, so the new position alone is not enough.
+            ok &= ~_in_mask(occluder, p1) & ~_in_mask(occluder, ps.uv[idx])
+        for j in np.flatnonzero(ok):
+            tmpl = ps.templates[idx[j]]
+            if tmpl is not None and _ncc(tmpl, _patch(gray, p1[j], ps.patch)) < self.config.track_ncc_min:
+                ok[j] = False
+        ps.uv[idx] = np.where(ok[:, None], p1, np.nan)
+        lost = idx[~ok]
+        ps.visible[lost] = False
+        self._lost_events += int(lost.size) if occluder is not None else 0
+
+    def _verify(self, gray: np.ndarray, ps: _PointSet, k: int, pred: np.ndarray, occluder: np.ndarray | None) -> None:
+        cfg = self.config
+        h, w = gray.shape
+        tmpl = ps.templates[k]
+        margin = cfg.patch_radius_px + cfg.search_radius_px
+        if tmpl is None or not _inside(pred[None], w, h, margin)[0]:
+            return
+        if occluder is not None and _in_mask(occluder, pred[None])[0]:
+            return
+        uv, score = _ncc_search(gray, tmpl, pred, cfg.search_radius_px)
+        if score < cfg.ncc_min or not _inside(uv[None], w, h)[0]:
+            return
+        if occluder is not None and _in_mask(occluder, uv[None])[0]:
+            return
+        ps.uv[k] = uv
+        ps.visible[k] = True
+        self._reacquired += int(occluder is not None)
+
+    def _reacquire_queries(self, gray: np.ndarray, q: _PointSet, tools_near: np.ndarray) -> None:
+        cfg = self.config
+        lost = np.flatnonzero(~q.visible & (q.last_seen >= 0))
+        for k in lost:
+            then = q.history_uv[q.last_seen[k]]
+            both = np.flatnonzero(q.visible & np.all(np.isfinite(then), axis=1))
+            both = both[both != k]
+            if both.size < cfg.min_neighbors:
+                continue
+            d = np.linalg.norm(then[both] - q.last_uv[k], axis=1)
+            nb = both[np.argsort(d, kind="stable")[: cfg.neighbors]]
+            pred = _predict_affine(then[nb], q.uv[nb], q.last_uv[k])
+            self._verify(gray, q, k, pred, tools_near)
+
+    def _reacquire_keypoints(self, gray: np.ndarray, kp: _PointSet, n_tools: int, centroids: list[np.ndarray]) -> None:
+        for i in range(n_tools):
+            sl = np.arange(3 * i, 3 * i + 3)
+            for k in sl[~kp.visible[sl] & (kp.last_seen[sl] >= 0)]:
+                then = kp.history_uv[kp.last_seen[k]]
+                others = [j for j in sl if j != k and kp.visible[j] and np.all(np.isfinite(then[j]))]
+                if others:
+                    shift = np.mean([kp.uv[j] - then[j] for j in others], axis=0)
+                else:
+                    c_then, c_now = centroids[kp.last_seen[k]][i], centroids[-1][i]
+                    if not (np.all(np.isfinite(c_then)) and np.all(np.isfinite(c_now))):
+                        continue
+                    shift = c_now - c_then
+                self._verify(gray, kp, k, kp.last_uv[k] + shift, None)
+
+
+def _predict_affine(src: np.ndarray, dst: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """Map ``p`` by the least-squares affine (>= 3 points) or mean translation (< 3) taking src to dst."""
+    if src.shape[0] >= 3:
+        A = np.hstack([src, np.ones((src.shape[0], 1))])
+        M, _, rank, _ = np.linalg.lstsq(A, dst, rcond=None)
+        if rank == 3:
+            return np.array([p[0], p[1], 1.0]) @ M
+    return p + np.mean(dst - src, axis=0)
+
+
+def _centroids(tool_bits: np.ndarray, n_tools: int) -> np.ndarray:
+    out = np.full((n_tools, 2), np.nan)
+    for i in range(n_tools):
+        vs, us = np.nonzero(tool_bits & np.uint8(1 << i))
+        if us.size:
+            out[i] = (us.mean(), vs.mean())
+    return out
+
+
+def _runs(frames: list[int]) -> str:
+    """``[3, 4, 5, 9]`` -> ``"3-5, 9"``."""
+    out, start, last = [], frames[0], frames[0]
+    for f in frames[1:] + [None]:
+        if f is not None and f == last + 1:
+            last = f
+            continue
+        out.append(f"{start}-{last}" if last > start else f"{start}")
+        if f is not None:
+            start = last = f
+    return ", ".join(out)
+
+
+# ---------------------------------------------------------------------------------------------- plugins
+
+
+@dataclass(frozen=True, kw_only=True)
+class TracksCotrackerConfig(StageConfig):
+    """CoTracker3 offline predictor (``cotracker`` package and a local checkpoint, no download)."""
+
+    checkpoint: str = ""
+    """Path of the CoTracker3 checkpoint (``scaled_offline.pth``)."""
+    device: str = "cuda"
+    """Torch device."""
+    tool_margin_px: int = 2
+    """A query within this many pixels of a tool mask counts as occluded, pixels."""
+
+    def __post_init__(self) -> None:
+        if self.tool_margin_px < 0:
+            raise ConfigError(f"TracksCotrackerConfig.tool_margin_px must be >= 0, got {self.tool_margin_px!r}")
+
+
+@register_stage
+class TracksCotracker(FrameStage):
+    """``tracks2d: cotracker``: all points tracked jointly by CoTracker3; same outputs as ``lk``."""
+
+    name = "tracks2d"
+    impl = "cotracker"
+    version = "1"
+    config_cls = TracksCotrackerConfig
+    inputs = ("frames", "masks", "queries", "prompts")
+    outputs = ("tracks_uv", "visible", "tool_kp_uv", "tool_kp_visible")
+
+    def process_frames(self, ctx: Any, inputs: Mapping[str, Arrays], frames: Iterator[Arrays]) -> Iterator[Arrays]:
+        """Refuses with :class:`PluginUnavailableError` unless ``cotracker`` and the checkpoint exist."""
+        try:
+            import cotracker  # noqa: F401
+        except ImportError:
+            raise PluginUnavailableError(
+                "tracks2d: cotracker needs the 'cotracker' package (pip install "
+                "'git+https://github.com/facebookresearch/co-tracker'), which is not installed; use tracks2d: lk"
+            ) from None
+        if not self.config.checkpoint or not Path(self.config.checkpoint).is_file():
+            raise PluginUnavailableError(
+                f"tracks2d: cotracker checkpoint {self.config.checkpoint!r} not found (tracks2d.checkpoint); "
+                "download a CoTracker3 checkpoint and set tracks2d.checkpoint, or use tracks2d: lk"
+            )
+        prompts = rectified_prompts(ctx, self.name)
+        return self._run(ctx, inputs, frames, prompts)
+
+    def _run(self, ctx: Any, inputs: Mapping[str, Arrays], frames: Iterator[Arrays], prompts: Any) -> Iterator[Arrays]:  # pragma: no cover
+        import torch
+        from cotracker.predictor import CoTrackerPredictor
+
+        cfg = self.config
+        items = list(frames)  # the offline predictor needs the whole clip
+        video = torch.from_numpy(np.stack([np.asarray(i["left"]) for i in items])).permute(0, 3, 1, 2)[None].float()
+        queries = np.asarray(inputs["queries"]["queries_uv"], dtype=np.float32).reshape(-1, 2)
+        kp0 = np.stack([t.keypoints() for t in prompts.tools]).reshape(-1, 2) if prompts.tools else np.zeros((0, 2))
+        pts = np.concatenate([queries, kp0.astype(np.float32)])
+        # queries: (B, N, 3) as (t, x, y)
+        qt = torch.from_numpy(np.concatenate([np.zeros((len(pts), 1), np.float32), pts], axis=1))[None]
+        model = CoTrackerPredictor(checkpoint=cfg.checkpoint).to(cfg.device)
+        with torch.inference_mode():
+            tracks, vis = model(video.to(cfg.device), queries=qt.to(cfg.device))  # (1, T, N, 2), (1, T, N)
+        tracks = tracks[0].cpu().numpy()
+        vis = vis[0].cpu().numpy() > 0.5
+        k = len(queries)
+        n_tools = len(prompts.tools)
+        kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * cfg.tool_margin_px + 1,) * 2)
+        for t, item in enumerate(items):
+            near = cv2.dilate((frame_array(item, inputs, "masks", "tool_mask", t) > 0).astype(np.uint8), kernel) > 0
+            qv = vis[t, :k] & ~_in_mask(near, tracks[t, :k].astype(np.float64))
+            quv = np.where(qv[:, None], tracks[t, :k], np.nan).astype(np.float32)
+            kv = vis[t, k:]
+            kuv = np.where(kv[:, None], tracks[t, k:], np.nan).astype(np.float32)
+            yield {
+                "tracks_uv": quv,
+                "visible": qv,
+                "tool_kp_uv": kuv.reshape(n_tools, 3, 2),
+                "tool_kp_visible": kv.reshape(n_tools, 3),
+            }
+
+
+@dataclass(frozen=True, kw_only=True)
+class TracksLitetrackerConfig(StageConfig):
+    """LiteTracker (the tracker the paper uses); a local checkpoint is required."""
+
+    checkpoint: str = ""
+    """Path of the LiteTracker checkpoint."""
+    device: str = "cuda"
+    """Torch device."""
+
+
+@register_stage
+class TracksLitetracker(FrameStage):
+    """``tracks2d: litetracker``: reserved; refuses until the package and its API are integrated."""
+
+    name = "tracks2d"
+    impl = "litetracker"
+    version = "0"
+    config_cls = TracksLitetrackerConfig
+    inputs = ("frames", "masks", "queries", "prompts")
+    outputs = ("tracks_uv", "visible", "tool_kp_uv", "tool_kp_visible")
+
+    def process_frames(self, ctx: Any, inputs: Mapping[str, Arrays], frames: Iterator[Arrays]) -> Iterator[Arrays]:
+        """Always refuses with :class:`PluginUnavailableError` (not integrated yet)."""
+        try:
+            import litetracker  # noqa: F401
+        except ImportError:
+            raise PluginUnavailableError(
+                "tracks2d: litetracker needs the 'litetracker' package, which is not installed; "
+                "use tracks2d: lk or tracks2d: cotracker"
+            ) from None
+        raise PluginUnavailableError(
+            "tracks2d: litetracker is installed but flowkit does not integrate its API yet; "
+            "use tracks2d: lk or tracks2d: cotracker"
+        )

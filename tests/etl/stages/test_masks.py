@@ -1,0 +1,90 @@
+"""masks: classical segmentation of a synthetic frame (pink textured blob + grey bar) vs truth."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from flowkit.errors import InputError, PluginUnavailableError, StageError
+from flowkit.etl.prompts import ObjectPrompt
+from flowkit.etl.stages.masks import MasksClassical, MasksClassicalConfig, MasksSam2, MasksSam2Config
+
+from .synth import H, W, default_prompts, make_ctx, scene
+
+
+def iou(a: np.ndarray, b: np.ndarray) -> float:
+    return float((a & b).sum() / max((a | b).sum(), 1))
+
+
+def _frames(T, **kw):
+    frames, truth = [], []
+    for t in range(T):
+        img, obj, tool = scene(t, **kw)
+        frames.append({"left": img, "right": img})
+        truth.append((obj & ~tool, tool))
+    return frames, truth
+
+
+def _run(stage, ctx, frames):
+    out = list(stage.process_frames(ctx, {}, iter(frames)))
+    return out, stage.finalize(ctx)[1]
+
+
+def test_frame0_and_propagation_match_truth():
+    T = 8
+    frames, truth = _frames(T, blob_velocity=(1.0, 0.5), tool_x0=70.0, tool_velocity=-2.5)
+    ctx = make_ctx(T, prompts=default_prompts(tool_x=74.0))
+    out, meta = _run(MasksClassical(), ctx, frames)
+    for t, (o, (obj, tool)) in enumerate(zip(out, truth)):
+        assert o["object_mask"].dtype == np.uint8 and o["object_mask"].shape == (H, W)
+        assert iou(o["object_mask"] > 0, obj) > 0.9, t
+        assert iou((o["tool_mask"] & 1) > 0, tool) > 0.9, t
+    # by the last frame the tool (u from 52.5) overlaps the blob (u up to 67): the object excludes it
+    assert not np.any((out[-1]["object_mask"] > 0) & truth[-1][1])
+    # roi: bounding box of object + tool, dilated by 16 px and clipped
+    obj0, tool0 = truth[0]
+    vs, us = np.nonzero(obj0 | tool0)
+    u0, v0, u1, v1 = out[0]["roi"].tolist()
+    assert out[0]["roi"].dtype == np.int32
+    assert abs(u0 - max(us.min() - 16, 0)) <= 1 and abs(u1 - min(us.max() + 17, W)) <= 1
+    assert v0 == 0 and abs(v1 - min(vs.max() + 17, H)) <= 1
+    assert meta.warnings == []
+
+
+def test_points_only_prompt_without_box():
+    frames, truth = _frames(1)
+    p = default_prompts()
+    p = dataclasses.replace(p, object=ObjectPrompt(points=((40.0, 36.0), (30.0, 30.0), (50.0, 40.0))))
+    out, _ = _run(MasksClassical(), make_ctx(1, prompts=p), frames)
+    assert iou(out[0]["object_mask"] > 0, truth[0][0]) > 0.85
+
+
+def test_prompt_on_the_tool_gives_an_empty_mask_error_naming_the_episode():
+    frames, _ = _frames(1)
+    p = dataclasses.replace(default_prompts(), object=ObjectPrompt(points=((74.0, 20.0),)), episode="epM")
+    with pytest.raises(StageError, match=r"\[episode epM\]\[stage masks\].*empty object mask.*move the prompt"):
+        _run(MasksClassical(), make_ctx(1, prompts=p, episode="epM"), frames)
+
+
+def test_tool_prompt_off_the_tool_is_an_error():
+    frames, _ = _frames(1)
+    p = default_prompts(tool_x=10.0)  # jaw prompts on the olive background (saturated)
+    with pytest.raises(StageError, match="psm1.*move the jaw prompts"):
+        _run(MasksClassical(MasksClassicalConfig(tool_max_saturation=40)), make_ctx(1, prompts=p), frames)
+
+
+def test_missing_and_outside_prompts_are_input_errors():
+    frames, _ = _frames(1)
+    with pytest.raises(InputError, match="episode epN.*needs frame-0 prompts.*write prompts.json"):
+        MasksClassical().process_frames(make_ctx(1, episode="epN"), {}, iter(frames))
+    p = dataclasses.replace(default_prompts(), object=ObjectPrompt(points=((120.0, 10.0),)))
+    with pytest.raises(InputError, match=r"object.points \(120, 10\) is outside"):
+        MasksClassical().process_frames(make_ctx(1, prompts=p), {}, iter(frames))
+
+
+def test_sam2_refuses_clearly_when_unavailable(tmp_path):
+    stage = MasksSam2(MasksSam2Config(checkpoint=str(tmp_path / "missing.pt")))
+    with pytest.raises(PluginUnavailableError, match="masks: sam2.*masks: classical"):
+        stage.process_frames(make_ctx(1, prompts=default_prompts()), {}, iter([]))

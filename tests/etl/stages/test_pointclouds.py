@@ -1,0 +1,69 @@
+"""pointclouds: masked depth -> outlier removal -> voxels -> exactly N points in the object frame."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from flowkit.etl.stages.pointclouds import (
+    PointcloudsMaskedDepth,
+    PointcloudsMaskedDepthConfig,
+    resample_exact,
+)
+
+from .synth import H, W, make_ctx
+
+Z = 0.1
+
+
+def test_resample_exact_repeats_and_counts():
+    pts = np.array([[0.0, 0, 0], [1, 0, 0], [2, 0, 0]])
+    rows, n = resample_exact(pts, 5)
+    assert n == 3
+    np.testing.assert_array_equal(rows[:, 0], [0, 1, 2, 0, 1])
+    rows, n = resample_exact(pts, 2)
+    assert n == 2 and rows.shape == (2, 3)
+    rows, n = resample_exact(np.zeros((0, 3)), 4)
+    assert n == 0 and np.all(np.isnan(rows))
+
+
+def _run(cfg, obj, tools, depth, episode="ep0"):
+    T = obj.shape[0]
+    ctx = make_ctx(T, episode=episode)
+    stage = PointcloudsMaskedDepth(cfg)
+    frames = [{"masks.object_mask": obj[t], "masks.tool_mask": tools[t], "depth.depth_m": depth[t]} for t in range(T)]
+    inputs = {"lift3d": {"origin_world_m": np.array([0.0, 0.0, Z])}}
+    out = list(stage.process_frames(ctx, inputs, iter(frames)))
+    return out, stage.finalize(ctx)[1]
+
+
+def test_plane_patch_tool_removed_outlier_removed_and_empty_frame():
+    T = 2
+    obj = np.zeros((T, H, W), np.uint8)
+    obj[0, 20:40, 20:50] = 1  # 600 pixels at z = 0.1: 1.25 mm pixel pitch
+    tools = np.zeros((T, H, W), np.uint8)
+    tools[0, 20:40, 40:50] = 1  # the right third is a tool
+    depth = np.full((T, H, W), Z, np.float32)
+    depth[0, 30, 25] = 0.05  # a 50 mm flyer
+    cfg = PointcloudsMaskedDepthConfig(num_points=512, voxel_mm=0.5, tool_margin_px=0)
+    out, meta = _run(cfg, obj, tools, depth, episode="epP")
+    p = out[0]["points_obj_m"]
+    assert p.shape == (512, 3) and p.dtype == np.float32
+    # 20 x 20 pixels remain, minus the flyer; voxels (0.5 mm) are finer than the pixel pitch
+    assert int(out[0]["count"]) == 399
+    # object frame: origin at (0, 0, 0.1) -> the plane is z = 0; the flyer is gone
+    np.testing.assert_allclose(p[:, 2], 0.0, atol=1e-6)
+    # u in [20, 39] only (the tool columns 40..49 are removed): x = (u - 47.5) * 0.1 / 80
+    assert p[:, 0].max() <= (39 - 47.5) * Z / 80 + 1e-6
+    assert int(out[1]["count"]) == 0 and np.all(np.isnan(out[1]["points_obj_m"]))
+    assert any("epP" in w and "frames 1" in w for w in meta.warnings)
+
+
+def test_downsampling_to_exactly_n_spreads_points():
+    obj = np.zeros((1, H, W), np.uint8)
+    obj[0, 10:60, 10:80] = 1
+    depth = np.full((1, H, W), Z, np.float32)
+    out, _ = _run(PointcloudsMaskedDepthConfig(num_points=64), obj, np.zeros_like(obj), depth)
+    p = out[0]["points_obj_m"]
+    assert int(out[0]["count"]) == 64 and len({tuple(r) for r in p.tolist()}) == 64
+    # FPS reaches the extent of the patch: x spans ~ (10..79 - 47.5) * 0.1 / 80
+    assert p[:, 0].min() < (12 - 47.5) * Z / 80 and p[:, 0].max() > (77 - 47.5) * Z / 80

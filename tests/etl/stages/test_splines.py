@@ -1,0 +1,94 @@
+"""Cubic B-spline smoothing of noisy known curves, gap handling, and the Eq. (1)-(2) flow targets."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from flowkit.errors import ConfigError
+from flowkit.etl.stages.splines import SplinesBspline, SplinesBsplineConfig, flow_targets, segments
+
+from .synth import make_ctx
+
+MM = 1e-3
+
+
+def _curve(T: int) -> np.ndarray:
+    t = np.arange(T, dtype=float)
+    return np.stack([20 * np.sin(t / 15), 10 * np.cos(t / 20), 0.2 * t], axis=1) * MM  # (T, 3) metres
+
+
+def test_smoothing_error_well_below_noise():
+    T, sigma = 120, 1.0 * MM
+    truth = _curve(T)
+    rng = np.random.default_rng(0)
+    noisy = truth + rng.normal(0, sigma, truth.shape)
+    inputs = {"lift3d": {"queries_obj_m": noisy[:, None].astype(np.float32), "visibility": np.ones((T, 1), bool)}}
+    arrays, _ = SplinesBspline(SplinesBsplineConfig(noise_mm=1.0)).process(make_ctx(T), inputs)
+    smooth = arrays["queries_smooth_m"][:, 0].astype(np.float64)
+    assert arrays["coverage"].all()
+    raw_rms = np.sqrt(np.mean((noisy - truth) ** 2))
+    rms = np.sqrt(np.mean((smooth - truth) ** 2))
+    assert raw_rms == pytest.approx(sigma, rel=0.15)
+    assert rms < 0.4 * sigma  # well below the noise
+
+
+def test_long_gaps_are_not_bridged_and_short_ones_are():
+    T = 60
+    truth = _curve(T)
+    vis = np.ones(T, bool)
+    vis[20:23] = False  # 3-frame gap: bridged
+    vis[35:50] = False  # 15-frame gap: splits
+    inputs = {"lift3d": {"queries_obj_m": truth[:, None].astype(np.float32), "visibility": vis[:, None]}}
+    cfg = SplinesBsplineConfig(noise_mm=0.0, max_gap_frames=10, min_samples=6)
+    arrays, _ = SplinesBspline(cfg).process(make_ctx(T), inputs)
+    cov = arrays["coverage"][:, 0]
+    expected = np.ones(T, bool)
+    expected[35:50] = False
+    np.testing.assert_array_equal(cov, expected)
+    assert np.all(np.isnan(arrays["queries_smooth_m"][35:50, 0]))
+    # s = 0 interpolates: the bridged short gap is close to the smooth truth
+    np.testing.assert_allclose(arrays["queries_smooth_m"][20:23, 0], truth[20:23], atol=0.05 * MM)
+
+
+def test_short_segments_are_dropped():
+    assert [s.tolist() for s in segments(np.array([1, 1, 0, 0, 0, 1, 0, 1], bool), 2)] == [[0, 1], [5, 7]]
+    T = 30
+    vis = np.zeros(T, bool)
+    vis[2:6] = True  # 4 samples < min_samples = 6, then a 4-frame gap > max_gap_frames = 2
+    vis[10:30] = True
+    q = _curve(T)[:, None].astype(np.float32)
+    arrays, _ = SplinesBspline(SplinesBsplineConfig(min_samples=6, max_gap_frames=2)).process(
+        make_ctx(T), {"lift3d": {"queries_obj_m": q, "visibility": vis[:, None]}}
+    )
+    np.testing.assert_array_equal(arrays["coverage"][:, 0], np.arange(T) >= 10)
+
+
+def test_no_coverage_warns_with_episode():
+    T = 10
+    q = np.zeros((T, 2, 3), np.float32)
+    _, out = SplinesBspline().process(make_ctx(T, episode="epX"), {"lift3d": {"queries_obj_m": q, "visibility": np.zeros((T, 2), bool)}})
+    assert any("epX" in w for w in out.warnings)
+
+
+def test_flow_targets_eq_1_2_by_hand():
+    # one query moving +1 mm/frame along x, covered at t = 0..3 only, contact c_t = t / 10
+    T = 5
+    q = np.full((T, 1, 3), np.nan)
+    q[:4, 0] = [[0, 0, 0], [1, 0, 0], [2, 0, 0], [3, 0, 0]]
+    q *= MM
+    c = (np.arange(T, dtype=float) / 10)[:, None]
+    targets, valid = flow_targets(q, c, horizon=2)
+    assert targets.shape == (5, 1, 2, 4) and valid.shape == (5, 1, 2)
+    np.testing.assert_array_equal(valid[:, 0], [[1, 1], [1, 1], [1, 0], [0, 0], [0, 0]])
+    np.testing.assert_allclose(targets[0, 0, 0], [1 * MM, 0, 0, 0.1], rtol=1e-6)  # y_{0,1}
+    np.testing.assert_allclose(targets[0, 0, 1], [2 * MM, 0, 0, 0.2], rtol=1e-6)  # y_{0,2}
+    np.testing.assert_allclose(targets[2, 0, 0], [1 * MM, 0, 0, 0.3], rtol=1e-6)  # y_{2,1}
+    assert np.all(np.isnan(targets[2, 0, 1])) and np.all(np.isnan(targets[4]))
+
+
+def test_config_validation():
+    with pytest.raises(ConfigError, match="min_samples"):
+        SplinesBsplineConfig(min_samples=3)
+    with pytest.raises(ConfigError, match="noise_mm"):
+        SplinesBsplineConfig(noise_mm=-1.0)

@@ -1,0 +1,60 @@
+"""tools: jaw closure with hysteresis, midpoint and 3D keypoints, and a never-visible tool."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from flowkit.etl.prompts import ObjectPrompt, Prompts, ToolPrompt
+from flowkit.etl.stages.tools import ToolsStereo, ToolsStereoConfig, jaw_closure
+
+from .synth import BASELINE_M, FX, H, W, make_ctx
+
+MM = 1e-3
+Z = 0.1
+
+
+def test_jaw_closure_hysteresis_and_hold_by_hand():
+    d = np.array([8, 5, 3.9, 4.5, 5.2, np.nan, 3.0, np.nan, 4.9, 5.1]) * MM
+    g = jaw_closure(d, d_closure_m=4 * MM, hysteresis_m=1 * MM)
+    # open, open, close (<4), stay (4.5 <= 5), open (>5), hold open, close, hold, stay (4.9), open (5.1)
+    np.testing.assert_array_equal(g, [0, 0, 1, 1, 0, 0, 1, 1, 1, 0])
+    g0 = jaw_closure(d, d_closure_m=4 * MM, hysteresis_m=0.0)
+    np.testing.assert_array_equal(g0, [0, 0, 1, 0, 0, 0, 1, 1, 0, 0])
+
+
+def _inputs(kp_uv, kp_vis):
+    T = kp_uv.shape[0]
+    return {
+        "tracks2d": {"tool_kp_uv": kp_uv.astype(np.float32), "tool_kp_visible": kp_vis},
+        "disparity": {"disparity_px": np.full((T, H, W), FX * BASELINE_M / Z, np.float32)},
+        "depth": {"depth_m": np.full((T, H, W), Z, np.float32)},
+        "lift3d": {"origin_world_m": np.array([0.0, 0.0, Z])},
+    }
+
+
+def test_stage_midpoint_closure_and_never_visible_tool():
+    prompts = Prompts(
+        object=ObjectPrompt(points=((10.0, 10.0),)),
+        tools=(
+            ToolPrompt(name="psm1", jaw_tips=((40, 30), (48, 30)), jaw_base=(44, 20)),
+            ToolPrompt(name="psm2", jaw_tips=((60, 30), (62, 30)), jaw_base=(61, 20)),
+        ),
+    )
+    ctx = make_ctx(3, prompts=prompts, episode="ep3")
+    T = 3
+    kp = np.zeros((T, 2, 3, 2))
+    # psm1: tips 8 px apart at t=0 (8 * 0.1 / 80 = 10 mm: open), 2 px (2.5 mm: closed) at t = 1, 2
+    kp[:, 0] = [[40, 30], [48, 30], [44, 20]]
+    kp[1:, 0, 1] = [42, 30]
+    kp[:, 1] = np.nan  # psm2 is never tracked
+    vis = np.zeros((T, 2, 3), bool)
+    vis[:, 0] = True
+    arrays, out = ToolsStereo(ToolsStereoConfig(d_closure_mm=4.0)).process(ctx, _inputs(kp, vis))
+    np.testing.assert_allclose(arrays["jaw_opening_m"][:, 0], [10 * MM, 2.5 * MM, 2.5 * MM], rtol=1e-5)
+    np.testing.assert_array_equal(arrays["jaw_closed"], [[0, 0], [1, 0], [1, 0]])
+    np.testing.assert_array_equal(arrays["tool_visible"], [[1, 0], [1, 0], [1, 0]])
+    # midpoint of tips at t = 0: pixel (44, 30) -> rect ((44-47.5)/800, (30-35.5)/800, 0.1) minus origin
+    np.testing.assert_allclose(arrays["jaw_midpoint_obj_m"][0, 0], [-3.5 / 800, -5.5 / 800, 0.0], atol=1e-7)
+    assert arrays["jaw_points_obj_m"].shape == (3, 2, 3, 3)
+    assert np.all(np.isnan(arrays["jaw_midpoint_obj_m"][:, 1]))
+    assert len(out.warnings) == 1 and "ep3" in out.warnings[0] and "'psm2'" in out.warnings[0]
