@@ -34,7 +34,9 @@ def jaw_valid(tool: int) -> str:
 
 
 # Optional action labels from the simulator's gt/ for baselines; never read on the SurgFlow path.
-STATE = "observation.state"  # (8 * n_arms,) float32 per arm: x, y, z (m, object frame), qx, qy, qz, qw, jaw (rad)
+STATE = (
+    "observation.state"  # (8 * n_arms,) float32 per arm: x, y, z (m, object frame), qx, qy, qz, qw, jaw (rad)
+)
 ACTION = "action"  # (8 * n_arms,) float32: the next frame's state (the last frame repeats its own)
 
 # Per-arm layout of STATE and ACTION.

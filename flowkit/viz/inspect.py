@@ -55,15 +55,11 @@ def inspect_path(path: Path, *, episode: str | None = None, stages: tuple[str, .
         raise InputError(f"{path}: no such dataset or stage cache folder; pass the --out or --cache folder "
                          "of flowkit extract")
     if _is_dataset(path) and not stages:
-        try:
-            from flowkit.dataset import inspect as ds_inspect
-        except ImportError:
-            ds_inspect = None
-        if ds_inspect is not None:
-            if episode is None:
-                return InspectResult(table=ds_inspect.summary_table(path))
-            rrd = ds_inspect.view_episode(path, int(episode), save=save)
-            return InspectResult(rrd=rrd)
+        from flowkit.dataset import render_summary, summarize
+
+        if episode is None:
+            return InspectResult(table=render_summary(summarize(path)))
+        return InspectResult(rrd=_view_dataset_episode(path, episode, save))
     cache = _resolve_cache(path)
     if cache is None:
         raise InputError(f"{path}: neither a flowkit dataset (meta/info.json) nor a stage cache (episodes/); "
@@ -78,6 +74,30 @@ def inspect_path(path: Path, *, episode: str | None = None, stages: tuple[str, .
     log_cached_episode(rec, cache, name, stages)
     close(rec)
     return InspectResult(rrd=rrd)
+
+
+def _view_dataset_episode(path: Path, episode: str, save: Path | None) -> Path | None:
+    import rerun as rr
+
+    from flowkit.dataset import summarize
+    from flowkit.viz.dataset import log_dataset_episode
+
+    n = summarize(path).num_episodes
+    try:
+        index = int(episode)
+    except ValueError:
+        raise InputError(f"{path}: give the episode as an index (0-based), got {episode!r}") from None
+    if not 0 <= index < n:
+        raise InputError(f"{path}: episode index {index} out of range; the dataset has {n} episodes (0..{n - 1})")
+    recording = rr.RecordingStream("flowkit", recording_id=f"dataset-episode-{index}")
+    if save is None:
+        try:
+            recording.spawn()
+        except Exception:  # headless: fall back to a file and say where
+            save = Path(f"flowkit-episode-{index}.rrd").absolute()
+    log_dataset_episode(path, index, recording=recording, save_path=save)
+    recording.flush()
+    return save
 
 
 def _cache_table(cache: Path, names: list[str]):

@@ -1,0 +1,74 @@
+"""``flowkit sim record`` and ``flowkit sim view``: the pybullet simulator's demonstrations and scenes."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+
+def _resolution(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise typer.BadParameter(f"--resolution must look like 640x480, got {text!r}") from None
+    return w, h
+
+
+def register(app: typer.Typer, friendly) -> None:
+    """Add the ``sim`` command group to the CLI."""
+    sim = typer.Typer(no_args_is_help=True, help="pybullet simulator: record demonstrations, view scenes.")
+    app.add_typer(sim, name="sim")
+
+    @sim.command("record")
+    @friendly
+    def record_cmd(
+        task: str = typer.Option(..., help="single_reveal, bimanual_reveal, needle_pickup or needle_handover."),
+        robot: str = typer.Option("dvrk", help="dvrk or lapsurgie."),
+        episodes: int = typer.Option(1, help="Number of demonstrations (seeds seed, seed+1, ...)."),
+        out: Path = typer.Option(Path("videos"), "--out", "-o", help="Output folder, one sub-folder per episode."),
+        seed: int = typer.Option(0, help="First seed."),
+        resolution: str = typer.Option("640x480", help="Per-eye resolution WIDTHxHEIGHT."),
+        format: str = typer.Option("mp4", help="mp4 (left.mp4 + right.mp4) or mcap (ROS 2 bag)."),
+        workers: int = typer.Option(1, help="Episodes recorded in parallel processes."),
+        viewpoint: str = typer.Option("default", help="Endoscope viewpoint: default, similar or extreme."),
+        expert_mode: str = typer.Option("success", help="Scripted expert behaviour (success or a failure mode)."),
+    ) -> None:
+        """Record scripted-expert stereo demonstrations with ground truth in gt/."""
+        from rich.console import Console
+        from rich.table import Table
+
+        from flowkit.sim.record import RecordConfig, record
+
+        cfg = RecordConfig(task=task, robot=robot, episodes=episodes, out=out, seed=seed,
+                           resolution=_resolution(resolution), format=format, workers=workers,
+                           viewpoint=viewpoint, expert_mode=expert_mode)
+        results = record(cfg)
+        table = Table(title=f"flowkit sim record: {task} on {robot}")
+        for col in ("episode", "frames", "success", "reason", "seconds"):
+            table.add_column(col)
+        for r in results:
+            table.add_row(r.path.name, str(r.num_frames), "[green]yes" if r.success else "[red]no", r.reason,
+                          f"{r.wall_s:.1f}")
+        Console().print(table)
+        ok = sum(r.success for r in results)
+        Console().print(f"{ok}/{len(results)} successful demonstrations in {out} (failures are kept with their outcome)")
+
+    @sim.command("view")
+    @friendly
+    def view_cmd(
+        task: str = typer.Option(..., help="Task scene to show."),
+        robot: str = typer.Option("dvrk", help="dvrk or lapsurgie."),
+        seed: int = typer.Option(0, help="Scene seed."),
+        viewpoint: str = typer.Option("default", help="default, similar or extreme."),
+        save: Optional[Path] = typer.Option(None, "--save", help="Write an .rrd instead of spawning a viewer."),
+    ) -> None:
+        """Show a task scene (frame 0: stereo images, depth, masks, prompts) in rerun."""
+        from rich.console import Console
+
+        from flowkit.viz.sim import view_scene
+
+        rrd = view_scene(task, robot, seed=seed, viewpoint=viewpoint, save=save)
+        if rrd is not None:
+            Console().print(f"rerun recording: {rrd}  (open with: rerun {rrd})")

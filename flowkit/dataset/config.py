@@ -1,0 +1,67 @@
+"""Configuration of the contact-flow dataset writer."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from flowkit.errors import ConfigError
+
+# Codecs LeRobot 0.4.4 can encode in software (hardware encoders are accepted too, see LeRobot's
+# VALID_VIDEO_CODECS). Default chosen by benchmarks/bench_dataset.py, see docs/dataset.md.
+SOFTWARE_VCODECS: tuple[str, ...] = ("h264", "libsvtav1", "hevc")
+DEFAULT_VCODEC = "h264"
+
+
+@dataclass(frozen=True, kw_only=True)
+class DatasetWriterConfig:
+    """How :func:`flowkit.dataset.writer.write_dataset` writes a LeRobot v3.0 contact-flow dataset."""
+
+    vcodec: str = DEFAULT_VCODEC
+    """Video codec of both stereo streams, passed to LeRobot (``h264``, ``libsvtav1``, ``hevc``, or a
+    hardware encoder such as ``h264_nvenc``). ``h264`` encodes 1.2-1.6x faster than LeRobot's default
+    ``libsvtav1`` on CPU at 640x480 and gives smaller files at LeRobot's crf 30
+    (benchmarks/bench_dataset.py, docs/dataset.md)."""
+
+    include_actions: bool = False
+    """Also write simulator action labels as ``observation.state``/``action`` for baselines (needs
+    ``EpisodeArrays.ee_pose_world``/``jaw_angle_rad``). Never read on the SurgFlow path."""
+
+    commit_every: int = 1
+    """Episodes written per stage-and-swap commit. 1: a crash loses at most the episode being written;
+    larger values make fewer, bigger parquet/mp4 files but lose up to this many episodes on a crash."""
+
+    streaming_encoding: bool = True
+    """Encode video while frames arrive instead of writing a PNG per frame first (LeRobot
+    ``streaming_encoding``): about 5x the write throughput at 640x480 (docs/dataset.md). False uses
+    LeRobot's PNG-then-encode path."""
+
+    parallel_encoding: bool = True
+    """Encode the two stereo streams in two processes (LeRobot ``save_episode(parallel_encoding=)``)."""
+
+    encoder_threads: int | None = None
+    """Threads per video encoder; None lets the codec choose."""
+
+    video_backend: str | None = None
+    """Decoder used when reopening the dataset: ``pyav``, ``torchcodec`` or None (probe torchcodec once,
+    fall back to pyav)."""
+
+    robot_type: str | None = None
+    """LeRobot ``robot_type`` in meta/info.json (None: video-only demonstrations)."""
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.vcodec, str) or not self.vcodec:
+            raise ConfigError(
+                f"DatasetWriterConfig.vcodec must name a codec, e.g. 'h264', got {self.vcodec!r}"
+            )
+        if not isinstance(self.commit_every, int) or self.commit_every < 1:
+            raise ConfigError(
+                f"DatasetWriterConfig.commit_every must be an integer >= 1, got {self.commit_every!r}"
+            )
+        if self.encoder_threads is not None and self.encoder_threads < 1:
+            raise ConfigError(
+                f"DatasetWriterConfig.encoder_threads must be None or >= 1, got {self.encoder_threads!r}"
+            )
+        if self.video_backend not in (None, "pyav", "torchcodec", "video_reader"):
+            raise ConfigError(
+                f"DatasetWriterConfig.video_backend must be 'pyav', 'torchcodec' or None, got {self.video_backend!r}"
+            )

@@ -1,0 +1,108 @@
+"""Glue from the extraction cache to the LeRobot writer: one :class:`LazyEpisode` per extracted episode.
+
+The runner calls :func:`write_dataset_from_cache` after the stages; episodes already in the dataset are
+skipped without touching their cache entries, so a re-run on a grown input folder adds only the new ones.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from flowkit.dataset.config import DatasetWriterConfig
+from flowkit.dataset.episode import EpisodeArrays, LazyEpisode, load_gt_actions
+from flowkit.dataset.writer import WriteResult, write_dataset
+from flowkit.errors import ConfigError
+from flowkit.etl.cache import StageCache
+
+DEFAULT_HORIZON = 16
+
+
+def _task_string(meta: dict[str, Any], episode: str, spec_path: Path, override: str | None) -> str:
+    if override:
+        return override
+    for key in ("task", "task_description"):
+        if isinstance(meta.get(key), str) and meta[key].strip():
+            return meta[key].strip()
+    parent = spec_path.parent.name if spec_path.is_dir() else spec_path.parent.name
+    return parent or episode
+
+
+def writer_config(dataset_section: dict[str, Any]) -> tuple[DatasetWriterConfig, int]:
+    """The writer config and horizon H from a pipeline's ``dataset:`` section."""
+    section = dict(dataset_section or {})
+    horizon = int(section.pop("horizon", DEFAULT_HORIZON))
+    if horizon < 1:
+        raise ConfigError(f"dataset.horizon must be >= 1, got {horizon}")
+    known = set(DatasetWriterConfig.__dataclass_fields__)
+    unknown = sorted(set(section) - known)
+    if unknown:
+        raise ConfigError(f"pipeline dataset section: unknown field(s) {unknown}; known: {sorted(known | {'horizon'})}")
+    return DatasetWriterConfig(**section), horizon
+
+
+def cached_episode_arrays(cache_dir: Path, episode: str, *, spec, task: str, horizon: int,
+                          pipeline_resolved: dict[str, Any], include_actions: bool) -> EpisodeArrays:
+    """Build the writer's arrays for ``episode`` from its cache entries (frames re-decoded and rectified)."""
+    from flowkit.calib.rectify import compute_rectification
+    from flowkit.calib.stereo import StereoCalibration
+    from flowkit.io import open_source
+
+    cache = StageCache(cache_dir)
+    info = json.loads((cache.root / "episodes" / episode / "episode.json").read_text())
+
+    def arrays(stage: str) -> dict[str, np.ndarray]:
+        entry, why = cache.lookup(episode, stage, None, verify="size")
+        if entry is None:
+            raise ConfigError(f"episode {episode}: stage {stage} is not cached ({why or 'missing'}); "
+                              "run flowkit extract without --until")
+        return entry.load_all()
+
+    splines, lift, contact, tools, clouds = (arrays(s) for s in ("splines", "lift3d", "contact", "tools", "pointclouds"))
+    calib = StereoCalibration.from_dict(info["calibration"], source=info.get("calibration_source", "episode.json"))
+    alpha = float(pipeline_resolved["stages"].get("rectify", {}).get("config", {}).get("alpha", 0.0))
+    rect = compute_rectification(calib, alpha=alpha)
+    source = open_source(spec, left_topic=info.get("left_topic"), right_topic=info.get("right_topic"))
+    frames = (rect.rectify(f.left, f.right) for f in source.frames())
+    actions = load_gt_actions(spec.path if Path(spec.path).is_dir() else Path(spec.path).parent) if include_actions else None
+    vis = np.asarray(lift["visibility"], bool)
+    quality = {"queries_lost_at_end": float(1.0 - vis[-1].mean()) if vis.size else 1.0,
+               "mean_visibility": float(vis.mean()) if vis.size else 0.0}
+    return EpisodeArrays(
+        name=episode, task=task, fps=float(info["fps"]), horizon=horizon, frames=frames,
+        points_obj_m=np.asarray(clouds["points_obj_m"], np.float32), count=np.asarray(clouds["count"]),
+        queries_smooth_m=np.asarray(splines["queries_smooth_m"], np.float32),
+        coverage=np.asarray(splines["coverage"], bool), visibility=vis,
+        contact=np.asarray(contact["contact"], np.float32),
+        jaw_midpoint_obj_m=np.asarray(tools["jaw_midpoint_obj_m"], np.float32),
+        jaw_closed=np.asarray(tools["jaw_closed"], bool),
+        origin_world_m=np.asarray(lift["origin_world_m"], np.float64),
+        calibration=info["calibration"], config=pipeline_resolved, quality=quality,
+        ee_pose_world=None if actions is None else actions[0],
+        jaw_angle_rad=None if actions is None else actions[1],
+    )
+
+
+def write_dataset_from_cache(report, pipeline, opts, specs) -> WriteResult | None:
+    """Write every successfully extracted episode of ``report`` into the LeRobot dataset at ``opts.out``."""
+    cfg, horizon = writer_config(pipeline.dataset)
+    ok = {e.episode for e in report.episodes if e.ok}
+    by_name = {s.name: s for s in specs}
+    resolved = pipeline.resolved()
+
+    def source(name: str) -> LazyEpisode:
+        spec = by_name[name]
+        info = json.loads((Path(report.cache_dir) / "episodes" / name / "episode.json").read_text())
+        task = _task_string(info.get("meta", {}), name, Path(spec.path), opts.task)
+        return LazyEpisode(name=name, loader=lambda: cached_episode_arrays(
+            report.cache_dir, name, spec=spec, task=task, horizon=horizon, pipeline_resolved=resolved,
+            include_actions=cfg.include_actions))
+
+    episodes = [source(s.name) for s in specs if s.name in ok]
+    if not episodes:
+        return None
+    repo_id = f"flowkit/{Path(opts.out).absolute().name}"
+    return write_dataset(Path(opts.out), repo_id, episodes, cfg)

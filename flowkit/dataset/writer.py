@@ -1,0 +1,566 @@
+"""Write contact-flow episodes as a LeRobot v3.0 dataset, resumably and crash-safely.
+
+Everything goes through LeRobot's own API (``LeRobotDataset.create`` / reopen -> ``add_frame`` ->
+``save_episode`` -> ``finalize``). Crash safety is stage and swap: each commit writes into
+``<root>.staging/`` (a copy of ``<root>`` whose immutable ``data/`` and ``videos/`` files are hard links,
+so a commit costs the new episodes plus ``meta/``), then renames ``<root>`` to ``<root>.previous``,
+``<root>.staging`` to ``<root>`` and removes the previous copy. :func:`recover` turns any state a
+crash can leave (at any of these points) back into a dataset LeRobot loads. Resumption is keyed by the
+source recording names kept in ``meta/flowkit/episode_*.json``.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import logging
+import os
+import shutil
+from collections.abc import Iterable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+import flowkit
+from flowkit.dataset import backend, keys
+from flowkit.dataset.config import DatasetWriterConfig
+from flowkit.dataset.episode import EpisodeArrays, EpisodeSource
+from flowkit.dataset.features import DatasetLayout, build_features
+from flowkit.dataset.meta import (
+    FORMAT_TAG,
+    dataset_meta_path,
+    episode_meta_path,
+    read_dataset_meta,
+    read_episode_metas,
+    read_layout,
+    write_json_atomic,
+)
+from flowkit.dataset.targets import contact_flow_targets, episode_quality
+from flowkit.errors import ConfigError, InputError, LockError
+
+log = logging.getLogger(__name__)
+
+STAGING_SUFFIX = ".staging"
+PREVIOUS_SUFFIX = ".previous"
+LOCK_SUFFIX = ".lock"
+# Written last into a staging folder; its presence means the staged dataset is complete.
+COMPLETE_MARKER = ".flowkit_complete"
+# Sub-folders of a LeRobot dataset whose files are never rewritten once a commit finalized them
+# (a reopened dataset always starts new parquet/mp4 files), so staging may hard-link them.
+_IMMUTABLE_DIRS = ("data", "videos")
+# fps of a source may be non-integer (29.97); LeRobot stores integer fps. Farther than this from an
+# integer is an error instead of a recorded warning.
+_FPS_TOLERANCE = 0.05
+
+
+@dataclass(frozen=True)
+class WriteResult:
+    """What one :func:`write_dataset` call did: the dataset ``root``, the recording names ``written``
+    (in episode order) and ``skipped`` (already in the dataset), and ``num_episodes`` now in it."""
+
+    root: Path
+    written: tuple[str, ...]
+    skipped: tuple[str, ...]
+    num_episodes: int
+
+
+def staging_path(root: Path) -> Path:
+    """``<root>.staging``: where a commit is written before the swap."""
+    return root.with_name(root.name + STAGING_SUFFIX)
+
+
+def previous_path(root: Path) -> Path:
+    """``<root>.previous``: the old dataset during the swap."""
+    return root.with_name(root.name + PREVIOUS_SUFFIX)
+
+
+def recover(root: str | Path) -> None:
+    """Bring ``root`` back to a consistent state after a crash during :func:`write_dataset`.
+
+    - ``<root>.previous`` and ``<root>`` both present: the swap finished; drop the previous copy.
+    - ``<root>.previous`` without ``<root>``: the swap was interrupted between its two renames; move the
+      staging folder in if it is complete, else put the previous dataset back.
+    - a leftover ``<root>.staging``: an unfinished commit; remove it (its episodes are rewritten).
+    """
+    root = Path(root)
+    staging, previous = staging_path(root), previous_path(root)
+    if previous.exists():
+        if root.exists():
+            shutil.rmtree(previous)
+        elif (staging / COMPLETE_MARKER).is_file():
+            os.rename(staging, root)
+            shutil.rmtree(previous)
+        else:
+            os.rename(previous, root)
+        log.warning("recovered %s after an interrupted write", root)
+    if staging.exists():
+        log.warning("removing unfinished commit %s; its episodes will be written again", staging)
+        shutil.rmtree(staging)
+    (root / COMPLETE_MARKER).unlink(missing_ok=True)
+
+
+def written_sources(root: str | Path) -> dict[str, int]:
+    """Source recording name -> episode index of every episode in the dataset at ``root``."""
+    return {meta["source"]: idx for idx, meta in read_episode_metas(root).items()}
+
+
+def write_dataset(
+    root: str | Path,
+    repo_id: str,
+    episodes: Iterable[EpisodeSource],
+    cfg: DatasetWriterConfig | None = None,
+) -> WriteResult:
+    """Add every episode of ``episodes`` not yet in the dataset at ``root`` (created if missing).
+
+    ``episodes`` yields :class:`~flowkit.dataset.episode.EpisodeSource` objects (an
+    :class:`EpisodeArrays`, a :class:`~flowkit.dataset.episode.LazyEpisode`, ...); a source whose
+    ``name`` is already recorded in ``meta/flowkit`` is skipped without calling ``load()``. Episodes are
+    committed ``cfg.commit_every`` at a time by stage and swap, so after a crash (even SIGKILL) ``root``
+    holds the last commit and rerunning the same call completes the dataset. When an episode fails, the
+    episodes already written in its commit are kept and the error is re-raised. ``cfg`` None means
+    ``DatasetWriterConfig()``.
+    """
+    cfg = DatasetWriterConfig() if cfg is None else cfg
+    root = Path(root).absolute()  # "." or "ds/" still name a folder with siblings .staging/.previous
+    _check_vcodec(cfg.vcodec)
+    written: list[str] = []
+    skipped: list[str] = []
+    with _exclusive_lock(root):
+        recover(root)
+        known = set(written_sources(root)) if root.exists() else set()
+        session: _StagedSession | None = None
+        try:
+            for source in episodes:
+                name = source.name
+                if name in known:
+                    skipped.append(name)
+                    log.info("episode %r already in %s; skipped", name, root)
+                    continue
+                if session is None:
+                    session = _StagedSession(root, repo_id, cfg)
+                session.add(source.load())
+                known.add(name)
+                written.append(name)
+                if session.num_added >= cfg.commit_every:
+                    session.commit()
+                    session = None
+        except BaseException:
+            if session is not None:
+                session.salvage()
+            raise
+        if session is not None:
+            session.commit()
+    total = len(read_episode_metas(root)) if root.exists() else 0
+    return WriteResult(root=root, written=tuple(written), skipped=tuple(skipped), num_episodes=total)
+
+
+def episode_frame_arrays(arrays: EpisodeArrays, *, include_actions: bool = False) -> dict[str, np.ndarray]:
+    """Every non-video feature of one episode as (T, ...) arrays in the dataset's dtypes, never NaN.
+
+    Computes the contact-flow targets (Eqs. 1-2) with :func:`contact_flow_targets`; queries not covered
+    are written as 0 with visibility 0; non-finite jaw midpoints as 0 with ``jaw_valid`` 0.
+    """
+    T = arrays.num_frames
+    queries = np.asarray(arrays.queries_smooth_m, dtype=np.float64)
+    finite_q = np.isfinite(queries).all(axis=-1)
+    coverage = np.asarray(arrays.coverage, dtype=bool) & finite_q
+    contact = np.clip(np.nan_to_num(np.asarray(arrays.contact, dtype=np.float64), nan=0.0), 0.0, 1.0)
+    targets, valid = contact_flow_targets(queries, coverage, contact, arrays.horizon)
+
+    points = np.asarray(arrays.points_obj_m, dtype=np.float32)
+    count = np.asarray(arrays.count, dtype=np.int64)
+    real = np.arange(arrays.num_points)[None, :] < count[:, None]  # (T, N)
+    bad = real & ~np.isfinite(points).all(axis=-1)
+    if bad.any():
+        t, n = np.argwhere(bad)[0]
+        raise InputError(
+            f"episode {arrays.name!r}: points_obj_m[{t}, {n}] is not finite but lies within count={count[t]}; "
+            "the cloud stage must resample only finite points"
+        )
+    points = np.where(np.isfinite(points), points, 0.0).astype(np.float32)
+
+    jaw = np.asarray(arrays.jaw_midpoint_obj_m, dtype=np.float32)
+    jaw_ok = np.isfinite(jaw).all(axis=-1)  # (T, n_tools)
+    jaw = np.where(jaw_ok[..., None], jaw, 0.0).astype(np.float32)
+    closed = np.asarray(arrays.jaw_closed, dtype=bool)
+
+    out: dict[str, np.ndarray] = {
+        keys.POINTCLOUD: points,
+        keys.POINTCLOUD_COUNT: count.reshape(T, 1),
+        keys.QUERIES: np.where(coverage[..., None], queries, 0.0).astype(np.float32),
+        keys.QUERY_VISIBILITY: (np.asarray(arrays.visibility, dtype=bool) & coverage).astype(np.float32),
+        keys.CONTACT: contact.astype(np.float32),
+        keys.CONTACT_FLOW: targets,
+        keys.CONTACT_FLOW_VALID: valid.astype(np.float32),
+    }
+    for tool in range(arrays.num_tools):
+        out[keys.jaw_midpoint(tool)] = jaw[:, tool]
+        out[keys.jaw_closed(tool)] = closed[:, tool : tool + 1].astype(np.float32)
+        out[keys.jaw_valid(tool)] = jaw_ok[:, tool : tool + 1].astype(np.float32)
+    if include_actions:
+        if arrays.ee_pose_world is None:
+            raise InputError(
+                f"episode {arrays.name!r}: include_actions is set but the recording has no action labels "
+                "(gt/ee_pose_world.npy, gt/jaw_angle_rad.npy); unset DatasetWriterConfig.include_actions"
+            )
+        state = action_state(arrays.ee_pose_world, arrays.jaw_angle_rad, arrays.origin_world_m)
+        out[keys.STATE] = state
+        out[keys.ACTION] = np.concatenate([state[1:], state[-1:]], axis=0)
+    return out
+
+
+def action_state(
+    ee_pose_world: np.ndarray, jaw_angle_rad: np.ndarray, origin_world_m: np.ndarray
+) -> np.ndarray:
+    """(T, 8 * n_arms) float32 per arm ``x, y, z`` (object frame, m), ``qx, qy, qz, qw``, ``jaw`` (rad).
+
+    The object frame has identity orientation, so positions only shift by ``origin_world_m``; quaternion
+    signs are kept continuous over time (q and -q are the same rotation).
+    """
+    from scipy.spatial.transform import Rotation
+
+    pose = np.asarray(ee_pose_world, dtype=np.float64)
+    T, n_arms = pose.shape[:2]
+    pos = pose[..., :3, 3] - np.asarray(origin_world_m, dtype=np.float64)
+    quat = Rotation.from_matrix(pose[..., :3, :3].reshape(-1, 3, 3)).as_quat().reshape(T, n_arms, 4)
+    for t in range(1, T):
+        flip = np.sum(quat[t] * quat[t - 1], axis=-1) < 0
+        quat[t, flip] *= -1
+    jaw = np.asarray(jaw_angle_rad, dtype=np.float64)[..., None]
+    return np.concatenate([pos, quat, jaw], axis=-1).reshape(T, n_arms * 8).astype(np.float32)
+
+
+def layout_of(arrays: EpisodeArrays, image_hw: tuple[int, int], *, include_actions: bool) -> DatasetLayout:
+    """The :class:`DatasetLayout` an episode needs."""
+    return DatasetLayout(
+        K=arrays.num_queries,
+        N=arrays.num_points,
+        H=int(arrays.horizon),
+        n_tools=arrays.num_tools,
+        image_hw=image_hw,
+        n_arms=arrays.num_arms if include_actions else None,
+    )
+
+
+def dataset_fps(source_fps: float, name: str) -> tuple[int, list[str]]:
+    """Integer fps LeRobot stores for a source at ``source_fps``, and the warnings that implies."""
+    fps = round(source_fps)
+    if fps < 1 or abs(source_fps - fps) > _FPS_TOLERANCE:
+        raise InputError(
+            f"episode {name!r}: fps {source_fps} is not close to an integer; LeRobot datasets need integer "
+            "fps: resample the recording (EpisodeArrays.fps)"
+        )
+    warnings = []
+    if source_fps != fps:
+        warnings.append(f"source fps {source_fps:g} stored as {fps} (LeRobot fps is an integer)")
+        log.warning("episode %r: %s", name, warnings[-1])
+    return fps, warnings
+
+
+class _StagedSession:
+    """One commit: a staging copy of the dataset, open for writing through LeRobot."""
+
+    def __init__(self, root: Path, repo_id: str, cfg: DatasetWriterConfig) -> None:
+        self.root, self.repo_id, self.cfg = root, repo_id, cfg
+        self.staging = staging_path(root)
+        self.num_added = 0
+        self.dataset: Any = None
+        self.layout: DatasetLayout | None = None
+        self.fps: int | None = None
+        self.next_index = 0
+        self.video_backend = backend.resolve_video_backend(cfg.video_backend)
+        if root.exists():
+            _clone(root, self.staging)
+            self.layout = read_layout(self.staging)
+            meta = read_dataset_meta(self.staging)
+            self.fps = int(meta["fps"])
+            if meta.get("vcodec") != cfg.vcodec:
+                log.warning(
+                    "%s was encoded with %s; new episodes use %s", root, meta.get("vcodec"), cfg.vcodec
+                )
+            self.dataset = backend.lerobot_dataset_class()(
+                repo_id,
+                root=self.staging,
+                **backend.supported_kwargs("init", self._encoder_kwargs(), required=self._required()),
+            )
+            self.next_index = int(self.dataset.meta.total_episodes)
+
+    def _encoder_kwargs(self) -> dict[str, Any]:
+        kw: dict[str, Any] = {
+            "video_backend": self.video_backend,
+            "vcodec": self.cfg.vcodec,
+            "batch_encoding_size": 1,
+        }
+        if self.cfg.streaming_encoding:
+            kw["streaming_encoding"] = True
+        if self.cfg.encoder_threads is not None:
+            kw["encoder_threads"] = self.cfg.encoder_threads
+        return kw
+
+    def _required(self) -> tuple[str, ...]:
+        return ("vcodec", "streaming_encoding", "encoder_threads")
+
+    def _create(self, layout: DatasetLayout, fps: int) -> None:
+        cls = backend.lerobot_dataset_class()
+        self.dataset = cls.create(
+            repo_id=self.repo_id,
+            fps=fps,
+            root=self.staging,
+            features=build_features(layout),
+            robot_type=self.cfg.robot_type,
+            use_videos=True,
+            **backend.supported_kwargs("create", self._encoder_kwargs(), required=self._required()),
+        )
+        self.layout, self.fps = layout, fps
+        write_json_atomic(
+            dataset_meta_path(self.staging),
+            {
+                "format": FORMAT_TAG,
+                "flowkit_version": flowkit.__version__,
+                **layout.to_json(),
+                "fps": fps,
+                "vcodec": self.cfg.vcodec,
+            },
+        )
+
+    def add(self, arrays: EpisodeArrays) -> None:
+        """Write one episode (frames streamed, then ``save_episode``) and its meta/flowkit file."""
+        fps, warnings = dataset_fps(arrays.fps, arrays.name)
+        per_frame = episode_frame_arrays(arrays, include_actions=self.cfg.include_actions)
+        frames = iter(arrays.frames)
+        first = next(frames, None)
+        if first is None:
+            raise InputError(
+                f"episode {arrays.name!r}: frames yielded no stereo pair; expected {arrays.num_frames}"
+            )
+        image_hw = _check_pair(arrays.name, 0, first, None)
+        layout = layout_of(arrays, image_hw, include_actions=self.cfg.include_actions)
+        if self.dataset is None:
+            self._create(layout, fps)
+        self._check_compatible(arrays.name, layout, fps)
+
+        T = arrays.num_frames
+        for t, pair in enumerate(_chain_first(first, frames)):
+            if t >= T:
+                raise InputError(
+                    f"episode {arrays.name!r}: frames yielded more than T={T} stereo pairs "
+                    "(T comes from points_obj_m); the frame stream and the arrays disagree"
+                )
+            if t > 0:
+                _check_pair(arrays.name, t, pair, image_hw)
+            left, right = pair
+            frame = {key: value[t] for key, value in per_frame.items()}
+            frame[keys.IMAGE_LEFT] = left
+            frame[keys.IMAGE_RIGHT] = right
+            frame[keys.TASK] = arrays.task
+            try:
+                self.dataset.add_frame(frame)
+            except ValueError as exc:
+                raise InputError(
+                    f"episode {arrays.name!r}, frame {t}: LeRobot rejected the frame: {exc}"
+                ) from exc
+        if t + 1 != T:
+            raise InputError(
+                f"episode {arrays.name!r}: frames yielded {t + 1} stereo pairs but the arrays have T={T} frames"
+            )
+        save_kw = backend_save_kwargs(self.dataset, parallel_encoding=self.cfg.parallel_encoding)
+        self.dataset.save_episode(**save_kw)
+
+        index = self.next_index
+        quality = episode_quality(
+            per_frame[keys.QUERY_VISIBILITY], per_frame[keys.CONTACT], per_frame[keys.CONTACT_FLOW_VALID]
+        )
+        quality["coverage_mean"] = float(np.mean(np.asarray(arrays.coverage, dtype=bool)))
+        write_json_atomic(
+            episode_meta_path(self.staging, index),
+            {
+                "episode_index": index,
+                "source": arrays.name,
+                "task": arrays.task,
+                "num_frames": T,
+                "source_fps": float(arrays.fps),
+                "origin_world_m": [float(v) for v in np.asarray(arrays.origin_world_m)],
+                "calibration": _jsonable(arrays.calibration, arrays.name, "calibration"),
+                "config": _jsonable(arrays.config, arrays.name, "config"),
+                "quality": {**_jsonable(arrays.quality, arrays.name, "quality"), **quality},
+                "has_actions": bool(self.cfg.include_actions),
+                "warnings": warnings,
+                "flowkit_version": flowkit.__version__,
+            },
+        )
+        self.next_index += 1
+        self.num_added += 1
+        log.info("episode %d <- %r (%d frames) staged in %s", index, arrays.name, T, self.staging)
+
+    def _check_compatible(self, name: str, layout: DatasetLayout, fps: int) -> None:
+        if layout != self.layout:
+            raise InputError(
+                f"episode {name!r} has layout {layout.to_json()} but the dataset {self.root} has "
+                f"{self.layout.to_json()} (meta/flowkit/dataset.json); write it to a new dataset root"
+            )
+        if fps != self.fps:
+            raise InputError(
+                f"episode {name!r} runs at {fps} fps but the dataset {self.root} at {self.fps} "
+                "(meta/flowkit/dataset.json: fps); resample it or write it to a new dataset root"
+            )
+
+    def commit(self) -> None:
+        """Finalize LeRobot's writers, mark the staging folder complete and swap it in."""
+        backend.finalize(self.dataset)
+        self.dataset = None
+        images = self.staging / "images"
+        if images.is_dir():
+            shutil.rmtree(images)
+        (self.staging / COMPLETE_MARKER).write_text("complete\n")
+        _fsync_tree_dir(self.staging)
+        previous = previous_path(self.root)
+        if self.root.exists():
+            os.rename(self.root, previous)
+        os.rename(self.staging, self.root)
+        _fsync_dir(self.root.parent)
+        if previous.exists():
+            shutil.rmtree(previous)
+        (self.root / COMPLETE_MARKER).unlink(missing_ok=True)
+        log.info("committed %d episode(s) to %s", self.num_added, self.root)
+
+    def salvage(self) -> None:
+        """After a failure: keep the episodes this session already saved, drop the partial one."""
+        try:
+            if self.dataset is not None and self.num_added > 0:
+                clear = getattr(self.dataset, "clear_episode_buffer", None)
+                if callable(clear):
+                    clear(delete_images=False)
+                self.commit()
+                return
+        except Exception:  # the original error matters more; fall back to discarding
+            log.exception("could not keep the episodes written before the failure")
+        self.dataset = None
+        if self.staging.exists():
+            shutil.rmtree(self.staging)
+
+
+def backend_save_kwargs(dataset: Any, *, parallel_encoding: bool) -> dict[str, Any]:
+    """``save_episode`` keyword arguments the installed LeRobot accepts."""
+    import inspect
+
+    params = inspect.signature(dataset.save_episode).parameters
+    return {"parallel_encoding": parallel_encoding} if "parallel_encoding" in params else {}
+
+
+def _check_vcodec(vcodec: str) -> None:
+    try:
+        from lerobot.datasets.video_utils import VALID_VIDEO_CODECS
+    except ImportError:  # other LeRobot layouts: let LeRobot itself complain
+        return
+    if vcodec not in VALID_VIDEO_CODECS:
+        raise ConfigError(
+            f"DatasetWriterConfig.vcodec {vcodec!r} is not one of LeRobot's codecs {sorted(VALID_VIDEO_CODECS)}"
+        )
+
+
+def _chain_first(first: Any, rest: Iterator[Any]) -> Iterator[Any]:
+    yield first
+    yield from rest
+
+
+def _check_pair(name: str, t: int, pair: Any, image_hw: tuple[int, int] | None) -> tuple[int, int]:
+    try:
+        left, right = pair
+    except (TypeError, ValueError) as exc:
+        raise InputError(
+            f"episode {name!r}, frame {t}: frames must yield (left_rgb, right_rgb) pairs"
+        ) from exc
+    for side, img in (("left", left), ("right", right)):
+        if not isinstance(img, np.ndarray) or img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] != 3:
+            desc = f"{img.dtype} {img.shape}" if isinstance(img, np.ndarray) else type(img).__name__
+            raise InputError(
+                f"episode {name!r}, frame {t}: {side} image is {desc}, expected (H, W, 3) uint8 RGB"
+            )
+    if left.shape != right.shape:
+        raise InputError(
+            f"episode {name!r}, frame {t}: left image is {left.shape} but right is {right.shape}; "
+            "rectified pairs must share one size"
+        )
+    hw = (int(left.shape[0]), int(left.shape[1]))
+    if image_hw is not None and hw != image_hw:
+        raise InputError(f"episode {name!r}, frame {t}: image size {hw} differs from frame 0's {image_hw}")
+    return hw
+
+
+def _jsonable(value: Any, name: str, field: str) -> Any:
+    """``value`` with numpy scalars/arrays turned into plain JSON types; InputError if impossible."""
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v, name, field) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v, name, field) for v in value]
+    if isinstance(value, np.ndarray):
+        return _jsonable(value.tolist(), name, field)
+    if isinstance(value, np.generic):
+        return _jsonable(value.item(), name, field)
+    if isinstance(value, Path):
+        return str(value)
+    if isinstance(value, float) and not np.isfinite(value):
+        return None
+    if value is None or isinstance(value, (bool, int, float, str)):
+        return value
+    raise InputError(
+        f"episode {name!r}: EpisodeArrays.{field} holds a {type(value).__name__}, which is not JSON-able; "
+        "pass plain dicts, lists, numbers and strings"
+    )
+
+
+def _clone(root: Path, staging: Path) -> None:
+    """Copy ``root`` to ``staging``: hard links for data/ and videos/, real copies for the rest."""
+
+    def link_or_copy(src: str, dst: str) -> str:
+        if Path(src).relative_to(root).parts[0] in _IMMUTABLE_DIRS:
+            try:
+                os.link(src, dst)
+                return dst
+            except OSError:
+                pass
+        return shutil.copy2(src, dst)
+
+    shutil.copytree(root, staging, copy_function=link_or_copy, ignore=shutil.ignore_patterns(COMPLETE_MARKER))
+
+
+def _fsync_dir(path: Path) -> None:
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def _fsync_tree_dir(path: Path) -> None:
+    """fsync the staging folder's files that LeRobot wrote this commit (meta/ and the newest files)."""
+    for sub in path.rglob("*"):
+        if sub.is_file() and sub.stat().st_nlink == 1:
+            try:
+                fd = os.open(sub, os.O_RDONLY)
+                os.fsync(fd)
+                os.close(fd)
+            except OSError:
+                pass
+    _fsync_dir(path)
+
+
+@contextmanager
+def _exclusive_lock(root: Path) -> Iterator[None]:
+    lock_path = root.with_name(root.name + LOCK_SUFFIX)
+    lock_path.parent.mkdir(parents=True, exist_ok=True)
+    with open(lock_path, "w") as fh:  # flock is released by the kernel even on SIGKILL
+        try:
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as exc:
+            raise LockError(
+                f"{root}: another flowkit process is writing this dataset (lock {lock_path}); wait for it to finish"
+            ) from exc
+        yield
