@@ -1,0 +1,105 @@
+"""record(): one tiny episode on disk, every file with the documented shapes; prompts inside the image."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from flowkit.calib.stereo import StereoCalibration
+from flowkit.errors import ConfigError
+from flowkit.sim.record import RecordConfig, record
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    out = tmp_path_factory.mktemp("videos")
+    cfg = RecordConfig(task="needle_handover", robot="dvrk", episodes=1, out=out, seed=7,
+                       resolution=(160, 120), max_frames=4)
+    return cfg, record(cfg)
+
+
+def test_record_writes_every_file_with_shapes(recorded):
+    _cfg, results = recorded
+    assert len(results) == 1
+    r = results[0]
+    ep = r.path
+    assert ep.name == "needle_handover_dvrk_00007"
+    for name in ("left.mp4", "right.mp4", "calibration.json", "meta.json", "prompts.json"):
+        assert (ep / name).stat().st_size > 0, name
+    meta = json.loads((ep / "meta.json").read_text())
+    assert meta["task_name"] == "needle_handover" and meta["seed"] == 7 and meta["num_frames"] == 4
+    assert isinstance(meta["task"], str) and len(meta["task"]) > 20
+    T, H, W = 4, 120, 160
+    gt = ep / "gt"
+    tracks = np.load(gt / "tracks_world_m.npy")
+    M = tracks.shape[1]
+    assert tracks.shape == (T, M, 3) and M > 10
+    assert np.load(gt / "track_visible.npy").shape == (T, M)
+    assert np.load(gt / "contact.npy").shape == (T, M, 2)
+    assert np.load(gt / "jaw_closed.npy").shape == (T, 2)
+    assert np.load(gt / "jaw_points_world_m.npy").shape == (T, 2, 3, 3)
+    assert np.load(gt / "ee_pose_world.npy").shape == (T, 2, 4, 4)
+    assert np.load(gt / "robot_joints.npy").shape == (T, 2, 7)
+    assert np.load(gt / "jaw_angle_rad.npy").shape == (T, 2)
+    masks = np.load(gt / "masks.npz")
+    assert masks["masks_object"].shape == (T, H, W) and masks["masks_object"].dtype == np.uint8
+    assert masks["masks_tools"].shape == (T, H, W) and set(np.unique(masks["masks_tools"])) <= {0, 1, 2}
+    assert masks["depth_left_m"].dtype == np.float16
+    outcome = json.loads((gt / "outcome.json").read_text())
+    assert set(outcome) >= {"success", "reason", "grasp_point_world_m"}
+
+
+def test_calibration_round_trips(recorded):
+    _, results = recorded
+    d = json.loads((results[0].path / "calibration.json").read_text())
+    calib = StereoCalibration.from_dict(d, source="calibration.json")
+    assert calib.image_size == (160, 120)
+    assert calib.baseline_m == pytest.approx(0.005)
+
+
+def test_prompts_lie_on_the_object_in_frame_0(recorded):
+    _, results = recorded
+    ep = results[0].path
+    prompts = json.loads((ep / "prompts.json").read_text())
+    assert prompts["format"] == "flowkit.prompts" and prompts["version"] == 1 and prompts["frame"] == 0
+    mask0 = np.load(ep / "gt" / "masks.npz")["masks_object"][0]
+    pts = prompts["object"]["points"]
+    assert len(pts) >= 3
+    for u, v in pts:
+        assert mask0[v, u] == 1
+    u0, v0, u1, v1 = prompts["object"]["box"]
+    assert 0 <= u0 <= u1 < 160 and 0 <= v0 <= v1 < 120
+    names = [t["name"] for t in prompts["tools"]]
+    assert names == ["psm1", "psm2"]
+    for t in prompts["tools"]:
+        for u, v in t["jaw_tips"] + [t["jaw_base"]]:
+            assert 0 <= u <= 159 and 0 <= v <= 119
+
+
+def test_video_frames_match_resolution(recorded):
+    import av
+
+    _, results = recorded
+    with av.open(str(results[0].path / "left.mp4")) as c:
+        frames = [f.to_ndarray(format="rgb24") for f in c.decode(video=0)]
+    assert len(frames) == 4 and frames[0].shape == (120, 160, 3)
+
+
+def test_record_config_errors_name_the_option():
+    with pytest.raises(ConfigError, match="--workers"):
+        RecordConfig(task="needle_pickup", workers=0)
+    with pytest.raises(ConfigError, match="--resolution"):
+        RecordConfig(task="needle_pickup", resolution=(161, 120))
+
+
+def test_record_mcap_has_image_and_camera_info_topics(tmp_path):
+    from flowkit.io.mcap import list_topics
+
+    res = record(RecordConfig(task="needle_pickup", episodes=1, out=tmp_path, resolution=(160, 120), max_frames=2,
+                              format="mcap"))
+    topics = list_topics(res[0].path / "stereo.mcap")
+    assert topics["/stereo/left/camera_info"] == "sensor_msgs/msg/CameraInfo"
+    assert topics["/stereo/right/image_raw"].startswith("sensor_msgs/msg/")
+    assert not (res[0].path / "left.mp4").exists()
