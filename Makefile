@@ -17,7 +17,7 @@ demo: $(STAMP)
 	@$(BIN)/python examples/demo.py --out $(DEMO)
 
 test: $(STAMP)
-	@$(BIN)/python -m pytest tests -q -p no:cacheprovider
+	@$(BIN)/python -m pytest tests -p no:cacheprovider
 
 lint: $(STAMP)
 	@$(BIN)/ruff check flowkit tests
