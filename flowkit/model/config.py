@@ -1,0 +1,191 @@
+"""Frozen configuration of the contact-flow generator f_theta (Sec. "Contact Flow Generation").
+
+:class:`Config` is the small base shared by :mod:`flowkit.model` and :mod:`flowkit.train`: frozen,
+keyword-only dataclasses validated in ``__post_init__``, convertible to and from plain YAML/JSON values
+(nested configs included) so the resolved config can be saved next to every run and hashed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any, Self
+
+from flowkit.errors import ConfigError
+
+
+@dataclass(frozen=True, kw_only=True)
+class Config:
+    """Base of flowkit's model/train configs: ``to_dict`` / ``from_dict`` round trip, nested configs allowed."""
+
+    def to_dict(self) -> dict[str, Any]:
+        """The config as plain values (tuples become lists, nested configs become dicts)."""
+        return {f.name: _plain(getattr(self, f.name)) for f in dataclasses.fields(self)}
+
+    @classmethod
+    def from_dict(cls, values: Mapping[str, Any] | None, *, where: str = "config") -> Self:
+        """Build from a mapping (e.g. a YAML file); unknown or mistyped fields raise :class:`ConfigError`.
+
+        ``where`` names the source in messages, e.g. ``pipelines/train/cpu_small.yaml: model``.
+        """
+        if values is not None and not isinstance(values, Mapping):
+            raise ConfigError(f"{where}: expected a mapping of fields for {cls.__name__}, got {values!r}")
+        values = dict(values or {})
+        known = {f.name: f for f in dataclasses.fields(cls)}
+        unknown = sorted(set(values) - set(known))
+        if unknown:
+            raise ConfigError(
+                f"{where}: unknown field(s) {unknown} for {cls.__name__}; known fields: {sorted(known)}"
+            )
+        hints = typing.get_type_hints(cls)
+        coerced = {k: _coerce(v, hints.get(k), f"{where}.{k}") for k, v in values.items()}
+        try:
+            return cls(**coerced)
+        except ConfigError:
+            raise
+        except (TypeError, ValueError) as exc:
+            raise ConfigError(f"{where}: {exc}") from exc
+
+    def replace(self, **changes: Any) -> Self:
+        """A copy with ``changes`` applied (validated again)."""
+        return dataclasses.replace(self, **changes)
+
+
+def _plain(v: Any) -> Any:
+    if isinstance(v, Config):
+        return v.to_dict()
+    if isinstance(v, tuple | list):
+        return [_plain(x) for x in v]
+    if isinstance(v, dict):
+        return {str(k): _plain(x) for k, x in v.items()}
+    return v
+
+
+def _coerce(value: Any, hint: Any, where: str) -> Any:
+    """Coerce YAML values to the annotated type (lists to tuples, ints to floats, dicts to configs)."""
+    if hint is None or hint is Any:
+        return value
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        for a in args:
+            if a is type(None):
+                continue
+            try:
+                return _coerce(value, a, where)
+            except ConfigError:
+                continue
+        raise ConfigError(f"{where}: cannot use {value!r} as {hint}")
+    if origin is typing.Literal:
+        if value not in args:
+            raise ConfigError(f"{where}: expected one of {list(args)}, got {value!r}")
+        return value
+    if isinstance(hint, type) and issubclass(hint, Config):
+        if isinstance(value, hint):
+            return value
+        return hint.from_dict(value, where=where)
+    if origin is tuple:
+        if not isinstance(value, list | tuple):
+            raise ConfigError(f"{where}: expected a list, got {value!r}")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_coerce(v, args[0], where) for v in value)
+        if args and len(args) != len(value):
+            raise ConfigError(f"{where}: expected {len(args)} values, got {len(value)}: {value!r}")
+        return tuple(value)
+    if hint is bool:
+        if isinstance(value, bool):
+            return value
+        raise ConfigError(f"{where}: expected true or false, got {value!r}")
+    if hint is int:
+        if isinstance(value, bool) or not isinstance(value, int | float) or float(value) != int(value):
+            raise ConfigError(f"{where}: expected an integer, got {value!r}")
+        return int(value)
+    if hint is float:
+        if isinstance(value, bool) or not isinstance(value, int | float | str):
+            raise ConfigError(f"{where}: expected a number, got {value!r}")
+        try:
+            return float(value)
+        except ValueError:
+            raise ConfigError(f"{where}: expected a number, got {value!r}") from None
+    if hint is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{where}: expected a string, got {value!r}")
+        return value
+    return value
+
+
+def _check(cond: bool, cls: str, name: str, value: Any, fix: str) -> None:
+    if not cond:
+        raise ConfigError(f"{cls}.{name} = {value!r} is invalid: {fix}")
+
+
+@dataclass(frozen=True, kw_only=True)
+class ModelConfig(Config):
+    """Architecture of the contact-flow generator: PointNet++ encoder g_phi (Eq. 5) + DiT velocity v_theta.
+
+    ``num_queries`` (K) is not part of the architecture: any K works. ``horizon`` (H) fixes the in/out
+    projections (4H values per query token).
+    """
+
+    horizon: int = 16
+    """H: future steps predicted per query (the 4H-dim token input/output)."""
+    width: int = 128
+    """C: token width of the velocity transformer and of every encoder feature."""
+    depth: int = 4
+    """Number of DiT blocks (self-attention over queries, cross-attention to z_t, MLP)."""
+    num_heads: int = 4
+    """Attention heads per block; ``width`` must be divisible by it."""
+    mlp_ratio: float = 2.0
+    """Hidden size of each block's MLP, as a multiple of ``width``."""
+    sa_points: tuple[int, ...] = (128, 32)
+    """PointNet++ set-abstraction levels: FPS centres kept at each level."""
+    sa_radii: tuple[float, ...] = (0.01, 0.02)
+    """Ball-query radius of each level, metres in the object frame (surgical objects span a few cm)."""
+    sa_samples: tuple[int, ...] = (16, 16)
+    """Neighbours grouped per centre at each level (ball query, padded with the first hit)."""
+    sa_mlp: tuple[int, ...] = (64, 128)
+    """Output width of each level's shared MLP."""
+    query_knn: int = 3
+    """k of the inverse-distance interpolation giving per-query features z^q_t from P_t."""
+    cloud_tokens: int = 128
+    """Cloud tokens per frame in z_t: 0 keeps all N per-point features (the paper); a positive number
+    keeps that many FPS-selected points of each cloud (faster cross-attention, see docs/model.md)."""
+    euler_steps: int = 10
+    """Default number of fixed Euler steps from tau = 0 to 1 at inference (Eq. 9)."""
+
+    def __post_init__(self) -> None:
+        c = type(self).__name__
+        _check(self.horizon >= 1, c, "horizon", self.horizon, "use at least 1 future step")
+        _check(self.width >= 8, c, "width", self.width, "use a width of at least 8")
+        _check(self.depth >= 1, c, "depth", self.depth, "use at least one DiT block")
+        _check(
+            self.num_heads >= 1 and self.width % self.num_heads == 0, c, "num_heads", self.num_heads,
+            f"width ({self.width}) must be divisible by num_heads",
+        )
+        _check(self.mlp_ratio > 0, c, "mlp_ratio", self.mlp_ratio, "use a positive ratio")
+        n = len(self.sa_points)
+        _check(n >= 1, c, "sa_points", self.sa_points, "give at least one set-abstraction level")
+        for name in ("sa_radii", "sa_samples", "sa_mlp"):
+            v = getattr(self, name)
+            _check(len(v) == n, c, name, v, f"give one value per set-abstraction level ({n}, like sa_points)")
+        _check(all(p >= 1 for p in self.sa_points), c, "sa_points", self.sa_points, "use positive counts")
+        _check(
+            all(a >= b for a, b in zip(self.sa_points, self.sa_points[1:])), c, "sa_points",
+            self.sa_points, "levels must not grow (e.g. 128, 32)",
+        )
+        _check(all(r > 0 for r in self.sa_radii), c, "sa_radii", self.sa_radii, "use positive radii (m)")
+        _check(all(s >= 1 for s in self.sa_samples), c, "sa_samples", self.sa_samples, "use >= 1")
+        _check(all(m >= 1 for m in self.sa_mlp), c, "sa_mlp", self.sa_mlp, "use positive widths")
+        _check(self.query_knn >= 1, c, "query_knn", self.query_knn, "use k >= 1")
+        _check(self.cloud_tokens >= 0, c, "cloud_tokens", self.cloud_tokens, "use 0 (all points) or > 0")
+        _check(self.euler_steps >= 1, c, "euler_steps", self.euler_steps, "use at least one Euler step")
+
+    def build(self):
+        """The :class:`flowkit.model.generator.ContactFlowGenerator` this config describes."""
+        from flowkit.model.generator import ContactFlowGenerator
+
+        return ContactFlowGenerator(self)

@@ -1,0 +1,145 @@
+"""Velocity field v_theta: a DiT with adaLN-Zero over one token per query (Sec. "Network Architectures").
+
+Each query token is ``Linear(flatten(Y^tau_i) (4H)) + z^q_i``. A block applies, each with its own
+adaLN-Zero shift/scale/gate from the tau embedding: self-attention across the K query tokens,
+cross-attention from the query tokens to the conditioning tokens z_t, and an MLP. Cross-attention (rather
+than joint attention over queries and z_t) keeps the cost linear in the number of cloud tokens and lets
+the keys/values of z_t be computed once per observation and reused by every Euler step (Eq. 9).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from flowkit.model.config import ModelConfig
+from flowkit.model.encoder import Conditioning
+
+KVCache = list[tuple[Tensor, Tensor]]
+
+
+def timestep_embedding(tau: Tensor, dim: int, max_period: float = 10000.0) -> Tensor:
+    """Sinusoidal embedding of flow-matching time: tau (B,) in [0, 1] -> (B, dim).
+
+    tau is scaled by 1000 so the frequencies match DiT's integer-timestep embedding.
+    """
+    half = dim // 2
+    freqs = torch.exp(-math.log(max_period) * torch.arange(half, dtype=torch.float32, device=tau.device) / half)
+    args = (tau.float() * 1000.0)[:, None] * freqs[None]
+    emb = torch.cat([torch.cos(args), torch.sin(args)], dim=-1)
+    if dim % 2:
+        emb = torch.cat([emb, torch.zeros_like(emb[:, :1])], dim=-1)
+    return emb
+
+
+def _modulate(x: Tensor, shift: Tensor, scale: Tensor) -> Tensor:
+    return x * (1 + scale.unsqueeze(1)) + shift.unsqueeze(1)
+
+
+class Attention(nn.Module):
+    """Multi-head attention with fused ``F.scaled_dot_product_attention``; keys/values may be precomputed."""
+
+    def __init__(self, width: int, num_heads: int, cross: bool):
+        super().__init__()
+        self.h = num_heads
+        self.cross = cross
+        if cross:
+            self.q = nn.Linear(width, width)
+            self.kv = nn.Linear(width, 2 * width)
+        else:
+            self.qkv = nn.Linear(width, 3 * width)
+        self.out = nn.Linear(width, width)
+
+    def _split(self, x: Tensor) -> Tensor:  # (B, T, C) -> (B, h, T, C/h)
+        b, t, c = x.shape
+        return x.view(b, t, self.h, c // self.h).transpose(1, 2)
+
+    def key_values(self, context: Tensor) -> tuple[Tensor, Tensor]:
+        """Cross-attention keys and values of the conditioning tokens: (B, T, C) -> 2 x (B, h, T, C/h)."""
+        k, v = self.kv(context).chunk(2, dim=-1)
+        return self._split(k), self._split(v)
+
+    def forward(self, x: Tensor, kv: tuple[Tensor, Tensor] | None = None) -> Tensor:
+        """x (B, K, C) -> (B, K, C); ``kv`` from :meth:`key_values` for cross-attention."""
+        b, k_len, c = x.shape
+        if self.cross:
+            assert kv is not None
+            q, (k, v) = self._split(self.q(x)), kv
+        else:
+            q, k, v = (self._split(t) for t in self.qkv(x).chunk(3, dim=-1))
+        y = F.scaled_dot_product_attention(q, k, v)
+        return self.out(y.transpose(1, 2).reshape(b, k_len, c))
+
+
+class DiTBlock(nn.Module):
+    """Self-attention over queries, cross-attention to z_t and an MLP, each gated by adaLN-Zero on tau."""
+
+    def __init__(self, width: int, num_heads: int, mlp_ratio: float):
+        super().__init__()
+        self.norm1 = nn.LayerNorm(width, elementwise_affine=False, eps=1e-6)
+        self.self_attn = Attention(width, num_heads, cross=False)
+        self.norm2 = nn.LayerNorm(width, elementwise_affine=False, eps=1e-6)
+        self.cross_attn = Attention(width, num_heads, cross=True)
+        self.norm3 = nn.LayerNorm(width, elementwise_affine=False, eps=1e-6)
+        hidden = int(width * mlp_ratio)
+        self.mlp = nn.Sequential(nn.Linear(width, hidden), nn.GELU(approximate="tanh"), nn.Linear(hidden, width))
+        # adaLN-Zero: the modulation starts at zero so every block starts as the identity.
+        self.ada = nn.Sequential(nn.SiLU(), nn.Linear(width, 9 * width))
+        nn.init.zeros_(self.ada[1].weight)
+        nn.init.zeros_(self.ada[1].bias)
+
+    def forward(self, x: Tensor, t_emb: Tensor, kv: tuple[Tensor, Tensor]) -> Tensor:
+        """x (B, K, C), t_emb (B, C), kv cross-attention keys/values -> (B, K, C)."""
+        s1, b1, g1, s2, b2, g2, s3, b3, g3 = self.ada(t_emb).chunk(9, dim=-1)
+        x = x + g1.unsqueeze(1) * self.self_attn(_modulate(self.norm1(x), b1, s1))
+        x = x + g2.unsqueeze(1) * self.cross_attn(_modulate(self.norm2(x), b2, s2), kv)
+        x = x + g3.unsqueeze(1) * self.mlp(_modulate(self.norm3(x), b3, s3))
+        return x
+
+
+class VelocityField(nn.Module):
+    """v_theta(Y^tau, tau, z_t): standardized noisy horizon (B, K, H, 4) -> velocity (B, K, H, 4) (Eq. 8)."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        c, h = cfg.width, cfg.horizon
+        self.horizon = h
+        self.in_proj = nn.Linear(4 * h, c)
+        self.t_mlp = nn.Sequential(nn.Linear(c, c), nn.SiLU(), nn.Linear(c, c))
+        self.blocks = nn.ModuleList(DiTBlock(c, cfg.num_heads, cfg.mlp_ratio) for _ in range(cfg.depth))
+        self.final_norm = nn.LayerNorm(c, elementwise_affine=False, eps=1e-6)
+        self.final_ada = nn.Sequential(nn.SiLU(), nn.Linear(c, 2 * c))
+        self.head = nn.Linear(c, 4 * h)
+        for m in (self.final_ada[1], self.head):
+            nn.init.zeros_(m.weight)
+            nn.init.zeros_(m.bias)
+
+    def key_values(self, cond: Conditioning) -> KVCache:
+        """Per-block cross-attention keys/values of z_t, computed once per observation."""
+        return [blk.cross_attn.key_values(cond.tokens) for blk in self.blocks]
+
+    def forward(self, y_tau: Tensor, tau: Tensor, cond: Conditioning, kv: KVCache | None = None) -> Tensor:
+        """Velocity at flow time tau.
+
+        Args:
+            y_tau: (B, K, H, 4) the standardized noisy contact flow Y^tau (Eq. 7).
+            tau: (B,) flow-matching time in [0, 1].
+            cond: z_t from :class:`flowkit.model.encoder.ObservationEncoder`.
+            kv: optional cache from :meth:`key_values` (same ``cond``).
+
+        Returns:
+            (B, K, H, 4) predicted velocity in standardized flow-contact space.
+        """
+        b, k, h, ch = y_tau.shape
+        if kv is None:
+            kv = self.key_values(cond)
+        x = self.in_proj(y_tau.reshape(b, k, h * ch)) + cond.query_features
+        t_emb = self.t_mlp(timestep_embedding(tau, x.shape[-1]).to(x.dtype))
+        for blk, blk_kv in zip(self.blocks, kv):
+            x = blk(x, t_emb, blk_kv)
+        shift, scale = self.final_ada(t_emb).chunk(2, dim=-1)
+        out = self.head(_modulate(self.final_norm(x), shift, scale))
+        return out.view(b, k, h, ch)

@@ -1,0 +1,187 @@
+"""PointNet++ in plain PyTorch (Qi et al., 2017): the shared backbone of the observation encoder g_phi.
+
+Farthest point sampling, ball query, grouping, shared MLPs with max pooling (set abstraction) and
+inverse-distance feature propagation back to every input point. No custom CUDA ops: everything is batched
+tensor code, so it runs on the CPU and under DDP unchanged.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+
+def farthest_point_sample(points: Tensor, m: int) -> Tensor:
+    """Indices of ``m`` farthest-point samples.
+
+    Args:
+        points: (B, N, 3) positions.
+        m: samples to keep (``m <= N``).
+
+    Returns:
+        (B, m) int64 indices into N. Deterministic: starts from point 0 of every cloud.
+    """
+    b, n, _ = points.shape
+    if m > n:
+        raise ValueError(f"farthest_point_sample: cannot pick {m} samples from {n} points")
+    idx = torch.zeros(b, m, dtype=torch.long, device=points.device)
+    dist = torch.full((b, n), float("inf"), dtype=points.dtype, device=points.device)
+    farthest = torch.zeros(b, dtype=torch.long, device=points.device)
+    batch = torch.arange(b, device=points.device)
+    for i in range(m):
+        idx[:, i] = farthest
+        centre = points[batch, farthest].unsqueeze(1)  # (B, 1, 3)
+        dist = torch.minimum(dist, ((points - centre) ** 2).sum(-1))
+        farthest = dist.argmax(-1)
+    return idx
+
+
+def gather_points(x: Tensor, idx: Tensor) -> Tensor:
+    """``x[b, idx[b, ...]]``: x (B, N, C), idx (B, *S) -> (B, *S, C)."""
+    b = x.shape[0]
+    flat = idx.reshape(b, -1)
+    out = torch.gather(x, 1, flat.unsqueeze(-1).expand(-1, -1, x.shape[-1]))
+    return out.reshape(*idx.shape, x.shape[-1])
+
+
+def ball_query(points: Tensor, centres: Tensor, radius: float, k: int) -> Tensor:
+    """Up to ``k`` neighbours of each centre within ``radius``, padded with the nearest neighbour.
+
+    Args:
+        points: (B, N, 3); centres: (B, M, 3); radius in the points' unit; k neighbours.
+
+    Returns:
+        (B, M, k) int64 indices into N. A centre with no point inside the ball gets its nearest point
+        repeated (so a sparse region never reads garbage).
+    """
+    d2 = torch.cdist(centres, points).square()  # (B, M, N)
+    n = points.shape[1]
+    k_eff = min(k, n)
+    # The k nearest candidates, then out-of-ball ones replaced by the nearest (always index 0 here).
+    d_near, i_near = torch.topk(d2, k_eff, dim=-1, largest=False)  # sorted ascending
+    outside = d_near > radius * radius
+    i_near = torch.where(outside, i_near[..., :1].expand_as(i_near), i_near)
+    if k_eff < k:
+        i_near = torch.cat([i_near, i_near[..., :1].expand(-1, -1, k - k_eff)], dim=-1)
+    return i_near
+
+
+def three_nn_interpolate(
+    xyz_target: Tensor, xyz_source: Tensor, feat_source: Tensor, k: int = 3, eps: float = 1e-8
+) -> Tensor:
+    """Inverse-distance interpolation of source features at target positions from ``k`` nearest sources.
+
+    Args:
+        xyz_target: (B, M, 3); xyz_source: (B, S, 3); feat_source: (B, S, C); k neighbours.
+
+    Returns:
+        (B, M, C) interpolated features.
+    """
+    k = min(k, xyz_source.shape[1])
+    d2 = torch.cdist(xyz_target, xyz_source).square()
+    d_near, i_near = torch.topk(d2, k, dim=-1, largest=False)  # (B, M, k)
+    w = 1.0 / (d_near + eps)
+    w = w / w.sum(-1, keepdim=True)
+    neigh = gather_points(feat_source, i_near)  # (B, M, k, C)
+    return (w.unsqueeze(-1) * neigh).sum(-2)
+
+
+class SharedMLP(nn.Sequential):
+    """Per-point MLP (Linear + LayerNorm + GELU) applied on the last axis."""
+
+    def __init__(self, dims: list[int]):
+        layers: list[nn.Module] = []
+        for a, b in zip(dims[:-1], dims[1:]):
+            layers += [nn.Linear(a, b), nn.LayerNorm(b), nn.GELU()]
+        super().__init__(*layers)
+
+
+class SetAbstraction(nn.Module):
+    """One PointNet++ set-abstraction level: FPS centres, ball-query groups, shared MLP, max pool."""
+
+    def __init__(self, npoint: int, radius: float, nsample: int, in_dim: int, out_dim: int):
+        super().__init__()
+        self.npoint, self.radius, self.nsample = npoint, radius, nsample
+        self.mlp = SharedMLP([in_dim + 3, out_dim, out_dim])
+
+    def forward(self, xyz: Tensor, feat: Tensor | None) -> tuple[Tensor, Tensor, Tensor]:
+        """xyz (B, N, 3), feat (B, N, C_in) or None -> centres (B, M, 3), features (B, M, C_out), idx (B, M)."""
+        m = min(self.npoint, xyz.shape[1])
+        centre_idx = farthest_point_sample(xyz, m)
+        centres = gather_points(xyz, centre_idx)
+        group_idx = ball_query(xyz, centres, self.radius, self.nsample)  # (B, M, S)
+        # Relative offsets in units of the radius keep the MLP input O(1) at any object scale.
+        rel = (gather_points(xyz, group_idx) - centres.unsqueeze(2)) / self.radius
+        grouped = rel if feat is None else torch.cat([rel, gather_points(feat, group_idx)], dim=-1)
+        return centres, self.mlp(grouped).amax(dim=2), centre_idx
+
+
+class FeaturePropagation(nn.Module):
+    """PointNet++ feature propagation: interpolate coarse features to finer points, fuse the skip features."""
+
+    def __init__(self, coarse_dim: int, skip_dim: int, out_dim: int):
+        super().__init__()
+        self.mlp = SharedMLP([coarse_dim + skip_dim, out_dim])
+
+    def forward(self, xyz_fine: Tensor, xyz_coarse: Tensor, feat_coarse: Tensor, skip: Tensor) -> Tensor:
+        """(B, Nf, 3), (B, Nc, 3), (B, Nc, Cc), skip (B, Nf, Cs) -> (B, Nf, C_out)."""
+        up = three_nn_interpolate(xyz_fine, xyz_coarse, feat_coarse)
+        return self.mlp(torch.cat([up, skip], dim=-1))
+
+
+class PointNet2Backbone(nn.Module):
+    """Set abstraction down to ``sa_points[-1]`` centres, then feature propagation back to every point.
+
+    ``forward(xyz (B, N, 3)) -> (B, N, width)`` per-point features z^pc. The FPS indices of the first
+    level are returned as well so callers can keep a downsampled token set without another FPS.
+    """
+
+    def __init__(
+        self,
+        sa_points: tuple[int, ...],
+        sa_radii: tuple[float, ...],
+        sa_samples: tuple[int, ...],
+        sa_mlp: tuple[int, ...],
+        width: int,
+    ):
+        super().__init__()
+        self.point_embed = SharedMLP([3, sa_mlp[0] // 2])
+        dims = [sa_mlp[0] // 2, *sa_mlp]
+        self.sa = nn.ModuleList(
+            SetAbstraction(p, r, s, dims[i], dims[i + 1])
+            for i, (p, r, s) in enumerate(zip(sa_points, sa_radii, sa_samples))
+        )
+        self.fp = nn.ModuleList()
+        for i in reversed(range(len(sa_points))):
+            coarse = dims[i + 1] if i == len(sa_points) - 1 else width
+            self.fp.append(FeaturePropagation(coarse, dims[i], width))
+        self.scale = float(sa_radii[-1]) * 4.0
+
+    def forward(self, xyz: Tensor) -> tuple[Tensor, Tensor]:
+        """xyz (B, N, 3) metres -> (features (B, N, width), first-level FPS indices (B, M1))."""
+        feats = [self.point_embed(xyz / self.scale)]
+        xyzs = [xyz]
+        first_idx: Tensor | None = None
+        for sa in self.sa:
+            c, f, idx = sa(xyzs[-1], feats[-1])
+            if first_idx is None:
+                first_idx = idx
+            xyzs.append(c)
+            feats.append(f)
+        x = feats[-1]
+        for j, fp in enumerate(self.fp):
+            i = len(self.sa) - 1 - j  # finer level index
+            x = fp(xyzs[i], xyzs[i + 1], x, feats[i])
+        assert first_idx is not None
+        return x, first_idx
+
+
+__all__ = [
+    "FeaturePropagation",
+    "PointNet2Backbone",
+    "SetAbstraction",
+    "ball_query",
+    "farthest_point_sample",
+    "gather_points",
+    "three_nn_interpolate",
+]

@@ -1,0 +1,106 @@
+"""Predictor facade over a trained contact-flow generator (SAM2/CoTracker-style).
+
+>>> pred = Predictor.from_checkpoint("runs/cpu_small")
+>>> flow, contact = pred.predict(cloud_prev, cloud_now, queries)   # (K, H, 3) m, (K, H)
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from flowkit.errors import InputError
+from flowkit.model.checkpoint import load_generator
+from flowkit.model.generator import ContactFlowGenerator
+
+
+def _as_tensor(x: np.ndarray | torch.Tensor, name: str) -> torch.Tensor:
+    t = torch.as_tensor(np.asarray(x) if not isinstance(x, torch.Tensor) else x)
+    if not t.is_floating_point():
+        t = t.float()
+    if t.ndim not in (2, 3) or t.shape[-1] != 3:
+        raise InputError(f"predict: {name} must be (N, 3) or (B, N, 3) metres in the object frame, got {tuple(t.shape)}")
+    if t.shape[-2] == 0:
+        raise InputError(f"predict: {name} is empty ({tuple(t.shape)}); give at least one point")
+    if not torch.isfinite(t).all():
+        raise InputError(f"predict: {name} contains NaN or inf; drop invalid points before predicting")
+    return t.float()
+
+
+class Predictor:
+    """Generates contact flow for query points from two consecutive object clouds (Eqs. 5, 9)."""
+
+    def __init__(self, model: ContactFlowGenerator, device: str | torch.device = "cpu"):
+        self.device = torch.device(device)
+        self.model = model.to(self.device).eval()
+
+    @classmethod
+    def from_checkpoint(cls, path: str | Path, device: str | torch.device = "cpu", *, use_ema: bool = True) -> Predictor:
+        """Load a run folder (``runs/NAME``, newest checkpoint) or a step folder; EMA weights by default."""
+        return cls(load_generator(path, use_ema=use_ema, device=device), device)
+
+    @property
+    def horizon(self) -> int:
+        """H, the future steps predicted per query."""
+        return self.model.cfg.horizon
+
+    @torch.inference_mode()
+    def predict(
+        self,
+        cloud_prev: np.ndarray | torch.Tensor,
+        cloud_now: np.ndarray | torch.Tensor,
+        queries: np.ndarray | torch.Tensor,
+        *,
+        steps: int | None = None,
+        seed: int | None = None,
+        noise: np.ndarray | torch.Tensor | None = None,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Contact flow for ``queries`` (Eq. 9: z_t once, fixed-step Euler, standardization inverted).
+
+        Args:
+            cloud_prev: (N, 3) or (B, N, 3) P_{t-1}, metres, object frame.
+            cloud_now: (N, 3) or (B, N, 3) P_t, same shape as ``cloud_prev``.
+            queries: (K, 3) or (B, K, 3) Q_t, metres, object frame; (K, 3) is shared across a batch.
+            steps: Euler steps (default: the checkpoint's ``euler_steps``).
+            seed: seeds the starting noise for reproducible samples (default: torch's global RNG).
+            noise: (B?, K, H, 4) explicit starting noise, overrides ``seed``.
+
+        Returns:
+            flow (B?, K, H, 3) float32 displacements q_{t+h} - q_t in metres, object frame, and contact
+            (B?, K, H) float32 in [0, 1]; the batch axis only when an input had one.
+        """
+        prev, now, q = (_as_tensor(x, n) for x, n in ((cloud_prev, "cloud_prev"), (cloud_now, "cloud_now"), (queries, "queries")))
+        if prev.shape != now.shape:
+            raise InputError(f"predict: cloud_prev {tuple(prev.shape)} and cloud_now {tuple(now.shape)} must have the same shape")
+        batched = prev.ndim == 3 or q.ndim == 3
+        if prev.ndim == 2:
+            prev, now = prev[None], now[None]
+        if q.ndim == 2:
+            q = q[None].expand(prev.shape[0], -1, -1)
+        if prev.shape[0] != q.shape[0]:
+            if prev.shape[0] == 1:
+                prev, now = prev.expand(q.shape[0], -1, -1), now.expand(q.shape[0], -1, -1)
+            else:
+                raise InputError(f"predict: clouds have batch {prev.shape[0]} but queries have batch {q.shape[0]}")
+        b, k = q.shape[:2]
+        shape = (b, k, self.horizon, 4)
+        start: torch.Tensor | None = None
+        if noise is not None:
+            start = torch.as_tensor(np.asarray(noise) if not isinstance(noise, torch.Tensor) else noise).float()
+            if start.ndim == 3:
+                start = start[None]
+            if tuple(start.shape) != shape:
+                raise InputError(f"predict: noise must be {shape} (B, K, H, 4), got {tuple(start.shape)}")
+        elif seed is not None:
+            g = torch.Generator(device="cpu").manual_seed(int(seed))
+            start = torch.randn(shape, generator=g)
+        dev = self.device
+        flow, contact = self.model.sample(
+            prev.to(dev), now.to(dev), q.to(dev), steps=steps, noise=None if start is None else start.to(dev)
+        )
+        flow_np, contact_np = flow.float().cpu().numpy(), contact.float().cpu().numpy()
+        if not batched:
+            return flow_np[0], contact_np[0]
+        return flow_np, contact_np

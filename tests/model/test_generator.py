@@ -1,0 +1,123 @@
+"""Shapes, masks of z_t, adaLN-Zero start, equivariance and sampling of the generator."""
+
+import pytest
+import torch
+
+from flowkit.errors import ConfigError
+from flowkit.model import ModelConfig, Normalization
+from flowkit.model.generator import ContactFlowGenerator
+from flowkit.train.synthetic import tiny_model_config
+
+B, N, K, H = 2, 64, 8, 4
+
+
+def _inputs(seed=0):
+    g = torch.Generator().manual_seed(seed)
+    prev = torch.randn(B, N, 3, generator=g) * 0.02
+    now = prev + 0.001
+    q = torch.randn(B, K, 3, generator=g) * 0.02
+    return prev, now, q
+
+
+def _randomize(model, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for p in model.parameters():
+            p.copy_(torch.randn(p.shape, generator=g) * 0.1)
+    return model
+
+
+def test_conditioning_token_count_full_and_downsampled():
+    prev, now, q = _inputs()
+    full = ContactFlowGenerator(tiny_model_config(cloud_tokens=0)).encode(prev, now, q)
+    assert full.tokens.shape == (B, 2 * N + K, 32)
+    assert full.query_features.shape == (B, K, 32)
+    down = ContactFlowGenerator(tiny_model_config(cloud_tokens=16)).encode(prev, now, q)
+    assert down.tokens.shape == (B, 2 * 16 + K, 32)
+
+
+def test_velocity_shape_and_adaln_zero_start():
+    m = ContactFlowGenerator(tiny_model_config())
+    prev, now, q = _inputs()
+    v = m(prev, now, q, torch.randn(B, K, H, 4), torch.rand(B))
+    assert v.shape == (B, K, H, 4)
+    assert torch.count_nonzero(v) == 0  # zero-initialised head and modulation: v starts at 0
+
+
+def test_velocity_is_permutation_equivariant_over_queries():
+    m = _randomize(ContactFlowGenerator(tiny_model_config())).eval()
+    prev, now, q = _inputs()
+    y, tau = torch.randn(B, K, H, 4), torch.rand(B)
+    perm = torch.randperm(K)
+    v = m(prev, now, q, y, tau)
+    v_perm = m(prev, now, q[:, perm], y[:, perm], tau)
+    assert torch.allclose(v[:, perm], v_perm, atol=1e-4)
+    assert v.abs().mean() > 1e-3  # not trivially zero
+
+
+def test_velocity_depends_on_tau_and_on_the_previous_cloud():
+    m = _randomize(ContactFlowGenerator(tiny_model_config())).eval()
+    prev, now, q = _inputs()
+    y = torch.randn(B, K, H, 4)
+    v0 = m(prev, now, q, y, torch.zeros(B))
+    assert not torch.allclose(v0, m(prev, now, q, y, torch.ones(B)))
+    assert not torch.allclose(v0, m(prev + 0.01, now, q, y, torch.zeros(B)))
+
+
+def test_sample_inverts_standardization_and_clips_contact():
+    norm = Normalization(mean=(0.001, -0.002, 0.003, 0.5), std=(0.002, 0.003, 0.004, 10.0))
+    m = ContactFlowGenerator(tiny_model_config(), norm).eval()
+    prev, now, q = _inputs()
+    noise = torch.randn(B, K, H, 4)
+    with torch.inference_mode():
+        flow, contact = m.sample(prev, now, q, noise=noise, steps=3)
+    assert flow.shape == (B, K, H, 3) and contact.shape == (B, K, H)
+    # zero velocity at init: the sample is the noise, unstandardized
+    expect = noise[..., :3] * torch.tensor(norm.std[:3]) + torch.tensor(norm.mean[:3])
+    assert torch.allclose(flow, expect, atol=1e-6)
+    assert contact.min() >= 0 and contact.max() <= 1
+    assert (contact == 0).any() and (contact == 1).any()  # std 10 pushes values outside [0, 1]: clipped
+
+
+def test_sample_is_deterministic_given_noise():
+    m = _randomize(ContactFlowGenerator(tiny_model_config())).eval()
+    prev, now, q = _inputs()
+    noise = torch.randn(B, K, H, 4)
+    with torch.inference_mode():
+        a = m.sample(prev, now, q, noise=noise)
+        b = m.sample(prev, now, q, noise=noise)
+        c = m.sample(prev, now, q, noise=noise + 1)
+    assert torch.equal(a[0], b[0]) and not torch.equal(a[0], c[0])
+
+
+def test_euler_steps_integrate_a_constant_velocity_exactly():
+    m = ContactFlowGenerator(tiny_model_config()).eval()
+    with torch.no_grad():
+        m.velocity.head.bias.fill_(0.5)  # v == 0.5 everywhere: Y^1 = Y^0 + 0.5
+    prev, now, q = _inputs()
+    noise = torch.zeros(B, K, H, 4)
+    with torch.inference_mode():
+        flow, contact = m.sample(prev, now, q, noise=noise, steps=7)
+    assert torch.allclose(flow, torch.full_like(flow, 0.5), atol=1e-5)
+    assert torch.allclose(contact, torch.full_like(contact, 0.5), atol=1e-5)
+
+
+@pytest.mark.parametrize(
+    "changes, field",
+    [
+        ({"width": 30, "num_heads": 4}, "num_heads"),
+        ({"sa_radii": (0.01,)}, "sa_radii"),
+        ({"sa_points": (8, 32), "sa_samples": (4, 4), "sa_mlp": (8, 8), "sa_radii": (0.1, 0.1)}, "sa_points"),
+        ({"euler_steps": 0}, "euler_steps"),
+    ],
+)
+def test_model_config_errors_name_the_field(changes, field):
+    with pytest.raises(ConfigError, match=field):
+        ModelConfig(**changes)
+
+
+def test_model_config_round_trip_and_unknown_fields():
+    cfg = tiny_model_config(cloud_tokens=16)
+    assert ModelConfig.from_dict(cfg.to_dict()) == cfg
+    with pytest.raises(ConfigError, match="widht"):
+        ModelConfig.from_dict({"widht": 3}, where="x.yaml: model")
