@@ -1,8 +1,8 @@
 """`make demo`: record a small stereo sample, extract it, summarise it, and write a rerun recording.
 
-The sample is recorded on the fly by flowkit's pybullet simulator when it is available (a short
-`needle_pickup` demonstration at 320x240), else synthesised (a textured slanted plane with known
-disparity). Everything lands under --out (default demo-output/).
+The sample is recorded on the fly by flowkit's pybullet simulator (a short `needle_pickup`
+demonstration at 320x240, with its calibration and frame-0 prompts). Everything lands under --out
+(default demo-output/).
 """
 
 from __future__ import annotations
@@ -21,26 +21,10 @@ def make_sample(videos: Path) -> str:
     """Write the sample episode(s) into ``videos``; returns a description."""
     if any(videos.glob("*/calibration.json")):
         return "existing sample"
-    try:
-        from flowkit.sim.record import RecordConfig, record  # the simulator (optional at this point)
-    except ImportError:
-        record = None
-    if record is not None:
-        cfg = RecordConfig(task="needle_pickup", robot="dvrk", episodes=1, out=videos, seed=0,
-                           resolution=(320, 240))
-        record(cfg)
-        return "simulated needle_pickup demonstration (dvrk, 320x240)"
-    from flowkit.io.writers import write_video_pair
-    from flowkit.testing.synthetic import SyntheticStereoSpec, calibration_dict, render_frames
-    import json
+    from flowkit.sim.record import RecordConfig, record
 
-    spec = SyntheticStereoSpec(width=320, height=240, num_frames=30, fps=15.0, fx_px=280.0,
-                               disparity_px=20.0, slope_u=0.02)
-    frames = render_frames(spec)
-    d = videos / "synthetic_plane"
-    write_video_pair(d, [f[0] for f in frames], [f[1] for f in frames], spec.fps)
-    (d / "calibration.json").write_text(json.dumps(calibration_dict(spec), indent=1))
-    return "synthetic textured plane (320x240, 30 frames)"
+    record(RecordConfig(task="needle_pickup", robot="dvrk", episodes=1, out=videos, seed=0, resolution=(320, 240)))
+    return "simulated needle_pickup demonstration (dvrk, 320x240)"
 
 
 def main() -> int:
