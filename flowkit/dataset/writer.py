@@ -39,6 +39,7 @@ from flowkit.dataset.meta import (
 )
 from flowkit.dataset.targets import contact_flow_targets, episode_quality
 from flowkit.errors import ConfigError, InputError, LockError
+from flowkit.etl.cache import fsync_dir
 
 log = logging.getLogger(__name__)
 
@@ -419,7 +420,7 @@ class _StagedSession:
         if self.root.exists():
             os.rename(self.root, previous)
         os.rename(self.staging, self.root)
-        _fsync_dir(self.root.parent)
+        fsync_dir(self.root.parent)
         if previous.exists():
             shutil.rmtree(previous)
         (self.root / COMPLETE_MARKER).unlink(missing_ok=True)
@@ -526,19 +527,6 @@ def _clone(root: Path, staging: Path) -> None:
     shutil.copytree(root, staging, copy_function=link_or_copy, ignore=shutil.ignore_patterns(COMPLETE_MARKER))
 
 
-def _fsync_dir(path: Path) -> None:
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
 def _fsync_tree_dir(path: Path) -> None:
     """fsync the staging folder's files that LeRobot wrote this commit (meta/ and the newest files)."""
     for sub in path.rglob("*"):
@@ -549,7 +537,7 @@ def _fsync_tree_dir(path: Path) -> None:
                 os.close(fd)
             except OSError:
                 pass
-    _fsync_dir(path)
+    fsync_dir(path)
 
 
 @contextmanager

@@ -76,7 +76,8 @@ def _fsync_file(path: Path) -> None:
         os.close(fd)
 
 
-def _fsync_dir(path: Path) -> None:
+def fsync_dir(path: Path) -> None:
+    """fsync a directory (makes renames inside it durable); a no-op where the OS refuses."""
     try:
         fd = os.open(path, os.O_RDONLY)
     except OSError:
@@ -166,13 +167,13 @@ class EntryWriter:
         mpath = self.tmp / MANIFEST
         mpath.write_text(json.dumps(manifest, sort_keys=True, indent=1, default=_json_default) + "\n")
         _fsync_file(mpath)
-        _fsync_dir(self.tmp)
+        fsync_dir(self.tmp)
         old = None
         if self.final.exists():
             old = self.final.parent / f".{self.final.name}.old-{uuid.uuid4().hex[:8]}"
             os.rename(self.final, old)
         os.rename(self.tmp, self.final)
-        _fsync_dir(self.final.parent)
+        fsync_dir(self.final.parent)
         if old is not None:
             shutil.rmtree(old, ignore_errors=True)
         return CacheEntry(self.final, manifest)
