@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import functools
 import sys
+import time
 from pathlib import Path
 from typing import Optional
 
@@ -69,17 +70,26 @@ def extract(
                           stamp_tolerance_s=stamp_tolerance, rerun_save=save, rerun_spawn=rerun,
                           write_dataset=not no_dataset, task=task, verify=verify)
     progress = RichExtractProgress(console)
+    t0 = time.perf_counter()
     try:
         report = run_extract(opts, progress=progress)
     finally:
         progress.stop()
+    wall_s = time.perf_counter() - t0
     out_console.print(summary_table(report))
     for e in report.episodes:
         for w in e.warnings:
             console.print(f"[yellow]warning[/] [{e.episode}] {w}", highlight=False)
     out_console.print(f"stage cache: {report.cache_dir}")
     if report.dataset is not None:
-        out_console.print(f"dataset: {report.out}")
+        ds = report.dataset
+        line = f"dataset: {report.out}"
+        if ds.frames_written:
+            line += (f"  ({len(ds.written)} episode(s), {ds.frames_written} frames written in {ds.seconds:.1f} s, "
+                     f"{ds.frames_per_s:.1f} frames/s, {100 * ds.seconds / max(wall_s, 1e-9):.0f} % of this run)")
+        elif ds.skipped:
+            line += f"  (nothing new: {len(ds.skipped)} episode(s) already in it)"
+        out_console.print(line)
     if report.rerun_path is not None:
         out_console.print(f"rerun recording: {report.rerun_path}  (open with: rerun {report.rerun_path})")
     if not report.ok:

@@ -15,6 +15,7 @@ import fcntl
 import logging
 import os
 import shutil
+import time
 from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -59,12 +60,20 @@ _FPS_TOLERANCE = 0.05
 @dataclass(frozen=True)
 class WriteResult:
     """What one :func:`write_dataset` call did: the dataset ``root``, the recording names ``written``
-    (in episode order) and ``skipped`` (already in the dataset), and ``num_episodes`` now in it."""
+    (in episode order) and ``skipped`` (already in the dataset), ``num_episodes`` now in it, and the
+    ``frames_written`` and wall-clock ``seconds`` of this call (loading the cached arrays included)."""
 
     root: Path
     written: tuple[str, ...]
     skipped: tuple[str, ...]
     num_episodes: int
+    frames_written: int = 0
+    seconds: float = 0.0
+
+    @property
+    def frames_per_s(self) -> float:
+        """Written frames per wall-clock second (0 when nothing was written)."""
+        return self.frames_written / self.seconds if self.seconds > 0 and self.frames_written else 0.0
 
 
 def staging_path(root: Path) -> Path:
@@ -124,8 +133,11 @@ def write_dataset(
     ``DatasetWriterConfig()``.
     """
     cfg = DatasetWriterConfig() if cfg is None else cfg
+    t0 = time.perf_counter()
     root = Path(root).absolute()  # "." or "ds/" still name a folder with siblings .staging/.previous
     _check_vcodec(cfg.vcodec)
+    _quiet_libav()
+    frames_written = 0
     written: list[str] = []
     skipped: list[str] = []
     with _exclusive_lock(root):
@@ -141,7 +153,9 @@ def write_dataset(
                     continue
                 if session is None:
                     session = _StagedSession(root, repo_id, cfg)
-                session.add(source.load())
+                arrays = source.load()
+                session.add(arrays)
+                frames_written += arrays.num_frames
                 known.add(name)
                 written.append(name)
                 if session.num_added >= cfg.commit_every:
@@ -154,7 +168,19 @@ def write_dataset(
         if session is not None:
             session.commit()
     total = len(read_episode_metas(root)) if root.exists() else 0
-    return WriteResult(root=root, written=tuple(written), skipped=tuple(skipped), num_episodes=total)
+    return WriteResult(root=root, written=tuple(written), skipped=tuple(skipped), num_episodes=total,
+                       frames_written=frames_written, seconds=time.perf_counter() - t0)
+
+
+def _quiet_libav() -> None:
+    """Keep FFmpeg's own logger at ERROR: LeRobot's encoders restore FFmpeg's default callback after each
+    video, after which libx264 prints its end-of-stream statistics (a dozen lines per video) to stderr."""
+    try:
+        import av.logging
+
+        av.logging.set_libav_level(av.logging.ERROR)
+    except (ImportError, AttributeError):  # older PyAV without set_libav_level: only noise is at stake
+        pass
 
 
 def episode_frame_arrays(arrays: EpisodeArrays, *, include_actions: bool = False) -> dict[str, np.ndarray]:

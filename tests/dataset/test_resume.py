@@ -55,6 +55,8 @@ def test_resume_adds_only_new_episodes(plain_copy):
     ]
     result = write_dataset(plain_copy, REPO_ID, sources, TEST_CFG)
     assert result.written == ("rec_c",) and result.skipped == ("rec_a", "rec_b") and result.num_episodes == 3
+    # only the new episode's frames count towards the write figures (8 frames each)
+    assert result.frames_written == 8 and result.seconds > 0 and result.frames_per_s == 8 / result.seconds
     assert written_sources(plain_copy) == {"rec_a": 0, "rec_b": 1, "rec_c": 2}
     ds = load_dataset(plain_copy)
     assert ds.num_episodes == 3 and len(ds) == 24
@@ -66,6 +68,7 @@ def test_resume_adds_only_new_episodes(plain_copy):
             assert after[rel] == digest, rel
     again = write_dataset(plain_copy, REPO_ID, [make_episode("rec_c", seed=2)], TEST_CFG)
     assert again.written == () and again.skipped == ("rec_c",)
+    assert again.frames_written == 0 and again.frames_per_s == 0.0
 
 
 def test_recover_every_interrupted_swap_state(plain_dataset, tmp_path):
