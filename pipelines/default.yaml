@@ -37,7 +37,7 @@ stages:
     config: {d_closure_mm: 4.0}
   contact:
     impl: filtered       # paper Eqs. 3-4
-    config: {d_prox_mm: 3.0, lambda_mm: 2.0, alpha: 0.3, gamma: 0.8}
+    config: {d_prox_mm: 5.0, lambda_mm: 2.0, alpha: 0.3, gamma: 0.8}
   pointclouds:
     impl: masked_depth
     config: {num_points: 1024}

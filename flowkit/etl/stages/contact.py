@@ -90,7 +90,7 @@ def contact_filter(
 class ContactFilteredConfig(StageConfig):
     """Eq. (3)-(4) parameters; lengths in millimetres."""
 
-    d_prox_mm: float = 3.0
+    d_prox_mm: float = 5.0
     """d_prox: plateau radius of maximum evidence around the jaw midpoint, millimetres."""
     lambda_mm: float = 2.0
     """lambda: decay length of the evidence beyond d_prox, millimetres."""

@@ -1,15 +1,25 @@
 """``tools``: 3D jaw keypoints, jaw closure g_t and jaw midpoint p^jaw_t per tool (paper Sec. III-B).
 
-``tools: stereo`` lifts the tracked jaw keypoints (tip 1, tip 2, base) exactly like the object queries
-(:func:`flowkit.geometry.lifting.lift_points`, object frame of ``lift3d.origin_world_m``).
+``tools: stereo`` lifts the jaw keypoints of ``tracks2d`` (tip 1, tip 2, base) into the object frame of
+``lift3d.origin_world_m``.
 
+- Depth (``depth_source: tool_mask``, default): jaws are thin, so the disparity at a tip pixel is often
+  invalid or belongs to the tissue behind it. Each keypoint takes the median valid depth of the pixels of
+  its own tool mask (``masks.tool_mask`` bit) within ``mask_radius_px`` of it (twice that radius when
+  fewer than ``min_mask_pixels`` are valid); the base's depth is pushed back by ``base_depth_offset_mm``
+  (the pivot is on the instrument's axis, the visible clevis surface in front of it). A tip without
+  any depth takes its base's depth, and the base the depth of the tips. The two tips share their mean depth, so that the opening is measured mostly in
+  the image plane, where it is precise (depth is the weak axis of a 5 mm baseline).
+  ``depth_source: point`` lifts each keypoint at its own pixel, exactly like the queries
+  (:func:`flowkit.geometry.lifting.lift_points`).
 - Jaw closure: ``g_t = 1`` when the 3D distance between the two tip keypoints is below
   ``d_closure_mm``. With ``hysteresis_mm > 0`` a closed jaw reopens only above
   ``d_closure_mm + hysteresis_mm``. When the distance cannot be measured (a tip lost or without valid
   depth) ``g_t`` holds its previous value; it starts open.
-- Jaw midpoint: ``p^jaw_t`` is the midpoint of the two tips, the point that closes onto tissue; NaN
-  unless both tips are lifted. The base keypoint is tracked and lifted (``jaw_points_obj_m[..., 2, :]``)
-  but not used for the midpoint.
+- Jaw midpoint ``p^jaw_t`` (``midpoint: grasp_center``, default): the centre of the grasping region,
+  halfway between the base (pivot) and the midpoint of the two tips: what closes onto the object is the
+  whole jaw, not only its tips (the simulator's ground-truth contact uses the same point).
+  ``midpoint: tips``: the midpoint of the two tips. NaN unless the keypoints it needs are lifted.
 
 Outputs (n = number of tools in the prompts):
 
@@ -31,6 +41,7 @@ import numpy as np
 from flowkit.errors import ConfigError, StageError
 from flowkit.etl.registry import register_stage
 from flowkit.etl.stage import Arrays, EpisodeStage, StageConfig, StageOutput
+from flowkit.geometry.frames import backproject, transform_points, world_to_object
 from flowkit.geometry.lifting import LiftParams, lift_points
 
 
@@ -69,6 +80,17 @@ class ToolsStereoConfig(StageConfig):
     """Largest |z - median(window z)| of a lifted keypoint, millimetres."""
     min_valid_fraction: float = 0.3
     """Smallest valid fraction of the window (jaws are thin, their windows touch the background)."""
+    depth_source: str = "tool_mask"
+    """``tool_mask``: median depth of the tool's mask pixels around each keypoint; ``point``: like the queries."""
+    mask_radius_px: int = 6
+    """Half-size of the square around a keypoint whose tool-mask depths are pooled, pixels."""
+    min_mask_pixels: int = 3
+    """Fewest valid tool-mask depths for a keypoint (else the radius doubles, then the fallbacks apply)."""
+    base_depth_offset_mm: float = 3.0
+    """Added to the base's tool-mask depth, millimetres: the pivot lies on the instrument's axis, behind the
+    visible clevis surface by about the wrist radius (dVRK PSM: 2.8 mm). Used with ``depth_source: tool_mask``."""
+    midpoint: str = "grasp_center"
+    """p^jaw: ``grasp_center`` (halfway between base and tips midpoint) or ``tips`` (tips midpoint)."""
 
     def __post_init__(self) -> None:
         if not self.d_closure_mm > 0:
@@ -79,6 +101,17 @@ class ToolsStereoConfig(StageConfig):
             raise ConfigError(f"ToolsStereoConfig.window_radius_px must be >= 0, got {self.window_radius_px!r}")
         if not self.depth_tol_mm > 0:
             raise ConfigError(f"ToolsStereoConfig.depth_tol_mm must be > 0 (mm), got {self.depth_tol_mm!r}")
+        if self.depth_source not in ("tool_mask", "point"):
+            raise ConfigError(
+                f"ToolsStereoConfig.depth_source must be 'tool_mask' or 'point', got {self.depth_source!r}"
+            )
+        if self.midpoint not in ("grasp_center", "tips"):
+            raise ConfigError(f"ToolsStereoConfig.midpoint must be 'grasp_center' or 'tips', got {self.midpoint!r}")
+        if self.mask_radius_px < 1 or self.min_mask_pixels < 1:
+            raise ConfigError(
+                f"ToolsStereoConfig needs mask_radius_px >= 1 and min_mask_pixels >= 1, got "
+                f"{self.mask_radius_px!r}, {self.min_mask_pixels!r}"
+            )
         if not 0.0 <= self.min_valid_fraction <= 1.0:
             raise ConfigError(
                 f"ToolsStereoConfig.min_valid_fraction must be in [0, 1], got {self.min_valid_fraction!r}"
@@ -91,9 +124,10 @@ class ToolsStereo(EpisodeStage):
 
     name = "tools"
     impl = "stereo"
-    version = "1"
+    version = "2"
     config_cls = ToolsStereoConfig
     inputs = ("tracks2d", "disparity", "depth", "lift3d", "prompts")
+    optional_inputs = ("masks",)
     outputs = ("jaw_points_obj_m", "jaw_midpoint_obj_m", "jaw_opening_m", "jaw_closed", "tool_visible")
 
     def process(self, ctx: Any, inputs: Mapping[str, Arrays]) -> tuple[Arrays, StageOutput]:
@@ -119,7 +153,15 @@ class ToolsStereo(EpisodeStage):
         )
         pts = np.full((T, n, 3, 3), np.nan)
         ok = np.zeros((T, n, 3), dtype=bool)
+        tool_mask = inputs.get("masks", {}).get("tool_mask") if cfg.depth_source == "tool_mask" else None
         for t in range(T):
+            if tool_mask is not None:
+                for i in range(n):
+                    pts[t, i], ok[t, i] = _lift_on_tool_mask(
+                        kp_uv[t, i], kp_vis[t, i], np.asarray(depth[t]), (np.asarray(tool_mask[t]) >> i) & 1 > 0,
+                        ctx.rect, origin, cfg,
+                    )
+                continue
             p, v = lift_points(
                 kp_uv[t].reshape(-1, 2),
                 kp_vis[t].reshape(-1),
@@ -134,7 +176,13 @@ class ToolsStereo(EpisodeStage):
             pts[t] = p.reshape(n, 3, 3)
             ok[t] = v.reshape(n, 3)
         tips_ok = ok[:, :, 0] & ok[:, :, 1]
-        mid = np.where(tips_ok[..., None], 0.5 * (pts[:, :, 0] + pts[:, :, 1]), np.nan)
+        tips_mid = 0.5 * (pts[:, :, 0] + pts[:, :, 1])
+        if cfg.midpoint == "grasp_center":
+            mid_ok = tips_ok & ok[:, :, 2]
+            mid = np.where(mid_ok[..., None], 0.5 * (pts[:, :, 2] + tips_mid), np.nan)
+        else:
+            mid_ok = tips_ok
+            mid = np.where(tips_ok[..., None], tips_mid, np.nan)
         opening = np.where(tips_ok, np.linalg.norm(pts[:, :, 0] - pts[:, :, 1], axis=-1), np.nan)
         closed = np.zeros((T, n), dtype=bool)
         for i in range(n):
@@ -154,14 +202,53 @@ class ToolsStereo(EpisodeStage):
             "jaw_midpoint_obj_m": mid.astype(np.float32),
             "jaw_opening_m": opening.astype(np.float32),
             "jaw_closed": closed,
-            "tool_visible": tips_ok,
+            "tool_visible": mid_ok,
         }
         meta = {
             "tools": list(names),
-            "visible_fraction": [float(tips_ok[:, i].mean()) for i in range(n)],
+            "visible_fraction": [float(mid_ok[:, i].mean()) for i in range(n)],
             "closed_fraction": [float(closed[:, i].mean()) for i in range(n)],
         }
         return arrays, StageOutput(meta=meta, warnings=warnings)
+
+
+def _lift_on_tool_mask(
+    uv: np.ndarray, vis: np.ndarray, depth_m: np.ndarray, mine: np.ndarray, rect: Any, origin: np.ndarray,
+    cfg: ToolsStereoConfig,
+) -> tuple[np.ndarray, np.ndarray]:
+    """One tool's keypoints (3, 2) pixels -> (3, 3) object-frame metres and (3,) validity (module docstring)."""
+    z = np.full(3, np.nan)
+    for k in range(3):
+        if vis[k] and np.all(np.isfinite(uv[k])):
+            for r in (cfg.mask_radius_px, 2 * cfg.mask_radius_px):
+                z[k] = _mask_median(depth_m, mine, uv[k], r, cfg.min_mask_pixels)
+                if np.isfinite(z[k]):
+                    break
+    z[2] += cfg.base_depth_offset_mm * 1e-3
+    usable = vis & np.all(np.isfinite(uv), axis=1)
+    tips = [k for k in (0, 1) if usable[k]]
+    if usable[2] and not np.isfinite(z[2]) and any(np.isfinite(z[k]) for k in tips):
+        z[2] = np.nanmean([z[k] for k in tips])
+    for k in tips:
+        if not np.isfinite(z[k]):
+            z[k] = z[2]
+    if len(tips) == 2 and np.all(np.isfinite(z[:2])):
+        z[:2] = z[:2].mean()
+    ok = usable & np.isfinite(z) & (z > 0)
+    out = np.full((3, 3), np.nan)
+    if ok.any():
+        p_rect = backproject(uv[ok], z[ok], rect.K_rect)
+        out[ok] = world_to_object(transform_points(rect.T_world_rect, p_rect), origin)
+    return out, ok
+
+
+def _mask_median(depth_m: np.ndarray, mask: np.ndarray, uv: np.ndarray, r: int, min_count: int) -> float:
+    h, w = mask.shape
+    u, v = int(round(uv[0])), int(round(uv[1]))
+    sl = np.s_[max(v - r, 0):min(v + r + 1, h), max(u - r, 0):min(u + r + 1, w)]
+    zz = np.asarray(depth_m[sl], dtype=np.float64)[mask[sl]]
+    zz = zz[np.isfinite(zz) & (zz > 0)]
+    return float(np.median(zz)) if zz.size >= min_count else float("nan")
 
 
 def _tool_names(ctx: Any, n: int) -> tuple[str, ...]:

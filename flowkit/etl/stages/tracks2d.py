@@ -15,6 +15,20 @@ the prediction, peaks at ``>= ncc_min``; the peak (sub-pixel by a parabola fit) 
 Jaw keypoints are re-acquired the same way, predicted by the mean motion of the tool's other visible
 keypoints, or by the motion of the tool mask's centroid when all three are lost.
 
+Jaw keypoints (``jaw_detect: true``): the jaws are thin and fast, so LK alone loses the tips within a
+few frames. The base (pivot, on the textured clevis) is tracked by LK as above and, when LK and NCC both
+fail, carried by the motion of the tool mask's centroid. The tips are re-detected every frame from the
+tool's silhouette around the base (:func:`flowkit.geometry.jaws.detect_jaw_tips`): the silhouette is the
+tool's mask bit plus the weakly saturated (metal) or dark (shaft) pixels connected to the base (tissue is
+strongly saturated red; other tools' pixels are excluded); the search is centred on the direction from
+the centroid of the tool's body (pixels 0.6-2 jaw lengths from the base) to the base, and bounded by the
+projected jaw length ``fx * jaw_length_mm / z_base`` (``z_base``: median depth of the tool's pixels
+around the base, when the pipeline has depth). Tips never lie on object pixels (a grasped needle is metal
+too) and at most ``jaw_max_reach`` jaw lengths from the base. When no branch sticks out of the body
+(closed jaws seen end-on, or buried in the grasped object), the tip is the farthest silhouette pixel
+within 60 degrees of the jaw direction. Fusion: a detection replaces the LK tips (matched to the previous
+tips so that tip 1 stays tip 1); without one, the LK tips stand while within reach of the base.
+
 Outputs per frame (stacked into ``(T, ...)``), all in the left rectified image, pixels:
 
 - ``tracks_uv``: (T, K, 2) float32, NaN when lost. ``visible``: (T, K) bool.
@@ -39,6 +53,7 @@ from flowkit.errors import ConfigError, PluginUnavailableError, StageError
 from flowkit.etl.registry import register_stage
 from flowkit.etl.stage import Arrays, FrameStage, StageConfig, StageOutput
 from flowkit.etl.stages.masks import frame_array, rectified_prompts
+from flowkit.geometry.jaws import assign_tips, detect_jaw_tips
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -68,6 +83,19 @@ class TracksLkConfig(StageConfig):
     """NCC search half-size around the prediction, pixels."""
     ncc_min: float = 0.85
     """Smallest NCC peak accepted for re-acquisition, in [-1, 1]."""
+    jaw_detect: bool = True
+    """Re-detect each tool's jaw tips every frame from its silhouette (see the module docstring)."""
+    jaw_length_mm: float = 10.0
+    """Pivot-to-tip length of one jaw branch, millimetres (dVRK large needle driver: 10 mm); with the depth
+    at the jaw base it gives the projected jaw length that bounds the tip search."""
+    jaw_grey_max_saturation: int = 90
+    """Pixels near the jaw base with HSV saturation (OpenCV, 0-255) at most this count as tool (metal) even
+    where the tool mask misses them; tissue is strongly saturated."""
+    jaw_grey_min_value: int = 40
+    """Pixels darker than this (0-255) count as tool too (the black shaft)."""
+    jaw_max_reach: float = 1.1
+    """A detected tip lies at most this many projected jaw lengths from the base (the rendered jaw is a
+    little longer than its pivot-to-tip length); farther ones are pulled back along their ray."""
 
     def __post_init__(self) -> None:
         if self.win_size_px < 3 or self.win_size_px % 2 == 0:
@@ -84,6 +112,13 @@ class TracksLkConfig(StageConfig):
             )
         if self.patch_radius_px < 1:
             raise ConfigError(f"TracksLkConfig.patch_radius_px must be >= 1, got {self.patch_radius_px!r}")
+        if not self.jaw_max_reach > 0:
+            raise ConfigError(f"TracksLkConfig.jaw_max_reach must be > 0, got {self.jaw_max_reach!r}")
+        if not self.jaw_length_mm > 0:
+            raise ConfigError(f"TracksLkConfig.jaw_length_mm must be > 0 (mm), got {self.jaw_length_mm!r}")
+        for n in ("jaw_grey_max_saturation", "jaw_grey_min_value"):
+            if not 0 <= getattr(self, n) <= 255:
+                raise ConfigError(f"TracksLkConfig.{n} must be in [0, 255], got {getattr(self, n)!r}")
         for n in ("ncc_min", "track_ncc_min"):
             if not -1.0 <= getattr(self, n) <= 1.0:
                 raise ConfigError(f"TracksLkConfig.{n} must be in [-1, 1], got {getattr(self, n)!r}")
@@ -176,9 +211,10 @@ class TracksLk(FrameStage):
 
     name = "tracks2d"
     impl = "lk"
-    version = "1"
+    version = "2"
     config_cls = TracksLkConfig
     inputs = ("frames", "masks", "queries", "prompts")
+    optional_inputs = ("depth",)
     outputs = ("tracks_uv", "visible", "tool_kp_uv", "tool_kp_visible")
 
     def process_frames(self, ctx: Any, inputs: Mapping[str, Arrays], frames: Iterator[Arrays]) -> Iterator[Arrays]:
@@ -193,6 +229,7 @@ class TracksLk(FrameStage):
         self._lost_events = 0
         self._num_frames = 0
         self._kp_never: list[str] = []
+        self._jaw_detected = 0
         return self._run(ctx, inputs, frames, queries, tool_kp0, prompts.tool_names)
 
     def finalize(self, ctx: Any) -> tuple[Arrays, StageOutput]:
@@ -204,7 +241,8 @@ class TracksLk(FrameStage):
                 f"episode {ctx.episode}: every query is lost at frames {runs} (tool occlusion or tracking "
                 "failure); those frames have no flow or contact evidence"
             )
-        meta = {"lost_events": self._lost_events, "reacquired": self._reacquired, "frames": self._num_frames}
+        meta = {"lost_events": self._lost_events, "reacquired": self._reacquired, "frames": self._num_frames,
+                "jaw_detections": self._jaw_detected}
         return {}, StageOutput(meta=meta, warnings=warnings)
 
     def _run(
@@ -248,12 +286,18 @@ class TracksLk(FrameStage):
                 q = _PointSet(queries, vis0, gray, cfg.patch_radius_px)
                 kp_flat = tool_kp0.reshape(-1, 2)
                 kp = _PointSet(kp_flat, _inside(kp_flat, w, h, -0.5), gray, cfg.patch_radius_px)
+                jaws = _JawState(tool_kp0, centroids[0])
             else:
                 self._step(prev, gray, q, lk, occluder=tools_near)
                 self._step(prev, gray, kp, lk, occluder=None)
                 if cfg.reacquire:
                     self._reacquire_queries(gray, q, tools_near)
                     self._reacquire_keypoints(gray, kp, n_tools, centroids)
+                if cfg.jaw_detect and n_tools:
+                    obj = _optional_frame(item, inputs, "masks", "object_mask", t)
+                    obj = obj > 0 if obj is not None else np.zeros((h, w), dtype=bool)
+                    depth = _optional_frame(item, inputs, "depth", "depth_m", t)
+                    self._detect_jaws(ctx, np.asarray(item["left"]), tool_bits, obj, depth, kp, jaws, centroids)
                 q.commit(gray, t)
                 kp.commit(gray, t)
             if not q.visible.any():
@@ -338,6 +382,189 @@ class TracksLk(FrameStage):
                         continue
                     shift = c_now - c_then
                 self._verify(gray, kp, k, kp.last_uv[k] + shift, None)
+
+
+    def _detect_jaws(
+        self,
+        ctx: Any,
+        rgb: np.ndarray,
+        tool_bits: np.ndarray,
+        obj: np.ndarray,
+        depth_m: np.ndarray | None,
+        kp: _PointSet,
+        jaws: "_JawState",
+        centroids: list[np.ndarray],
+    ) -> None:
+        """Fuse LK with per-frame silhouette detection of each tool's jaw tips (module docstring)."""
+        cfg = self.config
+        h, w = tool_bits.shape
+        fx = float(ctx.rect.K_rect[0, 0])
+        for i in range(len(jaws.length_px)):
+            b, tips = 3 * i + 2, [3 * i, 3 * i + 1]
+            mine = (tool_bits & np.uint8(1 << i)) > 0
+            if not mine.any():
+                continue
+            if not kp.visible[b] and kp.last_seen[b] >= 0:
+                # Base lost by LK and NCC: carry it with the tool mask's motion while the mask is there.
+                c_then, c_now = centroids[kp.last_seen[b]][i], centroids[-1][i]
+                if np.all(np.isfinite(c_then)) and np.all(np.isfinite(c_now)):
+                    pred = kp.last_uv[b] + (c_now - c_then)
+                    if _inside(pred[None], w, h)[0] and _near_mask(mine, pred, jaws.length_px[i]):
+                        kp.uv[b] = pred
+                        kp.visible[b] = True
+            if not kp.visible[b]:
+                continue
+            base = kp.uv[b]
+            L = jaws.length_px[i]
+            if depth_m is not None:
+                z = _median_near(depth_m, mine, base, max(4, int(0.3 * L)))
+                if np.isfinite(z) and z > 0:
+                    L = jaws.length_px[i] = fx * cfg.jaw_length_mm * 1e-3 / z
+            # Everything below works on a crop around the base (speed): 2.5 jaw lengths each way.
+            R = int(np.ceil(2.5 * L)) + 2
+            u0, v0 = max(int(base[0]) - R, 0), max(int(base[1]) - R, 0)
+            crop = np.s_[v0:min(int(base[1]) + R + 1, h), u0:min(int(base[0]) + R + 1, w)]
+            off = np.array([u0, v0], dtype=np.float64)
+            hsv = cv2.cvtColor(np.ascontiguousarray(rgb[crop]), cv2.COLOR_RGB2HSV)
+            # The tool's own silhouette: everything not tissue-coloured (metal grey/white, or the dark shaft).
+            metal = (hsv[..., 1] <= cfg.jaw_grey_max_saturation) | (hsv[..., 2] < cfg.jaw_grey_min_value)
+            # A grasped needle is metal too: object pixels (and their outline) are never jaw tips.
+            near_obj = cv2.dilate(obj[crop].astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+            mine_c = mine[crop]
+            others = (tool_bits[crop] & ~np.uint8(1 << i)) > 0
+            sil = _jaw_mask(mine_c, metal & ~others, base - off, 2.0 * L)
+            # The jaws point away from the tool's body (clevis, shaft): the search half-space is centred on
+            # the direction from the body's centroid to the base, which needs no history.
+            away = _away_from_body(sil, base - off, L)
+            ref = away if away is not None else jaws.distal_dir[i]
+            det = detect_jaw_tips(sil, base - off, ref, length_px=L, exclude=near_obj & ~mine_c)
+            pred = base + jaws.tips_rel[i]
+            cand = None
+            if det is not None:
+                cand = assign_tips(det.tips_uv + off, pred)
+            else:
+                # No branch sticks out of the body (closed jaws pointing at the camera, or buried in a
+                # grasped object): the tip is the tool's farthest pixel in a narrow cone along the jaw.
+                tip = _farthest_in_cone(sil & ~near_obj, base - off, ref, L)
+                if tip is not None:
+                    cand = np.stack([tip, tip]) + off
+            if cand is None:
+                # Fusion: without a detection the LK tips stand while they stay within reach of the base.
+                for k in tips:
+                    if kp.visible[k] and np.linalg.norm(kp.uv[k] - base) > cfg.jaw_max_reach * L:
+                        kp.visible[k] = False
+                        kp.uv[k] = np.nan
+                continue
+            # A branch is at most one jaw length long in the image: a tip beyond that ran along a grasped
+            # object the object mask missed; pull it back onto the jaw.
+            rel = cand - base
+            r = np.linalg.norm(rel, axis=1, keepdims=True)
+            cand = base + rel * np.minimum(1.0, cfg.jaw_max_reach * L / np.maximum(r, 1e-9))
+            kp.uv[tips] = cand
+            kp.visible[tips] = True
+            mid = cand.mean(axis=0) - base
+            n_mid = float(np.hypot(*mid))
+            if n_mid > 0.25 * L:
+                jaws.distal_dir[i] = mid / n_mid
+            jaws.tips_rel[i] = cand - base
+            self._jaw_detected += 1
+
+
+def _away_from_body(mine: np.ndarray, base: np.ndarray, length_px: float) -> np.ndarray | None:
+    """Unit vector to ``base`` from the centroid of the tool's pixels 0.6 to 2 jaw lengths from it."""
+    h, w = mine.shape
+    R = int(np.ceil(2.0 * length_px))
+    u, v = int(round(base[0])), int(round(base[1]))
+    u0, v0 = max(u - R, 0), max(v - R, 0)
+    vs, us = np.nonzero(mine[v0:min(v + R + 1, h), u0:min(u + R + 1, w)])
+    rel = np.stack([us + u0 - base[0], vs + v0 - base[1]], axis=1).astype(np.float64)
+    r = np.hypot(rel[:, 0], rel[:, 1])
+    rel = rel[(r >= 0.6 * length_px) & (r <= R)]  # the clevis around the base is symmetric: skip it
+    if rel.shape[0] < 10:
+        return None
+    d = -rel.mean(axis=0)
+    n = float(np.hypot(*d))
+    return d / n if n > 0.1 * length_px else None
+
+
+def _farthest_in_cone(mask: np.ndarray, base: np.ndarray, d: np.ndarray, length_px: float) -> np.ndarray | None:
+    """Mean of the farthest few ``mask`` pixels from ``base`` within 60 degrees of ``d`` and 1.2 lengths."""
+    h, w = mask.shape
+    R = int(np.ceil(1.2 * length_px))
+    u, v = int(round(base[0])), int(round(base[1]))
+    u0, v0 = max(u - R, 0), max(v - R, 0)
+    vs, us = np.nonzero(mask[v0:min(v + R + 1, h), u0:min(u + R + 1, w)])
+    rel = np.stack([us + u0 - base[0], vs + v0 - base[1]], axis=1).astype(np.float64)
+    r = np.hypot(rel[:, 0], rel[:, 1])
+    ok = (r <= 1.2 * length_px) & (rel @ d >= np.cos(np.radians(60.0)) * r) & (r >= 0.2 * length_px)
+    if int(ok.sum()) < 3:
+        return None
+    rel, r = rel[ok], r[ok]
+    return base + rel[r >= r.max() - 1.5].mean(axis=0)
+
+
+class _JawState:
+    """Per tool: projected jaw length (pixels), distal direction and tip offsets from the base."""
+
+    def __init__(self, tool_kp0: np.ndarray, centroid0: np.ndarray):
+        n = tool_kp0.shape[0]
+        self.length_px = np.zeros(n)
+        self.distal_dir = np.zeros((n, 2))
+        self.tips_rel = np.zeros((n, 2, 2))
+        for i in range(n):
+            base, mid = tool_kp0[i, 2], tool_kp0[i, :2].mean(axis=0)
+            d = mid - base
+            if not np.hypot(*d) > 1.0 and np.all(np.isfinite(centroid0[i])):
+                d = base - centroid0[i]  # tips on the base: distal = away from the tool's body
+            self.distal_dir[i] = d / max(float(np.hypot(*d)), 1e-9)
+            self.length_px[i] = max(float(np.hypot(*(mid - base))), 10.0)
+            self.tips_rel[i] = tool_kp0[i, :2] - base
+
+
+def _optional_frame(item: Mapping[str, Any], inputs: Mapping[str, Arrays], slot: str, name: str, t: int) -> np.ndarray | None:
+    """Frame ``t`` of ``<slot>.<name>`` like :func:`frame_array`, or None when the pipeline lacks it."""
+    key = f"{slot}.{name}"
+    if key in item:
+        return np.asarray(item[key])
+    try:
+        return np.asarray(inputs[slot][name][t])
+    except (KeyError, IndexError, TypeError):
+        return None
+
+
+def _near_mask(mask: np.ndarray, uv: np.ndarray, r: float) -> bool:
+    h, w = mask.shape
+    u, v = int(round(uv[0])), int(round(uv[1]))
+    r = int(np.ceil(r))
+    return bool(mask[max(v - r, 0):min(v + r + 1, h), max(u - r, 0):min(u + r + 1, w)].any())
+
+
+def _median_near(depth_m: np.ndarray, mask: np.ndarray, uv: np.ndarray, r: int) -> float:
+    """Median valid depth of ``mask`` pixels within a (2r+1)^2 window around ``uv``; NaN when none."""
+    h, w = mask.shape
+    u, v = int(round(uv[0])), int(round(uv[1]))
+    sl = np.s_[max(v - r, 0):min(v + r + 1, h), max(u - r, 0):min(u + r + 1, w)]
+    z = np.asarray(depth_m[sl], dtype=np.float64)[mask[sl]]
+    z = z[np.isfinite(z) & (z > 0)]
+    return float(np.median(z)) if z.size else float("nan")
+
+
+def _jaw_mask(mine: np.ndarray, grey: np.ndarray, base: np.ndarray, length_px: float) -> np.ndarray:
+    """The tool's pixels plus jaw-metal pixels within reach of the base, connected to the base."""
+    h, w = mine.shape
+    R = int(np.ceil(1.25 * length_px)) + 2
+    u, v = int(round(base[0])), int(round(base[1]))
+    u0, u1, v0, v1 = max(u - R, 0), min(u + R + 1, w), max(v - R, 0), min(v + R + 1, h)
+    out = np.zeros_like(mine)
+    if u0 >= u1 or v0 >= v1:
+        return out
+    crop = (mine[v0:v1, u0:u1] | grey[v0:v1, u0:u1]).astype(np.uint8)
+    n, labels = cv2.connectedComponents(crop, connectivity=8)
+    seed = np.zeros_like(crop)
+    cv2.circle(seed, (u - u0, v - v0), max(2, int(0.25 * length_px)), 1, -1)
+    ids = np.unique(labels[(seed > 0) & (crop > 0)])
+    out[v0:v1, u0:u1] = np.isin(labels, ids[ids > 0])
+    return out
 
 
 def _predict_affine(src: np.ndarray, dst: np.ndarray, p: np.ndarray) -> np.ndarray:

@@ -53,8 +53,45 @@ def test_stage_midpoint_closure_and_never_visible_tool():
     np.testing.assert_allclose(arrays["jaw_opening_m"][:, 0], [10 * MM, 2.5 * MM, 2.5 * MM], rtol=1e-5)
     np.testing.assert_array_equal(arrays["jaw_closed"], [[0, 0], [1, 0], [1, 0]])
     np.testing.assert_array_equal(arrays["tool_visible"], [[1, 0], [1, 0], [1, 0]])
-    # midpoint of tips at t = 0: pixel (44, 30) -> rect ((44-47.5)/800, (30-35.5)/800, 0.1) minus origin
-    np.testing.assert_allclose(arrays["jaw_midpoint_obj_m"][0, 0], [-3.5 / 800, -5.5 / 800, 0.0], atol=1e-7)
+    # p^jaw at t = 0 (grasp centre): halfway between the base (44, 20) and the tips' midpoint (44, 30), pixel
+    # (44, 25) -> rect ((44-47.5)/800, (25-35.5)/800, 0.1) minus origin
+    np.testing.assert_allclose(arrays["jaw_midpoint_obj_m"][0, 0], [-3.5 / 800, -10.5 / 800, 0.0], atol=1e-7)
+    tips_cfg = ToolsStereoConfig(d_closure_mm=4.0, midpoint="tips")
+    arrays_tips, _ = ToolsStereo(tips_cfg).process(ctx, _inputs(kp, vis))
+    np.testing.assert_allclose(arrays_tips["jaw_midpoint_obj_m"][0, 0], [-3.5 / 800, -5.5 / 800, 0.0], atol=1e-7)
     assert arrays["jaw_points_obj_m"].shape == (3, 2, 3, 3)
     assert np.all(np.isnan(arrays["jaw_midpoint_obj_m"][:, 1]))
     assert len(out.warnings) == 1 and "ep3" in out.warnings[0] and "'psm2'" in out.warnings[0]
+
+
+def test_tool_mask_depth_pools_the_tools_pixels_and_tips_share_depth():
+    """A thin jaw whose own pixels have no depth takes the tool's depth around it, not the tissue's."""
+    prompts = Prompts(
+        object=ObjectPrompt(points=((10.0, 10.0),)),
+        tools=(ToolPrompt(name="psm1", jaw_tips=((40, 30), (48, 30)), jaw_base=(44, 20)),),
+    )
+    ctx = make_ctx(1, prompts=prompts)
+    kp = np.array([[[[40, 30], [48, 30], [44, 20]]]], np.float64)
+    vis = np.ones((1, 1, 3), bool)
+    inputs = _inputs(kp, vis)
+    depth = np.full((1, H, W), 0.2, np.float32)  # tissue behind, 200 mm
+    tool = np.zeros((1, H, W), np.uint8)
+    tool[0, 14:27, 38:51] = 1  # clevis around the base at 100 mm, 120 mm near tip 2, none at tip 1
+    depth[0, 14:27, 38:51] = Z
+    tool[0, 28:33, 45:51] = 1
+    depth[0, 28:33, 45:51] = 0.12
+    depth[0, 28:33, 38:43] = np.nan
+    inputs["depth"] = {"depth_m": depth}
+    inputs["masks"] = {"tool_mask": tool}
+    arrays, _ = ToolsStereo(ToolsStereoConfig(base_depth_offset_mm=0.0)).process(ctx, inputs)
+    p = arrays["jaw_points_obj_m"][0, 0].astype(np.float64) + np.array([0.0, 0.0, Z])
+    # tip 1 has no tool depth within 6 px, so the doubled window pools the clevis (0.1, not the tissue's
+    # 0.2); tip 2 has 0.12; both take the mean 0.11; base 0.1
+    np.testing.assert_allclose(p[:, 2], [0.11, 0.11, Z], atol=1e-6)
+    np.testing.assert_allclose(arrays["jaw_opening_m"][0, 0], 8 * 0.11 / 80, rtol=1e-5)
+    # the pivot lies behind the clevis surface: base + 3 mm (the tips keep their own depths)
+    offset, _ = ToolsStereo(ToolsStereoConfig(base_depth_offset_mm=3.0)).process(ctx, inputs)
+    p = offset["jaw_points_obj_m"][0, 0].astype(np.float64) + np.array([0.0, 0.0, Z])
+    np.testing.assert_allclose(p[:, 2], [0.11, 0.11, 0.103], atol=1e-6)
+    point, _ = ToolsStereo(ToolsStereoConfig(depth_source="point")).process(ctx, inputs)
+    assert not np.isfinite(point["jaw_points_obj_m"][0, 0, 0]).any()  # the tip's own pixel has no depth
