@@ -14,11 +14,12 @@ import os
 import time
 import traceback
 from collections.abc import Callable, Iterator
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 
 from flowkit.errors import ConfigError, FlowkitError, InputError, StageError
@@ -53,6 +54,12 @@ class ExtractOptions:
     """Recompute every stage."""
     workers: int = 1
     """Episodes processed in parallel processes."""
+    frame_memory_mb: int = 1024
+    """Keep an episode's decoded frames in memory between the stages that read them when they fit in this
+    many MiB (1.8 MB per 640x480 stereo frame: ~560 frames); longer episodes are re-decoded per stage.
+    0 always re-decodes."""
+    threads: int | None = None
+    """OpenCV / OpenMP threads per process; None: the machine's cores divided by ``workers`` (at least 1)."""
     calibration: Path | None = None
     """Calibration file for every episode, instead of the one found next to each recording."""
     left_topic: str | None = None
@@ -75,6 +82,10 @@ class ExtractOptions:
     def __post_init__(self) -> None:
         if self.workers < 1:
             raise ConfigError(f"--workers must be >= 1, got {self.workers}")
+        if self.frame_memory_mb < 0:
+            raise ConfigError(f"frame_memory_mb must be >= 0, got {self.frame_memory_mb}")
+        if self.threads is not None and self.threads < 1:
+            raise ConfigError(f"threads must be >= 1 or None, got {self.threads}")
         if self.verify not in ("full", "size"):
             raise ConfigError(f"verify must be 'full' or 'size', got {self.verify!r}")
         if self.until and self.from_stage and self.until == self.from_stage:
@@ -98,6 +109,10 @@ class StageRun:
     stage: str
     status: str  # "computed" | "cached"
     seconds: float = 0.0
+    """Wall time of computing the stage (decoding and rectifying the frames it reads, loading its inputs,
+    writing and hashing its cache entry included); 0 when cached."""
+    cpu_seconds: float = 0.0
+    """CPU time of this process over the same span (all its threads)."""
     frames: int = 0
     warnings: list[str] = field(default_factory=list)
 
@@ -178,31 +193,44 @@ def _read_meta(source) -> dict[str, Any]:
 
 
 class _FrameFeeder:
-    """Streams rectified frames (re-decoded, or from a cached rectify entry) plus upstream per-frame slices."""
+    """Streams rectified frames (re-decoded, from memory, or from a cached rectify entry) plus upstream
+    per-frame slices.
 
-    def __init__(self, source, rect, num_frames: int, cached_frames: CacheEntry | None):
+    When the whole episode fits in ``memory_bytes`` (rectified left + raw right images), the first stage
+    pass that decodes the recording keeps the frames, read-only, and later stages (disparity, tracks2d)
+    read them from memory instead of decoding and rectifying again; longer recordings stream as before.
+    """
+
+    def __init__(self, source, rect, num_frames: int, cached_frames: CacheEntry | None, memory_bytes: int = 0):
         self.source = source
         self.rect = rect
         self.num_frames = num_frames
         self.cached = cached_frames
+        w, h = rect.image_size
+        self.keep = memory_bytes > 0 and num_frames * w * h * 3 * 2 <= memory_bytes
+        self._kept: list[tuple[np.ndarray, np.ndarray]] | None = None
 
     def frames(self, per_frame: dict[str, np.ndarray], want_images: bool) -> Iterator[dict[str, np.ndarray]]:
         if want_images and self.cached is not None:
             left_all = self.cached.load("left")
             right_all = self.cached.load("right")
-            images = ((left_all[t], right_all[t]) for t in range(self.num_frames))
+            images = ((left_all[t], right_all[t], None) for t in range(self.num_frames))
+        elif want_images and self._kept is not None:
+            images = ((left, None, self._right_fn(raw)) for left, raw in self._kept)
         elif want_images:
-            images = (self.rect.rectify(f.left, f.right) for f in self.source.frames())
+            images = self._rectified()
         else:
-            images = (None for _ in range(self.num_frames))
+            images = ((None, None, None) for _ in range(self.num_frames))
         t = -1
-        for t, pair in enumerate(images):
+        for t, (left, right, right_fn) in enumerate(images):
             if t >= self.num_frames:
                 raise InputError(f"episode {self.source.spec.name}: the recording yields more frames than "
                                  f"the {self.num_frames} it declared ({self.source.spec.path})")
-            item: dict[str, np.ndarray] = {}
-            if pair is not None:
-                item["left"], item["right"] = pair
+            item = _FrameItem(right_fn)
+            if left is not None:
+                item["left"] = left
+            if right is not None:
+                item["right"] = right
             for k, arr in per_frame.items():
                 item[k] = arr[t]
             yield item
@@ -211,6 +239,59 @@ class _FrameFeeder:
                 f"episode {self.source.spec.name}: the recording declared {self.num_frames} frames but only "
                 f"{t + 1} could be decoded ({self.source.spec.path}); the file is probably truncated: re-export it"
             )
+
+    def _right_fn(self, raw_right: np.ndarray) -> Callable[[], np.ndarray]:
+        rect = self.rect
+        return lambda: cv2.remap(raw_right, *rect.map_right, interpolation=cv2.INTER_LINEAR)
+
+    def _rectified(self) -> Iterator[tuple[np.ndarray, None, Callable[[], np.ndarray]]]:
+        """Rectified left images, with the right one rectified only when a stage asks for it."""
+        rect = self.rect
+        kept: list[tuple[np.ndarray, np.ndarray]] | None = [] if self.keep else None
+        for f in self.source.frames():
+            raw_l, raw_r = np.asarray(f.left), np.asarray(f.right)
+            h, w = raw_l.shape[:2]
+            if (w, h) != rect.image_size or raw_r.shape[:2] != (h, w):
+                rect.rectify(raw_l, raw_r)  # raises the calibration's size error
+            left = cv2.remap(raw_l, *rect.map_left, interpolation=cv2.INTER_LINEAR)
+            if kept is not None:
+                # Read-only: a stage that wrote into its input would corrupt the next stage's frames.
+                left.flags.writeable = False
+                raw_r = raw_r.copy() if not raw_r.flags.owndata else raw_r
+                raw_r.flags.writeable = False
+                kept.append((left, raw_r))
+            yield left, None, self._right_fn(raw_r)
+        if kept is not None and len(kept) == self.num_frames:
+            self._kept = kept  # complete passes only
+
+
+class _FrameItem(dict):
+    """One frame's arrays for a stage; ``"right"`` is rectified on first access.
+
+    Masks and point tracking read only the left image, so their passes skip the right eye's remap
+    (byte-identical to :meth:`flowkit.calib.rectify.Rectification.rectify`: same maps, same call).
+    """
+
+    def __init__(self, right_fn: Callable[[], np.ndarray] | None):
+        super().__init__()
+        self._right_fn = right_fn
+
+    def __missing__(self, key: str) -> np.ndarray:
+        if key == "right" and self._right_fn is not None:
+            value = self._right_fn()
+            self._right_fn = None
+            self["right"] = value
+            return value
+        raise KeyError(key)
+
+    def __contains__(self, key: object) -> bool:
+        return super().__contains__(key) or (key == "right" and self._right_fn is not None)
+
+    def get(self, key: str, default: Any = None) -> Any:
+        try:
+            return self[key]
+        except KeyError:
+            return default
 
 
 def run_episode(spec, pipeline: Pipeline, opts: ExtractOptions, progress: ProgressFn | None = None) -> EpisodeResult:
@@ -255,7 +336,7 @@ def run_episode(spec, pipeline: Pipeline, opts: ExtractOptions, progress: Progre
         entries: dict[str, CacheEntry] = {}
         last = pipeline.index(opts.until) if opts.until else len(pipeline.stages) - 1
         first_forced = 0 if opts.force else (pipeline.index(opts.from_stage) if opts.from_stage else None)
-        feeder = _FrameFeeder(source, rect, num_frames, None)
+        feeder = _FrameFeeder(source, rect, num_frames, None, memory_bytes=opts.frame_memory_mb << 20)
         for i, spec_stage in enumerate(pipeline.stages[: last + 1]):
             stage_name = spec_stage.name
             cls = spec_stage.cls
@@ -280,7 +361,7 @@ def run_episode(spec, pipeline: Pipeline, opts: ExtractOptions, progress: Progre
                     if stage_name == "rectify" and "left" in entry.manifest["arrays"]:
                         feeder.cached = entry
                     continue
-            ts = time.perf_counter()
+            ts, cs = time.perf_counter(), time.process_time()
             entry, out = _compute_stage(spec_stage, ctx, cache, entries, reads, feeder, key, input_keys,
                                         progress=(lambda d, n, s=stage_name: progress(spec.name, s, d, n))
                                         if progress else None)
@@ -289,7 +370,8 @@ def run_episode(spec, pipeline: Pipeline, opts: ExtractOptions, progress: Progre
             if stage_name == "rectify" and "left" in entry.manifest["arrays"]:
                 feeder.cached = entry
             result.stages.append(StageRun(stage_name, "computed", seconds=time.perf_counter() - ts,
-                                          frames=num_frames, warnings=list(out.warnings)))
+                                          cpu_seconds=time.process_time() - cs, frames=num_frames,
+                                          warnings=list(out.warnings)))
             result.warnings.extend(f"{stage_name}: {w}" for w in out.warnings)
         stage_name = None
         result.ok = True
@@ -377,6 +459,10 @@ def _compute_stage(spec_stage, ctx, cache: StageCache, entries: dict[str, CacheE
 
 
 def _worker_init(threads: int) -> None:
+    """Give each process ``threads`` threads for OpenCV and for OpenMP (open3d), so that
+    ``--workers N`` processes share the cores instead of oversubscribing them."""
+    # OpenMP reads this when open3d first loads it; spawned workers have not loaded it yet.
+    os.environ.setdefault("OMP_NUM_THREADS", str(threads))
     try:
         import cv2
 
@@ -423,7 +509,7 @@ def extract(opts: ExtractOptions, *, progress: Any = None) -> ExtractReport:
             progress.start([s.name for s in specs], pipeline.stage_names[: (pipeline.index(opts.until) + 1)
                                                                          if opts.until else None])
         if opts.workers == 1 or len(specs) == 1:
-            _worker_init(os.cpu_count() or 1)
+            _worker_init(opts.threads or os.cpu_count() or 1)
             for spec in specs:
                 cb = (lambda ep, st, d, n: progress.update(ep, st, d, n)) if progress is not None else None
                 res = run_episode(spec, pipeline, opts, cb)
@@ -459,7 +545,7 @@ def _pipeline_makes_dataset(pipeline: Pipeline, opts: ExtractOptions) -> bool:
 
 def _extract_parallel(specs, pipeline: Pipeline, opts: ExtractOptions, progress) -> list[EpisodeResult]:
     ctx = mp.get_context("spawn")
-    threads = max(1, (os.cpu_count() or 1) // opts.workers)
+    threads = opts.threads or max(1, (os.cpu_count() or 1) // opts.workers)
     raw = {"raw": _pipeline_raw(pipeline), "source": pipeline.source}
     results: list[EpisodeResult] = []
     with ctx.Manager() as manager:

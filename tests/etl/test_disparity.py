@@ -7,7 +7,7 @@ import pytest
 
 from flowkit.errors import ConfigError
 from flowkit.etl.stages.depth import depth_from_disparity, points_from_depth
-from flowkit.etl.stages.disparity import SGBMConfig, compute_disparity
+from flowkit.etl.stages.disparity import SGBMConfig, SGBMDisparityStage, component_boxes, compute_disparity
 from flowkit.testing.synthetic import SyntheticStereoSpec, disparity_field, render_frames
 
 # Measured with benchmarks/bench_stereo.py (docs/benchmarks.md): 6.1 % bad pixels (|err| > 2 px) among
@@ -51,6 +51,40 @@ def test_roi_restricts_matching_and_matches_full_frame_inside():
     inside = np.isfinite(full[30:90, 70:140]) & np.isfinite(part[30:90, 70:140])
     assert inside.mean() > 0.8
     assert np.median(np.abs(full[30:90, 70:140][inside] - part[30:90, 70:140][inside])) < 0.1
+
+
+def test_component_boxes_split_far_masks_and_merge_near_ones():
+    obj = np.zeros((120, 160), np.uint8)
+    obj[50:60, 100:110] = 1
+    tools = np.zeros((120, 160), np.uint8)
+    tools[0:20, 0:20] = 1  # tool 0 far up-left: its own box
+    tools[55:65, 112:120] = 2  # tool 1 touching the object: merged with it
+    boxes = component_boxes(obj, tools, margin=4, pad_left=10)
+    assert sorted(boxes) == [(0, 0, 24, 24), (96, 46, 124, 69)]
+    assert component_boxes(np.zeros_like(obj), np.zeros_like(tools), 4) == []
+
+
+def test_stage_matches_only_the_mask_components():
+    spec = SyntheticStereoSpec(width=160, height=120, num_frames=1, fx_px=140.0)
+    (left, right), = render_frames(spec)
+    cfg = SGBMConfig(num_disparities=32, roi_margin_px=0)
+    full, _ = compute_disparity(left, right, cfg)
+    obj = np.zeros((120, 160), np.uint8)
+    obj[70:100, 120:150] = 1
+    tools = np.zeros((120, 160), np.uint8)
+    tools[10:30, 60:80] = 1
+    roi = np.array([60, 10, 150, 100], np.int32)  # the masks stage's single box around both
+    frame = {"left": left, "right": right, "masks.object_mask": obj, "masks.tool_mask": tools, "masks.roi": roi}
+    (out,) = SGBMDisparityStage(cfg).process_frames(None, {}, iter([frame]))
+    valid = out["valid"]
+    assert valid[70:100, 120:150].mean() > 0.8 and valid[10:30, 60:80].mean() > 0.5
+    # between the two components nothing was matched, although the single roi covers it
+    assert not valid[40:60, 60:110].any() and valid.sum() <= 30 * 30 + 20 * 20
+    both = valid & np.isfinite(full)
+    assert np.median(np.abs(out["disparity_px"][both] - full[both])) < 0.1
+    (box,) = SGBMDisparityStage(SGBMConfig(num_disparities=32, roi_margin_px=0, roi_mode="box")).process_frames(
+        None, {}, iter([frame]))
+    assert box["valid"][40:60, 80:110].mean() > 0.8
 
 
 def test_explicit_left_right_check_only_removes_pixels():

@@ -168,3 +168,61 @@ def test_empty_and_unrecognisable_inputs_are_clear_errors(tmp_path):
     with pytest.raises(InputError):
         extract(ExtractOptions(pipeline="stereo", input=tmp_path / "missing", out=tmp_path / "ds"))
     assert not (tmp_path / "ds").exists()
+
+
+def test_frame_item_rectifies_the_right_image_only_when_asked():
+    from flowkit.etl.runner import _FrameItem
+
+    calls = []
+    item = _FrameItem(lambda: calls.append(1) or np.ones((2, 2)))
+    item["left"] = np.zeros((2, 2))
+    assert "right" in item and "left" in item and "other" not in item
+    assert calls == []  # masks and tracking read only the left image: no right remap
+    np.testing.assert_array_equal(item["right"], np.ones((2, 2)))
+    np.testing.assert_array_equal(item.get("right"), np.ones((2, 2)))
+    assert calls == [1] and item.get("other", 5) == 5
+    with pytest.raises(KeyError):
+        item["other"]
+
+
+def test_stage_timings_and_threads_option(episodes, tmp_path):
+    with pytest.raises(ConfigError, match="threads"):
+        ExtractOptions(input=episodes, out=tmp_path / "x", threads=0)
+    r = extract(ExtractOptions(pipeline="stereo", input=episodes, out=tmp_path / "ds", threads=1))
+    assert r.ok
+    disp = next(s for s in r.episodes[0].stages if s.stage == "disparity")
+    assert disp.status == "computed" and disp.seconds > 0 and disp.cpu_seconds > 0 and disp.frames > 0
+
+
+def test_frames_are_decoded_once_when_the_episode_fits_in_memory(episodes):
+    from flowkit.calib.loaders import load_calibration
+    from flowkit.calib.rectify import compute_rectification
+    from flowkit.etl.runner import _FrameFeeder
+    from flowkit.io import discover_episodes, open_source
+
+    spec = next(s for s in discover_episodes(episodes) if s.name == "ep_a")
+    source = open_source(spec)
+    rect = compute_rectification(load_calibration(source.calibration_path()))
+    decodes = []
+    frames = source.frames
+    source.frames = lambda *a, **k: decodes.append(1) or frames(*a, **k)
+    n = len(source)
+
+    def passes(feeder):
+        return [[(it["left"].copy(), it["right"].copy()) for it in feeder.frames({}, want_images=True)]
+                for _ in range(3)]
+
+    kept = passes(_FrameFeeder(source, rect, n, None, memory_bytes=1 << 30))
+    assert len(decodes) == 1
+    streamed = passes(_FrameFeeder(source, rect, n, None, memory_bytes=0))
+    assert len(decodes) == 4
+    small = _FrameFeeder(source, rect, n, None, memory_bytes=1000)  # does not fit: streams
+    passes(small)
+    assert len(decodes) == 7
+    for a, b in zip(kept, streamed):
+        for (la, ra), (lb, rb) in zip(a, b):
+            np.testing.assert_array_equal(la, lb)
+            np.testing.assert_array_equal(ra, rb)
+    left, right = rect.rectify(next(frames()).left, next(frames()).right)
+    np.testing.assert_array_equal(kept[2][0][0], left)
+    np.testing.assert_array_equal(kept[2][0][1], right)

@@ -5,9 +5,13 @@ fixed point), NaN where invalid; ``valid`` (H, W) bool. Validity combines SGBM's
 internal left-right consistency check (``disp12MaxDiff``), speckle filtering (``speckleWindowSize`` /
 ``speckleRange``), and optionally an explicit left-right check against a right-view disparity map.
 
-When the pipeline has a ``masks`` stage, its per-frame ``roi`` (x0, y0, x1, y1) restricts matching to the
-objects' bounding box (plus the disparity search range to its left), the main speed lever; pixels outside
-the ROI are invalid. Learned-stereo plugins (e.g. FoundationStereo) register as other ``disparity`` impls
+When the pipeline has a ``masks`` stage, matching is restricted to where later stages read depth, the
+main speed lever; pixels outside are invalid (NaN). With ``roi_mode: components`` (default) that is one
+box per mask component: the object mask's bounding box and each tool's, each grown by ``roi_margin_px``
+(boxes whose union costs no more than the two apart are merged), so an idle tool at the image edge does
+not stretch the region over the whole width; ``roi_mode: box`` uses the masks stage's single ``roi``
+(bounding box of object and tools) grown by ``roi_margin_px``. Each box is matched on a crop widened to
+the left by the search range. Learned-stereo plugins (e.g. FoundationStereo) register as other ``disparity`` impls
 with the same outputs.
 """
 
@@ -63,7 +67,10 @@ class SGBMConfig(StageConfig):
     use_roi: bool = True
     """Restrict matching to the masks stage's region of interest when the pipeline has one."""
     roi_margin_px: int = 16
-    """Margin added around the region of interest, pixels."""
+    """Margin added around the region of interest (each box), pixels."""
+    roi_mode: str = "components"
+    """``components``: one box per object/tool mask (merged where they overlap); ``box``: the masks
+    stage's single ``roi``."""
 
     def __post_init__(self) -> None:
         if self.num_disparities <= 0 or self.num_disparities % 16:
@@ -76,6 +83,10 @@ class SGBMConfig(StageConfig):
             raise ConfigError(f"disparity.p2 ({self.p2}) must exceed disparity.p1 ({self.p1})")
         if self.uniqueness_ratio < 0 or self.speckle_window_size < 0 or self.speckle_range < 0:
             raise ConfigError("disparity.uniqueness_ratio, speckle_window_size and speckle_range must be >= 0")
+        if self.roi_mode not in ("components", "box"):
+            raise ConfigError(f"disparity.roi_mode must be 'components' or 'box', got {self.roi_mode!r}")
+        if self.roi_margin_px < 0:
+            raise ConfigError(f"disparity.roi_margin_px must be >= 0, got {self.roi_margin_px}")
         if self.lr_check_px is not None and self.lr_check_px <= 0:
             raise ConfigError(f"disparity.lr_check_px must be positive or null, got {self.lr_check_px}")
 
@@ -101,30 +112,42 @@ def make_sgbm(cfg: SGBMConfig) -> cv2.StereoSGBM:
 
 def compute_disparity(left: np.ndarray, right: np.ndarray, cfg: SGBMConfig, *,
                       matcher: cv2.StereoSGBM | None = None,
-                      roi: tuple[int, int, int, int] | None = None) -> tuple[np.ndarray, np.ndarray]:
+                      roi: tuple[int, int, int, int] | None = None,
+                      rois: list[tuple[int, int, int, int]] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Disparity of a rectified pair.
 
     Args:
         left, right: (H, W, 3) uint8 RGB or (H, W) uint8, rectified.
         roi: optional (x0, y0, x1, y1) pixel box in the left image; matching runs on that box (widened
             to the left by the search range) and everything outside it is invalid.
+        rois: optional list of such boxes, each matched on its own crop (``roi`` is then ignored);
+            where boxes overlap the first one's disparities are kept.
 
     Returns:
         disparity_px: (H, W) float32, pixels, NaN where invalid; valid: (H, W) bool.
     """
     matcher = matcher if matcher is not None else make_sgbm(cfg)
-    if not cfg.color:
-        if left.ndim == 3:
-            left = cv2.cvtColor(left, cv2.COLOR_RGB2GRAY)
-            right = cv2.cvtColor(right, cv2.COLOR_RGB2GRAY)
+    if not cfg.color and left.ndim == 3:
+        left = cv2.cvtColor(left, cv2.COLOR_RGB2GRAY)
+        right = cv2.cvtColor(right, cv2.COLOR_RGB2GRAY)
     h, w = left.shape[:2]
     out = np.full((h, w), np.nan, np.float32)
-    x0, y0, x1, y1 = 0, 0, w, h
-    if roi is not None:
-        x0, y0, x1, y1 = (int(v) for v in roi)
-        x0, y0, x1, y1 = max(0, x0), max(0, y0), min(w, x1), min(h, y1)
-        if x1 <= x0 or y1 <= y0:
-            return out, np.zeros((h, w), bool)
+    if rois is not None:
+        for box in rois:
+            _match_box(left, right, cfg, matcher, box, out)
+        return out, np.isfinite(out)
+    _match_box(left, right, cfg, matcher, roi if roi is not None else (0, 0, w, h), out)
+    return out, np.isfinite(out)
+
+
+def _match_box(left: np.ndarray, right: np.ndarray, cfg: SGBMConfig, matcher: cv2.StereoSGBM,
+               box: tuple[int, int, int, int], out: np.ndarray) -> None:
+    """Match the (x0, y0, x1, y1) box of a rectified pair and write its disparities into ``out``."""
+    h, w = left.shape[:2]
+    x0, y0, x1, y1 = (int(v) for v in box)
+    x0, y0, x1, y1 = max(0, x0), max(0, y0), min(w, x1), min(h, y1)
+    if x1 <= x0 or y1 <= y0:
+        return
     # Matching needs the search range (and the block) to the left of the box.
     pad = cfg.num_disparities + cfg.min_disparity + cfg.block_size
     cx0 = max(0, x0 - pad)
@@ -146,10 +169,49 @@ def compute_disparity(left: np.ndarray, right: np.ndarray, cfg: SGBMConfig, *,
         valid &= inside & (raw_r[rows, np.clip(xr, 0, disp.shape[1] - 1)] > (cfg.min_disparity - 1) * 16)
         valid &= np.abs(disp - d_r) <= cfg.lr_check_px
     disp[~valid] = np.nan
-    # Copy the box (not the left padding, whose leftmost columns SGBM cannot match) into place.
-    out[y0:y1, x0:x1] = disp[y0 - cy0:y1 - cy0, x0 - cx0:x1 - cx0]
-    valid_full = np.isfinite(out)
-    return out, valid_full
+    # Copy the box (not the left padding, whose leftmost columns SGBM cannot match) into place; where
+    # boxes overlap, the first one matched keeps its pixels.
+    dst = out[y0:y1, x0:x1]
+    np.copyto(dst, disp[y0 - cy0:y1 - cy0, x0 - cx0:x1 - cx0], where=np.isnan(dst))
+
+
+def component_boxes(object_mask: np.ndarray, tool_mask: np.ndarray, margin: int,
+                    pad_left: int = 0) -> list[tuple[int, int, int, int]]:
+    """Boxes (x0, y0, x1, y1), exclusive ends, of the object mask and of each tool bit, grown by ``margin``.
+
+    Two boxes are merged when matching their union (each widened by ``pad_left`` columns, the search
+    range SGBM needs to their left) costs no more pixels than matching both.
+    """
+    h, w = object_mask.shape
+    masks = [np.asarray(object_mask) > 0]
+    bits = np.asarray(tool_mask)
+    masks += [(bits & np.uint8(1 << i)) > 0 for i in range(8) if np.any(bits & np.uint8(1 << i))]
+    boxes = []
+    for m in masks:
+        pts = cv2.findNonZero(m.astype(np.uint8))
+        if pts is None:
+            continue
+        x, y, bw, bh = cv2.boundingRect(pts)
+        boxes.append((max(x - margin, 0), max(y - margin, 0), min(x + bw + margin, w), min(y + bh + margin, h)))
+
+    def cost(b):
+        return (b[2] - max(b[0] - pad_left, 0)) * (b[3] - b[1])
+
+    merged = True
+    while merged and len(boxes) > 1:
+        merged = False
+        for i in range(len(boxes)):
+            for j in range(i + 1, len(boxes)):
+                a, b = boxes[i], boxes[j]
+                u = (min(a[0], b[0]), min(a[1], b[1]), max(a[2], b[2]), max(a[3], b[3]))
+                if cost(u) <= cost(a) + cost(b):
+                    boxes[i] = u
+                    del boxes[j]
+                    merged = True
+                    break
+            if merged:
+                break
+    return boxes
 
 
 @register_stage
@@ -158,7 +220,7 @@ class SGBMDisparityStage(FrameStage):
 
     name = "disparity"
     impl = "sgbm"
-    version = "1"
+    version = "2"
     config_cls = SGBMConfig
     inputs = ("frames",)
     optional_inputs = ("masks",)
@@ -166,11 +228,16 @@ class SGBMDisparityStage(FrameStage):
 
     def process_frames(self, ctx, inputs: Mapping[str, Arrays], frames: Iterator[Arrays]) -> Iterator[Arrays]:
         matcher = make_sgbm(self.config)
+        cfg = self.config
+        pad = cfg.num_disparities + cfg.min_disparity + cfg.block_size
         for frame in frames:
-            roi = None
-            if self.config.use_roi and "masks.roi" in frame:
+            roi, rois = None, None
+            if cfg.use_roi and cfg.roi_mode == "components" and "masks.object_mask" in frame:
+                tools = frame.get("masks.tool_mask", np.zeros_like(frame["masks.object_mask"]))
+                rois = component_boxes(frame["masks.object_mask"], tools, cfg.roi_margin_px, pad) or None
+            elif cfg.use_roi and "masks.roi" in frame:
                 x0, y0, x1, y1 = (int(v) for v in frame["masks.roi"])
-                m = self.config.roi_margin_px
+                m = cfg.roi_margin_px
                 roi = (x0 - m, y0 - m, x1 + m, y1 + m)
-            disp, valid = compute_disparity(frame["left"], frame["right"], self.config, matcher=matcher, roi=roi)
+            disp, valid = compute_disparity(frame["left"], frame["right"], cfg, matcher=matcher, roi=roi, rois=rois)
             yield {"disparity_px": disp, "valid": valid}

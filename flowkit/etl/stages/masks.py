@@ -4,9 +4,11 @@ Implementations:
 
 - ``masks: classical`` (default, CPU, no weights): frame 0 is segmented from the prompts (tools by a
   grey/metallic colour model grown from their jaw prompts, the object by GrabCut seeded by its box and
-  clicks with the tools as background), then each frame's masks are warped into the next frame with dense
-  optical flow and refined there (GrabCut in a band around the warped object mask, colour-model
-  reclassification around each warped tool mask). See ``docs/extraction.md``.
+  clicks with the tools as background, on the box plus a margin), then each frame's masks are warped into
+  the next frame with dense optical flow (DIS, computed only on a window around the previous masks) and
+  refined there: the object by a foreground/background colour histogram learned at frame 0 and updated
+  as it goes (or, with ``refine: grabcut``, GrabCut) in a band around the warped mask, each tool by its
+  colour model around its warped mask. See ``docs/extraction.md``.
 - ``masks: sam2``: SAM2's video predictor, when the ``sam2`` package and a local checkpoint exist.
 
 Outputs per frame ``t`` (stacked by the runner into ``(T, ...)``):
@@ -36,6 +38,11 @@ from flowkit.etl.registry import register_stage
 from flowkit.etl.stage import Arrays, FrameStage, StageConfig, StageOutput
 
 MAX_TOOLS = 8  # tool_mask is a uint8 bit field
+_DIS_PRESETS = {
+    "ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST,
+    "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
+    "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM,
+}
 
 
 def rectified_prompts(ctx: Any, stage: str) -> Prompts:
@@ -95,15 +102,16 @@ def _components_touching(mask: np.ndarray, seeds: np.ndarray) -> np.ndarray:
 
 def _bbox(mask: np.ndarray, margin: int, shape: tuple[int, int]) -> tuple[int, int, int, int] | None:
     """(u0, v0, u1, v1), exclusive ends, of ``mask`` dilated by ``margin`` and clipped; None if empty."""
-    vs, us = np.nonzero(mask)
-    if us.size == 0:
+    rows = np.flatnonzero(mask.any(axis=1))
+    if rows.size == 0:
         return None
+    cols = np.flatnonzero(mask.any(axis=0))
     h, w = shape
     return (
-        max(int(us.min()) - margin, 0),
-        max(int(vs.min()) - margin, 0),
-        min(int(us.max()) + 1 + margin, w),
-        min(int(vs.max()) + 1 + margin, h),
+        max(int(cols[0]) - margin, 0),
+        max(int(rows[0]) - margin, 0),
+        min(int(cols[-1]) + 1 + margin, w),
+        min(int(rows[-1]) + 1 + margin, h),
     )
 
 
@@ -119,7 +127,10 @@ class MasksClassicalConfig(StageConfig):
     """Prompt-driven classical segmentation and flow propagation. Lengths in pixels of the rectified image."""
 
     grabcut_iters: int = 4
-    """GrabCut iterations per frame (frame 0 and every refinement)."""
+    """GrabCut iterations (frame 0, and every refinement with ``refine: grabcut``)."""
+    grabcut_margin_px: int = 48
+    """Frame-0 GrabCut runs on the object box (or its colour-grown start region) plus this margin, which
+    is also where its background model is learned; pixels farther out are background."""
     seed_radius_px: int = 3
     """Radius of the disk around each object click (and each jaw keypoint) taken as sure foreground."""
     object_color_tol: float = 30.0
@@ -130,16 +141,35 @@ class MasksClassicalConfig(StageConfig):
     tool_color_tol: float = 35.0
     """A tool pixel lies within this CIELAB distance of the mean colour under the tool's jaw prompts."""
     band_px: int = 4
-    """Half-width of the band around a warped mask that refinement may relabel, pixels."""
-    flow: str = "farneback"
-    """Dense optical flow used to warp masks to the next frame: ``farneback`` or ``dis``."""
+    """Half-width of the band around a warped tool mask (and, with ``refine: grabcut``, object mask) that
+    refinement may relabel, pixels."""
+    color_band_px: int = 2
+    """``refine: color``: half-width of the band around the warped object mask that the colour model may
+    relabel, pixels (DIS flow is accurate to a pixel or two; a wider band lets colour errors grow)."""
+    refine: str = "color"
+    """Per-frame object refinement in the band: ``color`` (foreground/background RGB histograms, cheap)
+    or ``grabcut`` (GrabCut in the band every frame: ~6x slower stage on single_reveal, IoU 0.925 vs 0.958)."""
+    color_prior: float = 1.0
+    """``refine: color``: log-likelihood-ratio bonus (nats) for keeping a band pixel's warped label; colours
+    the histograms cannot tell apart keep the label the flow gives them."""
+    color_update: float = 0.2
+    """``refine: color``: rate at which each frame's refined masks update the histograms (0 keeps the
+    frame-0 model)."""
+    flow: str = "dis"
+    """Dense optical flow used to warp masks to the next frame: ``dis`` (OpenCV DIS) or ``farneback``."""
+    dis_preset: str = "ultrafast"
+    """DIS preset: ``ultrafast``, ``fast`` or ``medium``."""
+    window_margin_px: int = 32
+    """Flow and refinement run on the previous frame's object and tool boxes plus this margin (the
+    largest motion per frame they follow); -1 uses the whole image."""
     roi_margin_px: int = 16
     """Margin added around object and tools for ``roi``, pixels."""
     min_object_px: int = 16
     """Frame-0 object masks smaller than this many pixels count as empty (StageError)."""
 
     def __post_init__(self) -> None:
-        _check_nonneg(self, "seed_radius_px", "band_px", "roi_margin_px", "min_object_px")
+        _check_nonneg(self, "seed_radius_px", "band_px", "color_band_px", "roi_margin_px", "min_object_px", "grabcut_margin_px",
+                      "color_prior")
         if self.grabcut_iters < 1:
             raise ConfigError(f"MasksClassicalConfig.grabcut_iters must be >= 1, got {self.grabcut_iters!r}")
         if not 0 <= self.tool_max_saturation <= 255:
@@ -151,6 +181,18 @@ class MasksClassicalConfig(StageConfig):
                 raise ConfigError(f"MasksClassicalConfig.{n} must be > 0, got {getattr(self, n)!r}")
         if self.flow not in ("farneback", "dis"):
             raise ConfigError(f"MasksClassicalConfig.flow must be 'farneback' or 'dis', got {self.flow!r}")
+        if self.dis_preset not in _DIS_PRESETS:
+            raise ConfigError(
+                f"MasksClassicalConfig.dis_preset must be one of {sorted(_DIS_PRESETS)}, got {self.dis_preset!r}"
+            )
+        if self.refine not in ("color", "grabcut"):
+            raise ConfigError(f"MasksClassicalConfig.refine must be 'color' or 'grabcut', got {self.refine!r}")
+        if not 0.0 <= self.color_update <= 1.0:
+            raise ConfigError(f"MasksClassicalConfig.color_update must be in [0, 1], got {self.color_update!r}")
+        if self.window_margin_px < -1:
+            raise ConfigError(
+                f"MasksClassicalConfig.window_margin_px must be >= 0 or -1 (whole image), got {self.window_margin_px!r}"
+            )
 
 
 class _ToolModel:
@@ -163,13 +205,67 @@ class _ToolModel:
         return grey & (np.linalg.norm(lab - self.mean_lab, axis=-1) <= tol)
 
 
+class _ColorModel:
+    """Object and background RGB histograms (16 levels per channel) for the band refinement.
+
+    The background histogram is learned from a ring around the object (and the tools), the pixels a band
+    refinement has to tell apart from it; normalised densities, so a thin object (a needle) keeps its
+    edge colours against the much larger background.
+    """
+
+    BINS = 16 ** 3
+
+    def __init__(self, fg: np.ndarray, bg: np.ndarray):
+        self.fg = fg / max(fg.sum(), 1.0)
+        self.bg = bg / max(bg.sum(), 1.0)
+        self._table()
+
+    @staticmethod
+    def index(rgb: np.ndarray) -> np.ndarray:
+        """(H, W) int32 histogram bin of every pixel of an (H, W, 3) uint8 image."""
+        q = (rgb >> 4).astype(np.int32)
+        return (q[..., 0] << 8) | (q[..., 1] << 4) | q[..., 2]
+
+    @staticmethod
+    def regions(obj: np.ndarray, tools_any: np.ndarray, band_px: int) -> tuple[np.ndarray, np.ndarray]:
+        """Pixels that train the model: the object's interior, and a ring outside it (tools included)."""
+        fg = _erode(obj, 1)
+        fg = fg if fg.any() else obj
+        ring = max(3 * band_px, 6)
+        bg = (_dilate(obj, ring) & ~_dilate(obj, 1)) | tools_any
+        return fg, bg
+
+    @classmethod
+    def from_frame(cls, rgb: np.ndarray, obj: np.ndarray, tools_any: np.ndarray, band_px: int) -> _ColorModel:
+        idx = cls.index(rgb)
+        fg, bg = cls.regions(obj, tools_any, band_px)
+        return cls(np.bincount(idx[fg], minlength=cls.BINS).astype(np.float64),
+                   np.bincount(idx[bg], minlength=cls.BINS).astype(np.float64))
+
+    def update(self, idx: np.ndarray, obj: np.ndarray, tools_any: np.ndarray, band_px: int, rate: float) -> None:
+        """Move the histograms towards those of ``obj`` (and its ring) in this window by ``rate``."""
+        for name, sel in zip(("fg", "bg"), self.regions(obj, tools_any, band_px)):
+            if sel.any():
+                h = np.bincount(idx[sel], minlength=self.BINS).astype(np.float64)
+                setattr(self, name, (1 - rate) * getattr(self, name) + rate * h / h.sum())
+        self._table()
+
+    def _table(self) -> None:
+        eps = 1e-4  # colours neither histogram has seen get a log ratio of ~0: the warped label decides
+        self.table = np.log((self.fg + eps) / (self.bg + eps)).astype(np.float32)
+
+    def llr(self, idx: np.ndarray) -> np.ndarray:
+        """log p(colour | object) - log p(colour | background) per pixel."""
+        return self.table[idx]
+
+
 @register_stage
 class MasksClassical(FrameStage):
     """``masks: classical``: GrabCut + colour models at frame 0, optical-flow propagation after."""
 
     name = "masks"
     impl = "classical"
-    version = "1"
+    version = "2"
     config_cls = MasksClassicalConfig
     inputs = ("frames", "prompts")
     outputs = ("object_mask", "tool_mask", "roi")
@@ -195,41 +291,31 @@ class MasksClassical(FrameStage):
 
     def _run(self, ctx: Any, prompts: Prompts, frames: Iterator[Arrays]) -> Iterator[Arrays]:
         cfg = self.config
+        dis = cv2.DISOpticalFlow_create(_DIS_PRESETS[cfg.dis_preset]) if cfg.flow == "dis" else None
         prev_gray = None
         obj_full = None  # object incl. parts hidden under tools; what is warped to the next frame
         tool_masks: list[np.ndarray] = []
         models: list[_ToolModel] = []
+        self._color: _ColorModel | None = None
         for t, item in enumerate(frames):
             rgb = np.asarray(item["left"])
             h, w = rgb.shape[:2]
             gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
-            lab = cv2.cvtColor(rgb, cv2.COLOR_RGB2Lab).astype(np.float32)
-            hsv = cv2.cvtColor(rgb, cv2.COLOR_RGB2HSV)
-            grey = hsv[..., 1] <= cfg.tool_max_saturation
             if t == 0:
+                lab = cv2.cvtColor(rgb, cv2.COLOR_RGB2Lab).astype(np.float32)
+                grey = cv2.cvtColor(rgb, cv2.COLOR_RGB2HSV)[..., 1] <= cfg.tool_max_saturation
                 tool_masks, models = self._tools_frame0(ctx, prompts, lab, grey)
                 tools_any = np.zeros((h, w), dtype=bool)
                 for m in tool_masks:
                     tools_any |= m
                 obj = self._object_frame0(ctx, prompts, rgb, lab, tools_any)
                 obj_full = obj.copy()
+                if cfg.refine == "color":
+                    self._color = _ColorModel.from_frame(rgb, obj, tools_any, cfg.color_band_px)
             else:
-                flow = self._flow(gray, prev_gray)
-                tool_masks = [
-                    self._refine_tool(_warp(m, flow), model, lab, grey) for m, model in zip(tool_masks, models)
-                ]
-                tools_any = np.zeros((h, w), dtype=bool)
-                for m in tool_masks:
-                    tools_any |= m
-                # Visible object pixels follow the dense flow; the part hidden under a tool follows the
-                # object's median motion, since the flow there is the tool's.
-                warped = _warp(obj_full, flow)
-                seen = warped & ~tools_any
-                if tools_any.any() and seen.any():
-                    motion = -np.median(flow[seen], axis=0)  # object motion prev -> cur, pixels
-                    warped = np.where(tools_any, _shift(obj_full, motion), warped)
-                obj = self._refine_object(rgb, warped, tools_any)
-                obj_full = obj | (warped & tools_any)
+                obj, obj_full, tool_masks, tools_any = self._propagate(
+                    rgb, gray, prev_gray, obj_full, tool_masks, models, dis
+                )
                 if not obj.any() and self._empty_from is None:
                     self._empty_from = t
             prev_gray = gray
@@ -243,11 +329,70 @@ class MasksClassical(FrameStage):
                 "roi": np.asarray(box, dtype=np.int32),
             }
 
-    def _flow(self, gray: np.ndarray, prev_gray: np.ndarray) -> np.ndarray:
+    def _propagate(
+        self,
+        rgb: np.ndarray,
+        gray: np.ndarray,
+        prev_gray: np.ndarray,
+        obj_full: np.ndarray,
+        tool_masks: list[np.ndarray],
+        models: list[_ToolModel],
+        dis: Any,
+    ) -> tuple[np.ndarray, np.ndarray, list[np.ndarray], np.ndarray]:
+        """Warp the previous frame's masks into this one and refine them; returns full-image masks.
+
+        Everything runs on a window: the previous object and tool boxes plus ``window_margin_px`` (a mask
+        cannot move out of it in one frame), so the cost follows the masks' size, not the image's.
+        """
+        cfg = self.config
+        h, w = gray.shape
+        prev_any = obj_full.copy()
+        for m in tool_masks:
+            prev_any |= m
+        win = (0, 0, w, h)
+        if cfg.window_margin_px >= 0:
+            win = _bbox(prev_any, cfg.window_margin_px, (h, w)) or (0, 0, w, h)
+        u0, v0, u1, v1 = win
+        sl = np.s_[v0:v1, u0:u1]
+        flow = self._flow(gray[sl], prev_gray[sl], dis)
+        rgb_w = np.ascontiguousarray(rgb[sl])
+        maps = _flow_maps(flow)
+        tools_w = [self._refine_tool(_warp(m[sl], maps), model, rgb_w) for m, model in zip(tool_masks, models)]
+        tools_any_w = np.zeros(flow.shape[:2], dtype=bool)
+        for m in tools_w:
+            tools_any_w |= m
+        # Visible object pixels follow the dense flow; the part hidden under a tool follows the object's
+        # median motion, since the flow there is the tool's.
+        prev_obj = obj_full[sl]
+        warped = _warp(prev_obj, maps)
+        seen = warped & ~tools_any_w
+        if tools_any_w.any() and seen.any():
+            samples = flow[seen]
+            samples = samples[:: max(1, len(samples) // 4096)]  # a median needs no 10^5 samples
+            motion = -np.median(samples, axis=0)  # object motion prev -> cur, pixels
+            warped = np.where(tools_any_w, _shift(prev_obj, motion), warped)
+        if cfg.refine == "color":
+            obj_w = self._refine_object_color(rgb_w, warped, tools_any_w)
+        else:
+            obj_w = self._refine_object(rgb_w, warped, tools_any_w)
+        obj = np.zeros((h, w), dtype=bool)
+        obj[sl] = obj_w
+        new_full = np.zeros((h, w), dtype=bool)
+        new_full[sl] = obj_w | (warped & tools_any_w)
+        tools_any = np.zeros((h, w), dtype=bool)
+        tools_any[sl] = tools_any_w
+        out_tools = []
+        for m in tools_w:
+            full = np.zeros((h, w), dtype=bool)
+            full[sl] = m
+            out_tools.append(full)
+        return obj, new_full, out_tools, tools_any
+
+    def _flow(self, gray: np.ndarray, prev_gray: np.ndarray, dis: Any = None) -> np.ndarray:
         """(H, W, 2) flow from the current frame to the previous one: ``prev(x + flow(x)) ~ cur(x)``."""
         if self.config.flow == "dis":
-            dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
-            return dis.calc(gray, prev_gray, None)
+            dis = dis if dis is not None else cv2.DISOpticalFlow_create(_DIS_PRESETS[self.config.dis_preset])
+            return dis.calc(np.ascontiguousarray(gray), np.ascontiguousarray(prev_gray), None)
         return cv2.calcOpticalFlowFarneback(gray, prev_gray, None, 0.5, 3, 15, 3, 5, 1.2, 0)
 
     # ------------------------------------------------------------------ tools
@@ -282,14 +427,27 @@ class MasksClassical(FrameStage):
             models.append(model)
         return masks, models
 
-    def _refine_tool(self, warped: np.ndarray, model: _ToolModel, lab: np.ndarray, grey: np.ndarray) -> np.ndarray:
-        """Reclassify the band around a warped tool mask with the tool's colour model."""
+    def _refine_tool(self, warped: np.ndarray, model: _ToolModel, rgb: np.ndarray) -> np.ndarray:
+        """Reclassify the band around a warped tool mask with the tool's colour model.
+
+        The colour conversions run only on the band's bounding box (tools are small next to the image).
+        """
         cfg = self.config
         if not warped.any():
             return warped
-        region = _dilate(warped, cfg.band_px) & model.candidates(lab, grey, cfg.tool_color_tol)
-        mask = _components_touching(region, _erode(warped, 1) if _erode(warped, 1).any() else warped)
-        return cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_CLOSE, _disk(1)) > 0
+        h, w = warped.shape
+        u0, v0, u1, v1 = _bbox(warped, cfg.band_px + 2, (h, w))
+        sl = np.s_[v0:v1, u0:u1]
+        sub = rgb[sl]
+        lab = cv2.cvtColor(sub, cv2.COLOR_RGB2Lab).astype(np.float32)
+        grey = cv2.cvtColor(sub, cv2.COLOR_RGB2HSV)[..., 1] <= cfg.tool_max_saturation
+        wsub = warped[sl]
+        region = _dilate(wsub, cfg.band_px) & model.candidates(lab, grey, cfg.tool_color_tol)
+        inner = _erode(wsub, 1)
+        mask = _components_touching(region, inner if inner.any() else wsub)
+        out = np.zeros((h, w), dtype=bool)
+        out[sl] = cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_CLOSE, _disk(1)) > 0
+        return out
 
     # ------------------------------------------------------------------ object
 
@@ -315,7 +473,15 @@ class MasksClassical(FrameStage):
                 gc[_components_touching(near & ~tools_any, seeds)] = cv2.GC_PR_FGD
         gc[neg | tools_any] = cv2.GC_BGD
         gc[seeds] = cv2.GC_FGD
-        mask = self._grabcut(rgb, gc)
+        fg0 = (gc == cv2.GC_PR_FGD) | (gc == cv2.GC_FGD)
+        crop = _bbox(fg0, cfg.grabcut_margin_px, (h, w))
+        if crop is not None and prompts.object.box is None:
+            gc[gc == cv2.GC_PR_BGD] = cv2.GC_BGD  # outside the window nothing is relabelled
+            u0, v0, u1, v1 = crop
+            win = gc[v0:v1, u0:u1]
+            win[win == cv2.GC_BGD] = cv2.GC_PR_BGD
+            win[(neg | tools_any)[v0:v1, u0:u1]] = cv2.GC_BGD
+        mask = self._grabcut(rgb, gc, crop=crop)
         mask &= ~tools_any
         if seeds.any():
             kept = _components_touching(mask, seeds)
@@ -329,6 +495,29 @@ class MasksClassical(FrameStage):
                 episode=ctx.episode,
                 stage=self.name,
             )
+        return mask
+
+    def _refine_object_color(self, rgb: np.ndarray, warped: np.ndarray, tools_any: np.ndarray) -> np.ndarray:
+        """Relabel the band of ``color_band_px`` around the warped object mask with the colour histograms.
+
+        A band pixel is object when ``log p(c | object) - log p(c | background)`` plus ``color_prior`` times
+        its warped label (+1 object, -1 background) is positive; pixels deeper inside stay object, pixels
+        farther out background. The histograms then move towards this frame's labels by ``color_update``.
+        """
+        cfg = self.config
+        if not warped.any():
+            return warped
+        assert self._color is not None
+        idx = _ColorModel.index(rgb)
+        inner = _erode(warped, cfg.color_band_px)
+        outer = _dilate(warped, cfg.color_band_px)
+        score = self._color.llr(idx) + np.where(warped, cfg.color_prior, -cfg.color_prior)
+        mask = inner | (outer & (score > 0))
+        mask &= ~tools_any
+        mask = cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_CLOSE, _disk(1)).astype(bool) & outer & ~tools_any
+        mask = _components_touching(mask, warped & mask) if mask.any() else mask
+        if cfg.color_update > 0 and mask.any():
+            self._color.update(idx, mask, tools_any, cfg.color_band_px, cfg.color_update)
         return mask
 
     def _refine_object(self, rgb: np.ndarray, warped: np.ndarray, tools_any: np.ndarray) -> np.ndarray:
@@ -376,12 +565,20 @@ def _shift(mask: np.ndarray, duv: np.ndarray) -> np.ndarray:
     return cv2.warpAffine(mask.astype(np.float32), M, (w, h), flags=cv2.INTER_LINEAR) > 0.5
 
 
-def _warp(mask: np.ndarray, flow: np.ndarray) -> np.ndarray:
-    """Warp a previous-frame bool mask into the current frame with backward flow (current -> previous)."""
-    h, w = mask.shape
-    gx, gy = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
-    mx = gx + flow[..., 0]
-    my = gy + flow[..., 1]
+def _flow_maps(flow: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``cv2.remap`` maps (x + flow_x, y + flow_y) of a backward flow (current -> previous), float32."""
+    h, w = flow.shape[:2]
+    mx = flow[..., 0] + np.arange(w, dtype=np.float32)[None, :]
+    my = flow[..., 1] + np.arange(h, dtype=np.float32)[:, None]
+    return mx, my
+
+
+def _warp(mask: np.ndarray, flow: np.ndarray | tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    """Warp a previous-frame bool mask into the current frame with backward flow (current -> previous).
+
+    ``flow``: the (H, W, 2) flow, or its :func:`_flow_maps` (computed once for several masks).
+    """
+    mx, my = _flow_maps(flow) if isinstance(flow, np.ndarray) else flow
     out = cv2.remap(mask.astype(np.float32), mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
     return out > 0.5
 

@@ -4,9 +4,15 @@
 ``tool_margin_px``, so mixed object/tool depth at the tool's silhouette is dropped) with valid depth,
 back-projected with ``K_rect`` and moved into the object frame (``lift3d.origin_world_m``); then
 
-1. statistical outlier removal (open3d ``remove_statistical_outlier(nb_neighbors, std_ratio)``),
-2. voxel downsampling (``voxel_mm``; open3d ``voxel_down_sample``, voxel centroids),
-3. farthest point sampling down to ``num_points`` when more remain,
+1. voxel downsampling (``voxel_mm``; open3d ``voxel_down_sample``, voxel centroids), first, so that
+   the cost of what follows depends on the object's extent in millimetres, not on its area in pixels
+   (a 640x480 soft-tissue mask holds ~10^5 points, its 1 mm voxel grid a few thousand); when more than
+   ``max_voxels`` voxels remain, their centroids are voxelised again with a coarser edge (scaled by
+   ``sqrt(count / max_voxels)``, since the points lie on a surface) until at most ``max_voxels`` do,
+2. statistical outlier removal (open3d ``remove_statistical_outlier(nb_neighbors, std_ratio)``) on the
+   voxel centroids: a flying pixel at a depth edge makes a voxel of its own, far from its neighbours,
+3. farthest point sampling down to ``num_points`` when more remain (open3d's, started like
+   :func:`flowkit.geometry.fps.farthest_point_sampling` at the point nearest the centroid),
 4. exactly ``num_points`` rows: when fewer real points remain they are repeated cyclically
    (``points[i % count]``), and ``count`` keeps the number of real ones.
 
@@ -31,27 +37,53 @@ from flowkit.etl.registry import register_stage
 from flowkit.etl.stage import Arrays, FrameStage, StageConfig, StageOutput
 from flowkit.etl.stages.masks import frame_array
 from flowkit.geometry.fps import farthest_point_sampling
-from flowkit.geometry.frames import backproject, transform_points, world_to_object
+from flowkit.geometry.frames import backproject, world_to_object
 
 
-def resample_exact(points: np.ndarray, n: int) -> tuple[np.ndarray, int]:
-    """``(n, 3)`` rows from ``points`` (M, 3): FPS when M > n, cyclic repetition when M < n; returns (rows, real count)."""
+def resample_exact(points: np.ndarray, n: int, *, fast: bool = False) -> tuple[np.ndarray, int]:
+    """``(n, 3)`` rows from ``points`` (M, 3): FPS when M > n, cyclic repetition when M < n; returns (rows, real count).
+
+    ``fast`` uses open3d's C++ farthest point sampling (same start point, same greedy rule; ties may
+    break differently) instead of :func:`flowkit.geometry.fps.farthest_point_sampling` (O(M n) numpy).
+    """
     m = points.shape[0]
     if m == 0:
         return np.full((n, 3), np.nan), 0
     if m > n:
+        if fast:
+            return _fps_open3d(points, n), n
         return points[farthest_point_sampling(points, n)], n
     return points[np.arange(n) % m], m
 
 
+def _rect_to_object(p: np.ndarray, T: np.ndarray) -> np.ndarray:
+    """``T`` (4, 4) applied to (M, 3) points, as :func:`flowkit.geometry.frames.transform_points` does,
+    but column by column: a (M, 3) x (3, 3) BLAS call costs more than the arithmetic for M ~ 10^5."""
+    out = np.empty_like(p)
+    for i in range(3):
+        out[:, i] = p[:, 0] * T[i, 0] + p[:, 1] * T[i, 1] + p[:, 2] * T[i, 2] + T[i, 3]
+    return out
+
+
+def _fps_open3d(points: np.ndarray, n: int) -> np.ndarray:
+    import open3d as o3d
+
+    start = int(np.argmin(np.sum((points - points.mean(axis=0)) ** 2, axis=1)))
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, dtype=np.float64)))
+    return np.asarray(pcd.farthest_point_down_sample(n, start_index=start).points)
+
+
 @dataclass(frozen=True, kw_only=True)
 class PointcloudsMaskedDepthConfig(StageConfig):
-    """Masked depth -> outlier removal -> voxel grid -> FPS to exactly N points."""
+    """Masked depth -> voxel grid -> outlier removal -> FPS to exactly N points."""
 
     num_points: int = 1024
     """N, points per frame."""
     voxel_mm: float = 1.0
     """Voxel edge of the downsampling grid, millimetres (0 disables it)."""
+    max_voxels: int = 4096
+    """At most this many voxel centroids go on to outlier removal and FPS (coarser voxels beyond it);
+    bounds the per-frame cost on large objects. 0 disables the bound."""
     outlier_neighbors: int = 20
     """Neighbours of the statistical outlier removal (0 disables it)."""
     outlier_std_ratio: float = 2.0
@@ -64,6 +96,11 @@ class PointcloudsMaskedDepthConfig(StageConfig):
             raise ConfigError(f"PointcloudsMaskedDepthConfig.num_points must be >= 1, got {self.num_points!r}")
         if not self.voxel_mm >= 0:
             raise ConfigError(f"PointcloudsMaskedDepthConfig.voxel_mm must be >= 0 (mm), got {self.voxel_mm!r}")
+        if self.max_voxels and self.max_voxels < self.num_points:
+            raise ConfigError(
+                f"PointcloudsMaskedDepthConfig.max_voxels must be 0 or >= num_points ({self.num_points}), "
+                f"got {self.max_voxels!r}"
+            )
         if self.outlier_neighbors < 0:
             raise ConfigError(
                 f"PointcloudsMaskedDepthConfig.outlier_neighbors must be >= 0, got {self.outlier_neighbors!r}"
@@ -82,7 +119,7 @@ class PointcloudsMaskedDepth(FrameStage):
 
     name = "pointclouds"
     impl = "masked_depth"
-    version = "1"
+    version = "2"
     config_cls = PointcloudsMaskedDepthConfig
     inputs = ("masks", "depth", "lift3d")
     outputs = ("points_obj_m", "count")
@@ -107,32 +144,52 @@ class PointcloudsMaskedDepth(FrameStage):
     def _run(self, ctx: Any, inputs: Mapping[str, Arrays], frames: Iterator[Arrays], origin: np.ndarray) -> Iterator[Arrays]:
         cfg = self.config
         kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * cfg.tool_margin_px + 1,) * 2)
+        # rectified camera -> world -> object frame (a translation of the world, lift3d's origin)
+        T_obj_rect = np.asarray(ctx.rect.T_world_rect, dtype=np.float64).copy()
+        T_obj_rect[:3, 3] = world_to_object(T_obj_rect[:3, 3], origin)
         for t, item in enumerate(frames):
             mask = frame_array(item, inputs, "masks", "object_mask", t) > 0
-            tools = frame_array(item, inputs, "masks", "tool_mask", t) > 0
-            depth = frame_array(item, inputs, "depth", "depth_m", t).astype(np.float64)
-            if cfg.tool_margin_px:
+            tools = frame_array(item, inputs, "masks", "tool_mask", t)
+            depth = frame_array(item, inputs, "depth", "depth_m", t)
+            # Work on the object's box grown by the tool margin: a tool pixel farther out cannot reach
+            # an object pixel through the dilation.
+            rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
+            m = cfg.tool_margin_px
+            v0, u0 = (max(int(rows[0]) - m, 0), max(int(cols[0]) - m, 0)) if rows.size else (0, 0)
+            v1, u1 = (int(rows[-1]) + 1 + m, int(cols[-1]) + 1 + m) if rows.size else (0, 0)
+            tools = tools[v0:v1, u0:u1] > 0
+            if m and tools.size:
                 tools = cv2.dilate(tools.astype(np.uint8), kernel) > 0
-            keep = mask & ~tools & np.isfinite(depth) & (depth > 0)
-            vs, us = np.nonzero(keep)
-            p_rect = backproject(np.stack([us, vs], axis=1).astype(np.float64), depth[vs, us], ctx.rect.K_rect)
-            pts = world_to_object(transform_points(ctx.rect.T_world_rect, p_rect), origin)
+            vs, us = np.nonzero(mask[v0:v1, u0:u1] & ~tools)
+            vs, us = vs + v0, us + u0
+            z = depth[vs, us].astype(np.float64)
+            ok = np.isfinite(z) & (z > 0)
+            vs, us, z = vs[ok], us[ok], z[ok]
+            p_rect = backproject(np.stack([us, vs], axis=1).astype(np.float64), z, ctx.rect.K_rect)
+            pts = _rect_to_object(p_rect, T_obj_rect)
             pts = self._clean(pts)
-            rows, count = resample_exact(pts, cfg.num_points)
+            rows, count = resample_exact(pts, cfg.num_points, fast=True)
             if count == 0:
                 self._empty.append(t)
             yield {"points_obj_m": rows.astype(np.float32), "count": np.asarray(count, dtype=np.int32)}
 
     def _clean(self, pts: np.ndarray) -> np.ndarray:
-        """Statistical outlier removal then voxel downsampling (open3d), (M, 3) metres -> (M', 3)."""
+        """Voxel downsampling then statistical outlier removal (open3d), (M, 3) metres -> (M', 3)."""
         cfg = self.config
         if pts.shape[0] == 0:
             return pts
         import open3d as o3d
 
         pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
-        if cfg.outlier_neighbors > 0 and pts.shape[0] > cfg.outlier_neighbors:
-            pcd, _ = pcd.remove_statistical_outlier(nb_neighbors=cfg.outlier_neighbors, std_ratio=cfg.outlier_std_ratio)
         if cfg.voxel_mm > 0:
-            pcd = pcd.voxel_down_sample(cfg.voxel_mm * 1e-3)
+            edge = cfg.voxel_mm * 1e-3
+            pcd = pcd.voxel_down_sample(edge)
+            for _ in range(4):  # each pass shrinks the count ~by the asked factor; 4 is plenty
+                n = len(pcd.points)
+                if not cfg.max_voxels or n <= cfg.max_voxels:
+                    break
+                edge *= 1.05 * np.sqrt(n / cfg.max_voxels)
+                pcd = pcd.voxel_down_sample(edge)
+        if cfg.outlier_neighbors > 0 and len(pcd.points) > cfg.outlier_neighbors:
+            pcd, _ = pcd.remove_statistical_outlier(nb_neighbors=cfg.outlier_neighbors, std_ratio=cfg.outlier_std_ratio)
         return np.asarray(pcd.points, dtype=np.float64)

@@ -7,7 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from flowkit.errors import InputError, PluginUnavailableError, StageError
+from flowkit.errors import ConfigError, InputError, PluginUnavailableError, StageError
 from flowkit.etl.prompts import ObjectPrompt
 from flowkit.etl.stages.masks import MasksClassical, MasksClassicalConfig, MasksSam2, MasksSam2Config
 
@@ -88,3 +88,53 @@ def test_sam2_refuses_clearly_when_unavailable(tmp_path):
     stage = MasksSam2(MasksSam2Config(checkpoint=str(tmp_path / "missing.pt")))
     with pytest.raises(PluginUnavailableError, match="masks: sam2.*masks: classical"):
         stage.process_frames(make_ctx(1, prompts=default_prompts()), {}, iter([]))
+
+
+def _thin_scene(t: int, velocity: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A 3-pixel-wide green arc (a needle) sliding right over the olive background, and the grey tool."""
+    import cv2
+
+    img, _, tool = scene(0, tool_x0=80.0)
+    bg = scene(0, blob_axes=(0.1, 0.1), tool_x0=80.0)[0]  # the background without the blob
+    needle = np.zeros((H, W), np.uint8)
+    cv2.ellipse(needle, (round(30 + velocity * t), 40), (18, 12), 0, 200, 340, 1, 3)
+    img = bg.copy()
+    img[needle > 0] = (60, 200, 90)
+    return img, needle > 0, tool
+
+
+def test_thin_object_survives_colour_refinement():
+    T = 10
+    frames, truth = [], []
+    for t in range(T):
+        img, obj, _ = _thin_scene(t)
+        frames.append({"left": img, "right": img})
+        truth.append(obj)
+    p = dataclasses.replace(
+        default_prompts(tool_x=84.0), object=ObjectPrompt(points=((30.0, 28.5),), box=(10.0, 24.0, 50.0, 38.0))
+    )
+    ctx = make_ctx(T, prompts=p)
+    out, _ = _run(MasksClassical(), ctx, frames)
+    ious = [iou(o["object_mask"] > 0, g) for o, g in zip(out, truth)]
+    assert min(ious) > 0.6, ious
+    # the box roi follows the arc
+    assert out[-1]["roi"][0] > out[0]["roi"][0]
+
+
+def test_grabcut_refinement_and_whole_image_window_still_track_the_blob():
+    T = 5
+    frames, truth = _frames(T, blob_velocity=(1.0, 0.5), tool_x0=70.0, tool_velocity=-2.5)
+    cfg = MasksClassicalConfig(refine="grabcut", window_margin_px=-1, flow="farneback")
+    out, _ = _run(MasksClassical(cfg), make_ctx(T, prompts=default_prompts(tool_x=74.0)), frames)
+    for o, (obj, tool) in zip(out, truth):
+        assert iou(o["object_mask"] > 0, obj) > 0.85
+        assert iou((o["tool_mask"] & 1) > 0, tool) > 0.9
+
+
+@pytest.mark.parametrize(
+    "field, value",
+    [("refine", "snakes"), ("dis_preset", "slow"), ("color_update", 1.5), ("window_margin_px", -2), ("color_band_px", -1)],
+)
+def test_bad_config_names_the_field(field, value):
+    with pytest.raises(ConfigError, match=field):
+        MasksClassicalConfig(**{field: value})

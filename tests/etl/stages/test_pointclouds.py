@@ -67,3 +67,25 @@ def test_downsampling_to_exactly_n_spreads_points():
     assert int(out[0]["count"]) == 64 and len({tuple(r) for r in p.tolist()}) == 64
     # FPS reaches the extent of the patch: x spans ~ (10..79 - 47.5) * 0.1 / 80
     assert p[:, 0].min() < (12 - 47.5) * Z / 80 and p[:, 0].max() > (77 - 47.5) * Z / 80
+
+
+def test_large_masks_are_bounded_by_max_voxels_and_still_give_exactly_n():
+    obj = np.zeros((1, H, W), np.uint8)
+    obj[0, 2:70, 2:94] = 1  # 6256 pixels, each its own 0.1 mm voxel
+    depth = np.full((1, H, W), Z, np.float32)
+    cfg = PointcloudsMaskedDepthConfig(num_points=256, voxel_mm=0.1, max_voxels=1000, outlier_neighbors=8)
+    grid = np.stack(np.meshgrid(np.arange(92) * 1.25e-3, np.arange(68) * 1.25e-3, [0.0]), -1).reshape(-1, 3)
+    assert 256 <= len(PointcloudsMaskedDepth(cfg)._clean(grid)) <= 1000  # the voxel grid was coarsened
+    out, _ = _run(cfg, obj, np.zeros_like(obj), depth)
+    p = out[0]["points_obj_m"]
+    assert int(out[0]["count"]) == 256 and len({tuple(r) for r in p.tolist()}) == 256
+    assert p[:, 0].min() < (6 - 47.5) * Z / 80 and p[:, 0].max() > (89 - 47.5) * Z / 80
+
+
+def test_max_voxels_below_num_points_is_a_config_error():
+    import pytest
+
+    from flowkit.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="max_voxels"):
+        PointcloudsMaskedDepthConfig(num_points=1024, max_voxels=100)
