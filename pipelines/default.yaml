@@ -11,7 +11,7 @@ stages:
     impl: opencv
     config: {alpha: 0.0, cache_frames: false}
   masks:
-    impl: classical      # prompt-driven GrabCut + optical-flow propagation; `sam2` with a checkpoint
+    impl: classical      # GrabCut at frame 0, DIS-flow propagation + colour refinement; `sam2` with a checkpoint
     config: {}
   disparity:
     impl: sgbm

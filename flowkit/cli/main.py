@@ -50,6 +50,9 @@ def extract(
     from_stage: Optional[str] = typer.Option(None, "--from", help="Recompute from this stage on."),
     force: bool = typer.Option(False, help="Recompute every stage."),
     workers: int = typer.Option(1, help="Episodes processed in parallel processes."),
+    threads: Optional[int] = typer.Option(None, help="OpenCV/OpenMP threads per process [default: cores / workers]."),
+    frame_memory_mb: int = typer.Option(1024, "--frame-memory-mb",
+                                        help="Keep decoded frames in memory up to this many MiB (0: re-decode per stage)."),
     calibration: Optional[Path] = typer.Option(None, help="Calibration file for every episode."),
     left_topic: Optional[str] = typer.Option(None, help="MCAP left image topic (auto-detected)."),
     right_topic: Optional[str] = typer.Option(None, help="MCAP right image topic (auto-detected)."),
@@ -61,11 +64,12 @@ def extract(
     verify: str = typer.Option("full", help="Cache verification: full (sha256) or size."),
 ) -> None:
     """Extract contact flow from stereo recordings into a LeRobot dataset (every stage cached, resumable)."""
-    from flowkit.cli.progress import RichExtractProgress, summary_table
+    from flowkit.cli.progress import RichExtractProgress, stage_table, summary_table
     from flowkit.etl.runner import ExtractOptions, extract as run_extract, resume_command
 
     opts = ExtractOptions(input=input, out=out, cache=cache, pipeline=pipeline, overrides=tuple(set_),
                           until=until, from_stage=from_stage, force=force, workers=workers,
+                          threads=threads, frame_memory_mb=frame_memory_mb,
                           calibration=calibration, left_topic=left_topic, right_topic=right_topic,
                           stamp_tolerance_s=stamp_tolerance, rerun_save=save, rerun_spawn=rerun,
                           write_dataset=not no_dataset, task=task, verify=verify)
@@ -77,6 +81,8 @@ def extract(
         progress.stop()
     wall_s = time.perf_counter() - t0
     out_console.print(summary_table(report))
+    if any(s.status == "computed" for e in report.episodes for s in e.stages):
+        out_console.print(stage_table(report))
     for e in report.episodes:
         for w in e.warnings:
             console.print(f"[yellow]warning[/] [{e.episode}] {w}", highlight=False)

@@ -52,3 +52,24 @@ def summary_table(report) -> Table:
         table.add_row(e.episode, str(e.num_frames), ",".join(computed) or "-", ",".join(cached) or "-",
                       f"{e.seconds:.2f}", fps, status)
     return table
+
+
+def stage_table(report) -> Table:
+    """Where the time went: per computed stage, wall and CPU milliseconds per frame over all episodes."""
+    table = Table(title="stage times (computed stages, all episodes)")
+    for col in ("stage", "episodes", "frames", "wall s", "cpu s", "wall ms/frame", "cpu ms/frame"):
+        table.add_column(col, justify="left" if col == "stage" else "right")
+    totals: dict[str, list[float]] = {}
+    for e in report.episodes:
+        for s in e.stages:
+            if s.status != "computed":
+                continue
+            t = totals.setdefault(s.stage, [0, 0, 0.0, 0.0])
+            t[0] += 1
+            t[1] += e.num_frames
+            t[2] += s.seconds
+            t[3] += s.cpu_seconds
+    for stage, (n, frames, wall, cpu) in totals.items():
+        per = (lambda x: f"{1e3 * x / frames:.1f}") if frames else (lambda x: "-")
+        table.add_row(stage, str(n), str(frames), f"{wall:.2f}", f"{cpu:.2f}", per(wall), per(cpu))
+    return table

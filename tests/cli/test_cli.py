@@ -13,9 +13,15 @@ SPEC = SyntheticStereoSpec(width=96, height=72, num_frames=3, fx_px=80.0)
 
 def test_extract_then_inspect(tmp_path):
     write_frame_dir_episode(tmp_path / "in" / "ep", SPEC)
-    r = runner.invoke(app, ["extract", str(tmp_path / "in"), "--out", str(tmp_path / "ds"), "--pipeline", "stereo"])
+    r = runner.invoke(app, ["extract", str(tmp_path / "in"), "--out", str(tmp_path / "ds"), "--pipeline", "stereo",
+                            "--threads", "1"])
     assert r.exit_code == 0, r.output
     assert "ok" in r.output
+    # where the time went: one row per computed stage
+    assert "stage times" in r.output and all(s in r.output for s in ("rectify", "disparity", "depth"))
+    r = runner.invoke(app, ["extract", str(tmp_path / "in"), "--out", str(tmp_path / "ds"), "--pipeline", "stereo",
+                            "--threads", "0"])
+    assert r.exit_code == 2 and "threads" in r.output
     r = runner.invoke(app, ["inspect", str(tmp_path / "ds")])
     assert r.exit_code == 0 and "ep" in r.output and "disparity" in r.output
     rrd = tmp_path / "ep.rrd"
