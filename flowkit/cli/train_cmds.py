@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Optional
 
@@ -41,8 +42,38 @@ def register(app: typer.Typer, friendly) -> None:
             overrides["seed"] = seed
         cfg = load_preset(config, **overrides)
         result = run_train(cfg)
+        if int(os.environ.get("RANK", "0")) != 0:  # under torchrun only rank 0 reports
+            return
         c = Console()
         c.print(f"run: {result.run_dir}  step {result.step}  final loss {result.final_loss:.4f}")
-        for k, v in result.val_metrics.items():
-            c.print(f"  val {k}: {v:.4g}")
-        c.print(f"checkpoint: {result.checkpoint}")
+        if result.val_metrics:
+            c.print(validation_table(result.val_metrics))
+        c.print(f"checkpoint: {result.checkpoint}  (metrics per evaluation: {result.run_dir / 'metrics.csv'})")
+
+
+# (model metric, the trivial baseline it must beat, what that baseline predicts); F1 higher is better,
+# the rest lower.
+_REPORT: tuple[tuple[str, str | None, str], ...] = (
+    ("ade_mm", "zero_ade_mm", "zero motion"),
+    ("fde_mm", "zero_fde_mm", "zero motion"),
+    ("sample_ade_mm", "zero_ade_mm", "zero motion"),
+    ("contact_f1", "all_contact_f1", "contact everywhere"),
+    ("grasp_error_median_mm", "random_grasp_error_mm", "random query"),
+    ("grasp_error_mm", None, ""),
+    ("val_loss", None, ""),
+)
+
+
+def validation_table(metrics: dict[str, float]):
+    """A rich table of the final validation: each metric next to the trivial baseline it must beat."""
+    from rich.table import Table
+
+    t = Table(title="validation (EMA weights)")
+    for col in ("metric", "model", "baseline", "baseline predicts"):
+        t.add_column(col)
+    for name, base, what in _REPORT:
+        if name not in metrics:
+            continue
+        b = metrics.get(base) if base else None
+        t.add_row(name, f"{metrics[name]:.4g}", "" if b is None else f"{b:.4g}", what if b is not None else "")
+    return t

@@ -23,6 +23,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from flowkit.config_coerce import coerce_value
 from flowkit.errors import ConfigError
 
 Arrays = dict[str, np.ndarray]
@@ -64,7 +65,7 @@ class StageConfig:
         hints = typing.get_type_hints(cls)
         coerced: dict[str, Any] = {}
         for name, value in values.items():
-            coerced[name] = _coerce(value, hints.get(name), f"{where}.{name}")
+            coerced[name] = coerce_value(value, hints.get(name), f"{where}.{name}")
         try:
             return cls(**coerced)
         except ConfigError:
@@ -75,62 +76,6 @@ class StageConfig:
     def replace(self, **changes: Any) -> StageConfig:
         """A copy with ``changes`` applied (validated again)."""
         return dataclasses.replace(self, **changes)
-
-
-def _coerce(value: Any, hint: Any, where: str) -> Any:
-    """Coerce YAML/CLI values to the annotated type: lists to tuples, ints to floats, strings to numbers."""
-    if hint is None:
-        return value
-    origin = typing.get_origin(hint)
-    args = typing.get_args(hint)
-    if origin in (typing.Union, getattr(__import__("types"), "UnionType", None)):
-        if value is None and type(None) in args:
-            return None
-        for a in args:
-            if a is type(None):
-                continue
-            try:
-                return _coerce(value, a, where)
-            except ConfigError:
-                continue
-        raise ConfigError(f"{where}: cannot use {value!r} as {hint}")
-    if origin is tuple:
-        if isinstance(value, str):
-            value = [v for v in value.replace("x", ",").split(",") if v.strip()]
-        if not isinstance(value, list | tuple):
-            raise ConfigError(f"{where}: expected a list, got {value!r}")
-        if len(args) == 2 and args[1] is Ellipsis:
-            return tuple(_coerce(v, args[0], where) for v in value)
-        if args and len(args) != len(value):
-            raise ConfigError(f"{where}: expected {len(args)} values, got {len(value)}: {value!r}")
-        return tuple(_coerce(v, a, where) for v, a in zip(value, args or [None] * len(value), strict=True))
-    if hint is bool:
-        if isinstance(value, bool):
-            return value
-        if isinstance(value, str) and value.lower() in ("true", "false", "1", "0", "yes", "no"):
-            return value.lower() in ("true", "1", "yes")
-        raise ConfigError(f"{where}: expected true or false, got {value!r}")
-    if hint is int:
-        if isinstance(value, bool):
-            raise ConfigError(f"{where}: expected an integer, got {value!r}")
-        try:
-            if isinstance(value, float) and not value.is_integer():
-                raise ValueError
-            return int(value)
-        except (TypeError, ValueError):
-            raise ConfigError(f"{where}: expected an integer, got {value!r}") from None
-    if hint is float:
-        if isinstance(value, bool):
-            raise ConfigError(f"{where}: expected a number, got {value!r}")
-        try:
-            return float(value)
-        except (TypeError, ValueError):
-            raise ConfigError(f"{where}: expected a number, got {value!r}") from None
-    if hint is str:
-        if not isinstance(value, str):
-            raise ConfigError(f"{where}: expected a string, got {value!r}")
-        return value
-    return value
 
 
 @dataclass

@@ -8,12 +8,12 @@ keyword-only dataclasses validated in ``__post_init__``, convertible to and from
 from __future__ import annotations
 
 import dataclasses
-import types
 import typing
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any, Self
 
+from flowkit.config_coerce import coerce_value
 from flowkit.errors import ConfigError
 
 
@@ -41,7 +41,7 @@ class Config:
                 f"{where}: unknown field(s) {unknown} for {cls.__name__}; known fields: {sorted(known)}"
             )
         hints = typing.get_type_hints(cls)
-        coerced = {k: _coerce(v, hints.get(k), f"{where}.{k}") for k, v in values.items()}
+        coerced = {k: coerce_value(v, hints.get(k), f"{where}.{k}") for k, v in values.items()}
         try:
             return cls(**coerced)
         except ConfigError:
@@ -62,60 +62,6 @@ def _plain(v: Any) -> Any:
     if isinstance(v, dict):
         return {str(k): _plain(x) for k, x in v.items()}
     return v
-
-
-def _coerce(value: Any, hint: Any, where: str) -> Any:
-    """Coerce YAML values to the annotated type (lists to tuples, ints to floats, dicts to configs)."""
-    if hint is None or hint is Any:
-        return value
-    origin, args = typing.get_origin(hint), typing.get_args(hint)
-    if origin in (typing.Union, types.UnionType):
-        if value is None and type(None) in args:
-            return None
-        for a in args:
-            if a is type(None):
-                continue
-            try:
-                return _coerce(value, a, where)
-            except ConfigError:
-                continue
-        raise ConfigError(f"{where}: cannot use {value!r} as {hint}")
-    if origin is typing.Literal:
-        if value not in args:
-            raise ConfigError(f"{where}: expected one of {list(args)}, got {value!r}")
-        return value
-    if isinstance(hint, type) and issubclass(hint, Config):
-        if isinstance(value, hint):
-            return value
-        return hint.from_dict(value, where=where)
-    if origin is tuple:
-        if not isinstance(value, list | tuple):
-            raise ConfigError(f"{where}: expected a list, got {value!r}")
-        if len(args) == 2 and args[1] is Ellipsis:
-            return tuple(_coerce(v, args[0], where) for v in value)
-        if args and len(args) != len(value):
-            raise ConfigError(f"{where}: expected {len(args)} values, got {len(value)}: {value!r}")
-        return tuple(value)
-    if hint is bool:
-        if isinstance(value, bool):
-            return value
-        raise ConfigError(f"{where}: expected true or false, got {value!r}")
-    if hint is int:
-        if isinstance(value, bool) or not isinstance(value, int | float) or float(value) != int(value):
-            raise ConfigError(f"{where}: expected an integer, got {value!r}")
-        return int(value)
-    if hint is float:
-        if isinstance(value, bool) or not isinstance(value, int | float | str):
-            raise ConfigError(f"{where}: expected a number, got {value!r}")
-        try:
-            return float(value)
-        except ValueError:
-            raise ConfigError(f"{where}: expected a number, got {value!r}") from None
-    if hint is str:
-        if not isinstance(value, str):
-            raise ConfigError(f"{where}: expected a string, got {value!r}")
-        return value
-    return value
 
 
 def _check(cond: bool, cls: str, name: str, value: Any, fix: str) -> None:

@@ -10,6 +10,7 @@ the keys/values of z_t be computed once per observation and reused by every Eule
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
@@ -19,6 +20,26 @@ from flowkit.model.config import ModelConfig
 from flowkit.model.encoder import Conditioning
 
 KVCache = list[tuple[Tensor, Tensor]]
+
+
+@dataclass
+class TimeModulation:
+    """The adaLN-Zero modulations of one or more flow times tau, for every block and the head.
+
+    They depend on tau alone (not on the observation), so fixed-step Euler computes those of all its
+    steps in one batched call before integrating (Eq. 9).
+
+    Attributes:
+        blocks: per DiT block, (T, 9C) shift/scale/gate of its three sub-layers.
+        final: (T, 2C) shift/scale of the head's layer norm.
+    """
+
+    blocks: list[Tensor]
+    final: Tensor
+
+    def at(self, i: int) -> TimeModulation:
+        """The modulation of row ``i`` as a batch of one (broadcasts over any batch)."""
+        return TimeModulation([m[i : i + 1] for m in self.blocks], self.final[i : i + 1])
 
 
 def timestep_embedding(tau: Tensor, dim: int, max_period: float = 10000.0) -> Tensor:
@@ -91,9 +112,9 @@ class DiTBlock(nn.Module):
         nn.init.zeros_(self.ada[1].weight)
         nn.init.zeros_(self.ada[1].bias)
 
-    def forward(self, x: Tensor, t_emb: Tensor, kv: tuple[Tensor, Tensor]) -> Tensor:
-        """x (B, K, C), t_emb (B, C), kv cross-attention keys/values -> (B, K, C)."""
-        s1, b1, g1, s2, b2, g2, s3, b3, g3 = self.ada(t_emb).chunk(9, dim=-1)
+    def forward(self, x: Tensor, mod: Tensor, kv: tuple[Tensor, Tensor]) -> Tensor:
+        """x (B, K, C), mod = ``self.ada(t_emb)`` (B or 1, 9C), kv cross-attention keys/values -> (B, K, C)."""
+        s1, b1, g1, s2, b2, g2, s3, b3, g3 = mod.chunk(9, dim=-1)
         x = x + g1.unsqueeze(1) * self.self_attn(_modulate(self.norm1(x), b1, s1))
         x = x + g2.unsqueeze(1) * self.cross_attn(_modulate(self.norm2(x), b2, s2), kv)
         x = x + g3.unsqueeze(1) * self.mlp(_modulate(self.norm3(x), b3, s3))
@@ -121,14 +142,27 @@ class VelocityField(nn.Module):
         """Per-block cross-attention keys/values of z_t, computed once per observation."""
         return [blk.cross_attn.key_values(cond.tokens) for blk in self.blocks]
 
-    def forward(self, y_tau: Tensor, tau: Tensor, cond: Conditioning, kv: KVCache | None = None) -> Tensor:
+    def time_modulation(self, tau: Tensor) -> TimeModulation:
+        """adaLN-Zero modulations of flow times tau (T,) for every block and the head."""
+        t_emb = self.t_mlp(timestep_embedding(tau, self.in_proj.out_features).to(self.in_proj.weight.dtype))
+        return TimeModulation([blk.ada(t_emb) for blk in self.blocks], self.final_ada(t_emb))
+
+    def forward(
+        self,
+        y_tau: Tensor,
+        tau: Tensor | None,
+        cond: Conditioning,
+        kv: KVCache | None = None,
+        mod: TimeModulation | None = None,
+    ) -> Tensor:
         """Velocity at flow time tau.
 
         Args:
             y_tau: (B, K, H, 4) the standardized noisy contact flow Y^tau (Eq. 7).
-            tau: (B,) flow-matching time in [0, 1].
+            tau: (B,) flow-matching time in [0, 1]; may be None when ``mod`` is given.
             cond: z_t from :class:`flowkit.model.encoder.ObservationEncoder`.
             kv: optional cache from :meth:`key_values` (same ``cond``).
+            mod: optional precomputed :meth:`time_modulation` of tau (batch B or 1).
 
         Returns:
             (B, K, H, 4) predicted velocity in standardized flow-contact space.
@@ -136,10 +170,13 @@ class VelocityField(nn.Module):
         b, k, h, ch = y_tau.shape
         if kv is None:
             kv = self.key_values(cond)
+        if mod is None:
+            if tau is None:
+                raise ValueError("VelocityField.forward: give tau or its precomputed time modulation")
+            mod = self.time_modulation(tau)
         x = self.in_proj(y_tau.reshape(b, k, h * ch)) + cond.query_features
-        t_emb = self.t_mlp(timestep_embedding(tau, x.shape[-1]).to(x.dtype))
-        for blk, blk_kv in zip(self.blocks, kv):
-            x = blk(x, t_emb, blk_kv)
-        shift, scale = self.final_ada(t_emb).chunk(2, dim=-1)
+        for blk, blk_kv, blk_mod in zip(self.blocks, kv, mod.blocks):
+            x = blk(x, blk_mod, blk_kv)
+        shift, scale = mod.final.chunk(2, dim=-1)
         out = self.head(_modulate(self.final_norm(x), shift, scale))
         return out.view(b, k, h, ch)

@@ -5,7 +5,9 @@ z^q_t (K x C) are the inverse-distance interpolation of z^pc_t at the query loca
 neighbours in P_t. The conditioning tokens are [z^pc_{t-1}, z^pc_t, z^q_t] concatenated along the token
 axis. With ``ModelConfig.cloud_tokens > 0`` each cloud contributes only that many FPS-selected per-point
 features (its full-resolution features still feed the query interpolation), which bounds the
-cross-attention cost at inference.
+cross-attention cost at inference. Per-point features are then propagated only to the points that use
+them (the token points and the queries' nearest neighbours), giving exactly the rows of the full
+propagation at a fraction of its cost.
 """
 
 from __future__ import annotations
@@ -20,7 +22,8 @@ from flowkit.model.pointnet2 import (
     PointNet2Backbone,
     farthest_point_sample,
     gather_points,
-    three_nn_interpolate,
+    interpolate,
+    knn_weights,
 )
 
 
@@ -63,22 +66,30 @@ class ObservationEncoder(nn.Module):
         Returns:
             :class:`Conditioning` with query features (B, K, C) and tokens (B, 2 * N' + K, C).
         """
-        b = cloud_now.shape[0]
+        b, n = cloud_now.shape[:2]
+        k = queries.shape[1]
         clouds = torch.cat([cloud_prev, cloud_now], dim=0)  # one backbone pass for both frames
-        feats, first_idx = self.backbone(clouds)  # (2B, N, C)
-        feat_now = feats[b:]
-        q_feat = three_nn_interpolate(queries, cloud_now, feat_now, k=self.cfg.query_knn)
-        q_feat = q_feat + self.pos_embed(queries / self.pos_scale)
+        xyzs, levels, first_idx = self.backbone.abstract(clouds)
+        i_near, w = knn_weights(queries, cloud_now, k=self.cfg.query_knn)  # (B, K, k) neighbours in P_t
 
         n_tok = self.cfg.cloud_tokens
-        if n_tok == 0 or n_tok >= clouds.shape[1]:
+        if n_tok == 0 or n_tok >= n:
+            feats = self.backbone.propagate(xyzs, levels)  # (2B, N, C)
             tok_xyz, tok_feat = clouds, feats
+            q_feat = interpolate(gather_points(feats[b:], i_near), w)
         else:
+            # Only the token points and the queries' neighbours need per-point features: propagate the
+            # last level there alone (exactly the rows the full propagation would give, far cheaper).
             if n_tok == first_idx.shape[1]:
                 idx = first_idx  # the first SA level already ran FPS with this many centres
             else:
                 idx = farthest_point_sample(clouds, n_tok)
-            tok_xyz, tok_feat = gather_points(clouds, idx), gather_points(feats, idx)
+            q_idx = i_near.reshape(b, -1)  # (B, K*k); the P_{t-1} half reuses it to keep one batched call
+            sub = self.backbone.propagate(xyzs, levels, torch.cat([idx, torch.cat([q_idx, q_idx])], dim=1))
+            tok_xyz, tok_feat = gather_points(clouds, idx), sub[:, :n_tok]
+            q_feat = interpolate(sub[b:, n_tok:].reshape(b, k, i_near.shape[-1], -1), w)
+        q_feat = q_feat + self.pos_embed(queries / self.pos_scale)
+
         tok = tok_feat + self.pos_embed(tok_xyz / self.pos_scale)
         prev_tok = tok[:b] + self.type_embed[0]
         now_tok = tok[b:] + self.type_embed[1]

@@ -10,7 +10,7 @@ import torch
 from torch import Tensor, nn
 
 from flowkit.model.config import ModelConfig
-from flowkit.model.dit import VelocityField
+from flowkit.model.dit import KVCache, VelocityField
 from flowkit.model.encoder import Conditioning, ObservationEncoder
 from flowkit.model.normalization import Normalization
 
@@ -80,18 +80,39 @@ class ContactFlowGenerator(nn.Module):
             flow (B, K, H, 3) displacements q_{t+h} - q_t in metres (object frame) and contact (B, K, H)
             clipped to [0, 1].
         """
-        steps = steps or self.cfg.euler_steps
         b, k = queries.shape[:2]
         cond = self.encode(cloud_prev, cloud_now, queries)  # z_t computed once
-        kv = self.velocity.key_values(cond)
         if noise is None:
             noise = torch.randn(
                 (b, k, self.cfg.horizon, 4), generator=generator, device=queries.device, dtype=queries.dtype
             )
+        return self.integrate(cond, noise, steps=steps)
+
+    def integrate(
+        self, cond: Conditioning, noise: Tensor, *, steps: int | None = None, kv: KVCache | None = None
+    ) -> tuple[Tensor, Tensor]:
+        """Fixed-step Euler integration of Eq. 9 from ``noise`` given an already computed z_t.
+
+        Several samples of one observation reuse ``cond`` and the cross-attention cache ``kv``
+        (from ``self.velocity.key_values(cond)``; computed here when None).
+
+        Args:
+            cond: z_t from :meth:`encode` for (B, K) queries.
+            noise: (B, K, H, 4) the starting sample Y^0 in standardized space.
+            steps: Euler steps (default ``cfg.euler_steps``).
+
+        Returns:
+            flow (B, K, H, 3) metres (object frame) and contact (B, K, H) clipped to [0, 1].
+        """
+        steps = steps or self.cfg.euler_steps
+        if kv is None:
+            kv = self.velocity.key_values(cond)
         y = noise
         dt = 1.0 / steps
+        # The adaLN modulations depend on tau only: those of all steps in one batched call.
+        taus = torch.tensor([i * dt for i in range(steps)], device=y.device, dtype=y.dtype)
+        mods = self.velocity.time_modulation(taus)
         for i in range(steps):
-            tau = torch.full((b,), i * dt, device=y.device, dtype=y.dtype)
-            y = y + dt * self.velocity(y, tau, cond, kv)
+            y = y + dt * self.velocity(y, None, cond, kv, mods.at(i))
         out = self.unstandardize(y)
         return out[..., :3], out[..., 3].clamp(0.0, 1.0)

@@ -66,6 +66,27 @@ def ball_query(points: Tensor, centres: Tensor, radius: float, k: int) -> Tensor
     return i_near
 
 
+def knn_weights(xyz_target: Tensor, xyz_source: Tensor, k: int = 3, eps: float = 1e-8) -> tuple[Tensor, Tensor]:
+    """The ``k`` nearest sources of each target and their normalized inverse-squared-distance weights.
+
+    Args:
+        xyz_target: (B, M, 3); xyz_source: (B, S, 3).
+
+    Returns:
+        indices (B, M, k') into S and weights (B, M, k') summing to 1, k' = min(k, S).
+    """
+    k = min(k, xyz_source.shape[1])
+    d2 = torch.cdist(xyz_target, xyz_source).square()
+    d_near, i_near = torch.topk(d2, k, dim=-1, largest=False)  # (B, M, k)
+    w = 1.0 / (d_near + eps)
+    return i_near, w / w.sum(-1, keepdim=True)
+
+
+def interpolate(feat_neighbours: Tensor, weights: Tensor) -> Tensor:
+    """Weighted sum over the neighbour axis: (B, M, k, C), (B, M, k) -> (B, M, C)."""
+    return (weights.unsqueeze(-1) * feat_neighbours).sum(-2)
+
+
 def three_nn_interpolate(
     xyz_target: Tensor, xyz_source: Tensor, feat_source: Tensor, k: int = 3, eps: float = 1e-8
 ) -> Tensor:
@@ -77,13 +98,8 @@ def three_nn_interpolate(
     Returns:
         (B, M, C) interpolated features.
     """
-    k = min(k, xyz_source.shape[1])
-    d2 = torch.cdist(xyz_target, xyz_source).square()
-    d_near, i_near = torch.topk(d2, k, dim=-1, largest=False)  # (B, M, k)
-    w = 1.0 / (d_near + eps)
-    w = w / w.sum(-1, keepdim=True)
-    neigh = gather_points(feat_source, i_near)  # (B, M, k, C)
-    return (w.unsqueeze(-1) * neigh).sum(-2)
+    i_near, w = knn_weights(xyz_target, xyz_source, k, eps)
+    return interpolate(gather_points(feat_source, i_near), w)
 
 
 class SharedMLP(nn.Sequential):
@@ -134,6 +150,11 @@ class PointNet2Backbone(nn.Module):
 
     ``forward(xyz (B, N, 3)) -> (B, N, width)`` per-point features z^pc. The FPS indices of the first
     level are returned as well so callers can keep a downsampled token set without another FPS.
+
+    The last propagation level is pointwise (each point's output depends only on its position, its skip
+    feature and the coarser level), so :meth:`propagate` can evaluate it at a subset of the points and
+    give exactly the rows the full output would have there; the encoder uses this when it needs only a
+    few hundred of the N per-point features.
     """
 
     def __init__(
@@ -157,8 +178,9 @@ class PointNet2Backbone(nn.Module):
             self.fp.append(FeaturePropagation(coarse, dims[i], width))
         self.scale = float(sa_radii[-1]) * 4.0
 
-    def forward(self, xyz: Tensor) -> tuple[Tensor, Tensor]:
-        """xyz (B, N, 3) metres -> (features (B, N, width), first-level FPS indices (B, M1))."""
+    def abstract(self, xyz: Tensor) -> tuple[list[Tensor], list[Tensor], Tensor]:
+        """The set-abstraction pass: per-level positions and features (level 0 = the input points) and
+        the first level's FPS indices (B, M1)."""
         feats = [self.point_embed(xyz / self.scale)]
         xyzs = [xyz]
         first_idx: Tensor | None = None
@@ -168,12 +190,25 @@ class PointNet2Backbone(nn.Module):
                 first_idx = idx
             xyzs.append(c)
             feats.append(f)
+        assert first_idx is not None
+        return xyzs, feats, first_idx
+
+    def propagate(self, xyzs: list[Tensor], feats: list[Tensor], at: Tensor | None = None) -> Tensor:
+        """Feature propagation back to the input points: (B, N, width), or (B, M, width) at the input
+        points ``at`` (B, M) only (identical to gathering those rows of the full output)."""
         x = feats[-1]
         for j, fp in enumerate(self.fp):
             i = len(self.sa) - 1 - j  # finer level index
-            x = fp(xyzs[i], xyzs[i + 1], x, feats[i])
-        assert first_idx is not None
-        return x, first_idx
+            fine, skip = xyzs[i], feats[i]
+            if i == 0 and at is not None:
+                fine, skip = gather_points(fine, at), gather_points(skip, at)
+            x = fp(fine, xyzs[i + 1], x, skip)
+        return x
+
+    def forward(self, xyz: Tensor) -> tuple[Tensor, Tensor]:
+        """xyz (B, N, 3) metres -> (features (B, N, width), first-level FPS indices (B, M1))."""
+        xyzs, feats, first_idx = self.abstract(xyz)
+        return self.propagate(xyzs, feats), first_idx
 
 
 __all__ = [
@@ -183,5 +218,7 @@ __all__ = [
     "ball_query",
     "farthest_point_sample",
     "gather_points",
+    "interpolate",
+    "knn_weights",
     "three_nn_interpolate",
 ]

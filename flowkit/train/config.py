@@ -150,6 +150,11 @@ class TrainConfig(Config):
     """Append the training loss to metrics.csv every this many steps."""
     eval_euler_steps: int = 10
     """Euler steps of the sampler during validation."""
+    eval_samples: int = 4
+    """Samples drawn per validation frame (z_t computed once). ADE/FDE, contact F1 and the grasp-point error
+    score their mean, the point estimate; ``sample_ade_mm``/``sample_fde_mm`` score the first sample alone
+    (what a controller acting on one sample sees). One sample of a well-calibrated generator is further
+    from the truth than the mean wherever the future is uncertain."""
     seed: int = 0
     """Seeds initialization, data order, augmentation, noise and tau; runs are reproducible on the CPU."""
     device: str = "auto"
@@ -171,7 +176,8 @@ class TrainConfig(Config):
     def __post_init__(self) -> None:
         c = type(self).__name__
         _check(bool(self.name) and "/" not in self.name, c, "name", self.name, "use a non-empty name without '/'")
-        for f in ("steps", "batch_size", "eval_every", "checkpoint_every", "log_every", "eval_euler_steps"):
+        for f in ("steps", "batch_size", "eval_every", "checkpoint_every", "log_every", "eval_euler_steps",
+                  "eval_samples"):
             _check(getattr(self, f) >= 1, c, f, getattr(self, f), "use a positive integer")
         _check(self.keep_checkpoints >= 0, c, "keep_checkpoints", self.keep_checkpoints, "use >= 0 (0 keeps all)")
         _check(self.num_threads >= 0, c, "num_threads", self.num_threads, "use >= 0")

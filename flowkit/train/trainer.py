@@ -31,12 +31,15 @@ from flowkit.train.config import TrainConfig
 from flowkit.train.data import Batch, FrameTable, Split, load_frame_table, split_episodes
 from flowkit.train.distributed import DistInfo, barrier, cleanup, init_distributed
 from flowkit.train.loss import flow_matching_path, loss_weights, weighted_mse
-from flowkit.train.metrics import METRIC_NAMES, contact_flow_metrics
+from flowkit.train.metrics import BASELINE_NAMES, METRIC_NAMES, baseline_metrics, contact_flow_metrics
 
 log = logging.getLogger(__name__)
 
 METRICS_FILE = "metrics.csv"
-METRICS_COLUMNS: tuple[str, ...] = ("step", "lr", "train_loss", "val_loss", *METRIC_NAMES, "samples_per_s")
+SAMPLE_METRIC_NAMES: tuple[str, ...] = ("sample_ade_mm", "sample_fde_mm")
+METRICS_COLUMNS: tuple[str, ...] = (
+    "step", "lr", "train_loss", "val_loss", *METRIC_NAMES, *SAMPLE_METRIC_NAMES, *BASELINE_NAMES, "samples_per_s"
+)
 
 
 @dataclass
@@ -162,22 +165,38 @@ def _val_rows(split: Split, max_samples: int) -> np.ndarray:
 @torch.no_grad()
 def evaluate(model: ContactFlowGenerator, table: FrameTable, rows: np.ndarray, cfg: TrainConfig,
              device: torch.device) -> dict[str, float]:
-    """Validation of ``model`` on ``rows`` (no augmentation, fixed noise): the Eq. 8 loss and the metrics
-    of :func:`flowkit.train.metrics.contact_flow_metrics` on samples generated with ``eval_euler_steps``."""
+    """Validation of ``model`` on ``rows`` (no augmentation, fixed noise).
+
+    Returns the Eq. 8 loss, the metrics of :func:`flowkit.train.metrics.contact_flow_metrics` of the mean
+    of ``cfg.eval_samples`` samples (``eval_euler_steps`` Euler steps each, z_t computed once per frame),
+    ``sample_ade_mm`` / ``sample_fde_mm`` of the first sample alone, and the trivial baselines of
+    :func:`flowkit.train.metrics.baseline_metrics` on the same rows.
+    """
     model.eval()
-    flows, contacts, losses, weights = [], [], [], []
+    flows, contacts, first, losses, weights = [], [], [], [], []
     for i in range(0, len(rows), cfg.batch_size):
         batch = table.batch(rows[i : i + cfg.batch_size], min_cloud_points=cfg.data.min_cloud_points).to(device)
         g = torch.Generator().manual_seed(step_seed(cfg.seed, i, 0, stream=99))
         losses.append(float(training_loss(model, model, batch, cfg, g)) * len(batch.target))
         weights.append(len(batch.target))
-        noise = torch.randn(batch.target.shape, generator=g).to(device)
-        f, c = model.sample(batch.cloud_prev, batch.cloud_now, batch.queries, steps=cfg.eval_euler_steps, noise=noise)
-        flows.append(f.cpu().numpy())
-        contacts.append(c.cpu().numpy())
-    out = contact_flow_metrics(
-        np.concatenate(flows), np.concatenate(contacts), table.target[rows], table.valid[rows], table.queries[rows]
-    )
+        cond = model.encode(batch.cloud_prev, batch.cloud_now, batch.queries)
+        kv = model.velocity.key_values(cond)
+        fs, cs = [], []
+        for _ in range(cfg.eval_samples):
+            noise = torch.randn(batch.target.shape, generator=g).to(device)
+            f, c = model.integrate(cond, noise, steps=cfg.eval_euler_steps, kv=kv)
+            fs.append(f)
+            cs.append(c)
+        first.append(fs[0].cpu().numpy())
+        flows.append(torch.stack(fs).mean(0).cpu().numpy())
+        contacts.append(torch.stack(cs).mean(0).cpu().numpy())
+    target, queries = table.target[rows], table.queries[rows]
+    finite = np.isfinite(target).all(-1)  # as in FrameTable.batch: non-finite targets count as invalid
+    valid, target = table.valid[rows] * finite, np.where(finite[..., None], target, 0.0)
+    out = contact_flow_metrics(np.concatenate(flows), np.concatenate(contacts), target, valid, queries)
+    one = contact_flow_metrics(np.concatenate(first), np.concatenate(contacts), target, valid, queries)
+    out.update(sample_ade_mm=one["ade_mm"], sample_fde_mm=one["fde_mm"])
+    out.update(baseline_metrics(target, valid, queries))
     out["val_loss"] = sum(losses) / max(1, sum(weights))
     return out
 
@@ -240,7 +259,7 @@ def _prepare_run_dir(cfg: TrainConfig, dist: DistInfo) -> Path | None:
 
 
 TRAIN_SCALARS: tuple[str, ...] = ("train_loss", "lr", "samples_per_s")
-VAL_SCALARS: tuple[str, ...] = ("val_loss", *METRIC_NAMES)
+VAL_SCALARS: tuple[str, ...] = ("val_loss", *METRIC_NAMES, *SAMPLE_METRIC_NAMES, *BASELINE_NAMES)
 
 
 def _log_eval_checkpoint(done, window, n_window, t_window, cfg, ema, table, val_rows, device, scheduler,

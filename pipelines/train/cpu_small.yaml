@@ -1,6 +1,8 @@
 # A small CPU preset: learns measurable contact flow on a synthetic or small dataset in minutes.
-#   flowkit train DATASET --preset cpu_small
-# Sizes: width 64, 2 DiT blocks, 128 cloud tokens per frame; batch 16, 1500 steps.
+#   flowkit train DATASET --config cpu_small --out runs/NAME
+# Sizes: width 64, 2 DiT blocks, 128 cloud tokens per frame; batch 16, 800 steps (~5 min on 1 free core).
+# Every validation row of metrics.csv carries the trivial baselines (zero_ade_mm, all_contact_f1,
+# random_grasp_error_mm) next to the model's metrics; see docs/model.md, "Is it learning?".
 name: cpu_small
 model:
   horizon: 16
@@ -20,6 +22,10 @@ data:
   max_val_samples: 64
 augment:
   rotation: z
+  # Small angles only: the canonical object frame keeps the world's orientation (paper, "Problem Formulation"), so
+  # which end of an object the tool grasps is visible in it; +-180 deg erases that cue (on the synthetic
+  # set: contact F1 0.04 and grasp error no better than a random query, against 0.7 and ~1 mm at 20 deg).
+  max_angle_deg: 20
   mask_patches: true
   num_patches: 32
   mask_ratio: 0.3
@@ -32,11 +38,14 @@ optim:
   lr: 1.0e-3
   warmup_steps: 50
   ema_decay: 0.995
-steps: 1500
+steps: 800
 batch_size: 16
-eval_every: 250
-checkpoint_every: 250
+eval_every: 200
+checkpoint_every: 200
 log_every: 25
 eval_euler_steps: 10
+eval_samples: 8
 device: cpu
-num_threads: 2
+# One thread: these tensors are small, and on shared cores a second OpenMP thread made steps ~5x slower
+# (0.55 s vs 2.5-3.5 s per step at load average 5.5, see docs/benchmarks.md).
+num_threads: 1

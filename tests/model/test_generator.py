@@ -6,6 +6,7 @@ import torch
 from flowkit.errors import ConfigError
 from flowkit.model import ModelConfig, Normalization
 from flowkit.model.generator import ContactFlowGenerator
+from flowkit.model.pointnet2 import farthest_point_sample, gather_points, three_nn_interpolate
 from flowkit.train.synthetic import tiny_model_config
 
 B, N, K, H = 2, 64, 8, 4
@@ -88,6 +89,11 @@ def test_sample_is_deterministic_given_noise():
         b = m.sample(prev, now, q, noise=noise)
         c = m.sample(prev, now, q, noise=noise + 1)
     assert torch.equal(a[0], b[0]) and not torch.equal(a[0], c[0])
+    # several samples of one observation may reuse z_t and the cross-attention cache
+    with torch.inference_mode():
+        cond = m.encode(prev, now, q)
+        d = m.integrate(cond, noise + 1, kv=m.velocity.key_values(cond))
+    assert torch.allclose(d[0], c[0], atol=1e-6) and torch.allclose(d[1], c[1], atol=1e-6)
 
 
 def test_euler_steps_integrate_a_constant_velocity_exactly():
@@ -121,3 +127,19 @@ def test_model_config_round_trip_and_unknown_fields():
     assert ModelConfig.from_dict(cfg.to_dict()) == cfg
     with pytest.raises(ConfigError, match="widht"):
         ModelConfig.from_dict({"widht": 3}, where="x.yaml: model")
+
+
+def test_downsampled_tokens_and_query_features_match_the_full_propagation():
+    m = _randomize(ContactFlowGenerator(tiny_model_config(cloud_tokens=16))).eval()
+    prev, now, q = _inputs()
+    enc = m.encoder
+    with torch.no_grad():
+        cond = enc(prev, now, q)
+        clouds = torch.cat([prev, now])
+        feats, _ = enc.backbone(clouds)  # all N per-point features
+        idx = farthest_point_sample(clouds, 16)
+        tok = gather_points(feats, idx) + enc.pos_embed(gather_points(clouds, idx) / enc.pos_scale)
+        q_feat = three_nn_interpolate(q, now, feats[B:], k=enc.cfg.query_knn) + enc.pos_embed(q / enc.pos_scale)
+    assert torch.allclose(cond.query_features, q_feat, atol=1e-5)
+    expect = enc.norm(torch.cat([tok[:B] + enc.type_embed[0], tok[B:] + enc.type_embed[1], q_feat + enc.type_embed[2]], 1))
+    assert torch.allclose(cond.tokens, expect, atol=1e-5)

@@ -52,3 +52,13 @@ def test_backbone_gives_per_point_features():
     assert feats.shape == (3, 40, 24)
     assert first.shape == (3, 16)
     assert torch.isfinite(feats).all()
+
+
+def test_propagation_at_a_subset_equals_the_rows_of_the_full_output():
+    torch.manual_seed(0)
+    net = PointNet2Backbone((32, 8), (0.01, 0.02), (8, 8), (16, 32), width=24)
+    x = torch.randn(2, 100, 3) * 0.01
+    xyzs, feats, _ = net.abstract(x)
+    full = net.propagate(xyzs, feats)
+    at = torch.tensor([[5, 0, 99, 5], [1, 2, 3, 50]])
+    assert torch.allclose(net.propagate(xyzs, feats, at), gather_points(full, at), atol=1e-6)

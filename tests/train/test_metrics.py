@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from flowkit.train.metrics import contact_flow_metrics
+from flowkit.train.metrics import baseline_metrics, contact_flow_metrics
 
 
 def test_metrics_known_answer():
@@ -37,3 +37,23 @@ def test_metrics_respect_validity_and_report_nan_when_empty():
     m = contact_flow_metrics(pred_flow, np.zeros((1, 2, 2)), target, valid, np.zeros((1, 2, 3)))
     assert m["ade_mm"] == pytest.approx(math.sqrt(3.0), rel=1e-5)
     assert math.isnan(m["fde_mm"]) and math.isnan(m["contact_f1"]) and math.isnan(m["grasp_error_mm"])
+
+
+def test_grasp_error_median_and_baselines_known_answer():
+    # M=1, K=3 on a line (0, 10, 30 mm), H=2; the dataset's grasp query is q0 at both steps.
+    target = np.zeros((1, 3, 2, 4), np.float32)
+    target[0, 0, :, 3] = 1.0
+    target[0, 1, :, 0] = 0.004  # q1 moves 4 mm in x at both steps
+    valid = np.ones((1, 3, 2), np.float32)
+    queries = np.array([[[0.0, 0.0, 0.0], [0.01, 0.0, 0.0], [0.03, 0.0, 0.0]]], np.float32)
+    pred_contact = np.array([[[0.9, 0.1], [0.1, 0.2], [0.0, 0.9]]], np.float32)  # step 1 right, step 2 q2
+    m = contact_flow_metrics(np.zeros((1, 3, 2, 3)), pred_contact, target, valid, queries)
+    assert m["grasp_error_mm"] == pytest.approx(15.0, rel=1e-5)  # mean of 0 and 30
+    assert m["grasp_error_median_mm"] == pytest.approx(15.0, rel=1e-5)
+    b = baseline_metrics(target, valid, queries)
+    assert b["zero_ade_mm"] == pytest.approx(4.0 / 3.0, rel=1e-5) and b["zero_fde_mm"] == pytest.approx(4.0 / 3.0, rel=1e-5)
+    assert b["all_contact_f1"] == pytest.approx(2 * 2 / (2 * 2 + 4))  # tp 2, fp 4
+    assert b["random_grasp_error_mm"] == pytest.approx((0 + 10 + 30) / 3, rel=1e-5)
+    # a random query ignores an invalid one
+    valid[0, 2] = 0.0
+    assert baseline_metrics(target, valid, queries)["random_grasp_error_mm"] == pytest.approx(5.0, rel=1e-5)

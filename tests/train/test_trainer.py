@@ -10,12 +10,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 import yaml
 from conftest import tiny_train_config
 from safetensors.torch import load_file
 
 from flowkit.errors import ConfigError
 from flowkit.model import Predictor
+from flowkit.model.checkpoint import load_generator
 from flowkit.train import (
     AugmentConfig,
     DataConfig,
@@ -25,7 +27,8 @@ from flowkit.train import (
     load_preset,
     train,
 )
-from flowkit.train.trainer import METRICS_COLUMNS, lr_factor
+from flowkit.train.data import load_frame_table
+from flowkit.train.trainer import METRICS_COLUMNS, evaluate, lr_factor
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -46,6 +49,12 @@ def test_overfits_a_few_samples(tiny_ds, tmp_path):
     losses = np.array([v for _, v in res.losses])
     assert losses[:10].mean() / losses[-50:].mean() >= 10.0
     assert time.perf_counter() - t0 < 60.0
+    # The sampler reproduces the memorised targets: far closer than zero motion, contact and grasp found.
+    table = load_frame_table(tiny_ds)
+    rows = np.arange(len(table))
+    m = evaluate(load_generator(res.checkpoint, use_ema=False), table, rows, cfg, torch.device("cpu"))
+    assert m["ade_mm"] < 0.3 * m["zero_ade_mm"] and m["sample_ade_mm"] < 0.5 * m["zero_ade_mm"]
+    assert m["contact_f1"] > 0.8 and m["grasp_error_median_mm"] < 0.5 * m["random_grasp_error_mm"]
 
 
 def test_run_layout_metrics_and_predictor(synth_ds, tmp_path):
@@ -63,7 +72,9 @@ def test_run_layout_metrics_and_predictor(synth_ds, tmp_path):
     assert [int(r["step"]) for r in rows] == [5, 10, 15, 20]
     val = [r for r in rows if r["ade_mm"]]
     assert [int(r["step"]) for r in val] == [10, 20] and float(val[-1]["ade_mm"]) > 0
-    assert set(res.val_metrics) >= {"ade_mm", "fde_mm", "contact_f1", "grasp_error_mm", "val_loss"}
+    assert set(res.val_metrics) >= {"ade_mm", "fde_mm", "contact_f1", "grasp_error_mm", "grasp_error_median_mm",
+                                    "sample_ade_mm", "zero_ade_mm", "random_grasp_error_mm", "val_loss"}
+    assert float(val[-1]["zero_ade_mm"]) > 0 and float(val[-1]["random_grasp_error_mm"]) > 0
     assert (run / "metrics.rrd").stat().st_size > 0
     flow, contact = Predictor.from_checkpoint(run).predict(np.zeros((64, 3)) + 0.001, np.zeros((64, 3)), np.zeros((8, 3)))
     assert flow.shape == (8, 4, 3) and contact.shape == (8, 4)
