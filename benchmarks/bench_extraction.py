@@ -17,9 +17,15 @@ recomputes from a stage) and prints one markdown row per task. Metrics, per task
   It measures flow (the training target), not the absolute frame-0 offset, which mixes in the
   ground-truth surface sampling (reported separately as "frame-0 offset").
 - **lost**: fraction of queries not covered by the spline at the last frame.
-- **contact P / R / F1**: ``c > 0.5`` against the ground-truth contact of the query's nearest surface
-  point (any tool; the simulator marks object points within 6 mm of a closed, holding jaw's grasp
-  centre, plus the grasp's anchored nodes), pooled over covered (t, query) samples.
+- **contact P / R / F1**: ``c > 0.5`` against the ground-truth contact of the query, pooled over covered
+  (t, query) samples. The simulator marks its surface points within ``CONTACT_RADIUS_M`` (6 mm) of a
+  closed, holding jaw's grasp centre, plus the grasp's anchored nodes. A query is in contact when its
+  nearest surface point is, *or* when a jaw holds the object and the query's true position (the same
+  k=4 interpolation as the track error) lies within 6 mm of that jaw's true grasp centre
+  (``gt/jaw_points_world_m``: halfway between base and tips' midpoint). The second clause applies the
+  simulator's own rule to the query itself: a soft flap's surface points are its ~7 mm-spaced FEM nodes
+  (single_reveal: 121 nodes, at most 2 marked per frame), so "nearest node" alone marks almost no query
+  and made contact F1 meaningless there; on the dense needle points the two clauses nearly coincide.
 - **jaw acc**: fraction of (t, tool) samples where ``tools.jaw_closed`` equals gt ``jaw_closed``.
 - **grasp err** (median, mm): for each tool with a ground-truth grasp point (``outcome.json``), at its
   first ground-truth contact onset ``t_on`` the query whose extracted contact rises most within
@@ -45,6 +51,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 GRASP_WINDOW = 15  # frames after the ground-truth contact onset in which the grasped query must light up
+CONTACT_RADIUS_M = 0.006  # the simulator's GraspConfig.contact_radius_m
 
 
 def evaluate_episode(rec_dir: Path, cache_dir: Path) -> dict:
@@ -61,6 +68,9 @@ def evaluate_episode(rec_dir: Path, cache_dir: Path) -> dict:
     gt_contact = np.load(rec_dir / "gt/contact.npy")  # (T, M, A)
     gt_jaw = np.load(rec_dir / "gt/jaw_closed.npy")
     outcome = json.loads((rec_dir / "gt/outcome.json").read_text())
+    gt_jaw_pts = np.load(rec_dir / "gt/jaw_points_world_m.npy").astype(np.float64)  # (T, A, 3, 3)
+    gt_center = 0.5 * (gt_jaw_pts[:, :, 2] + 0.5 * (gt_jaw_pts[:, :, 0] + gt_jaw_pts[:, :, 1]))  # (T, A, 3)
+    holding = gt_contact.any(axis=1)  # (T, A)
     qw = q + origin
     out: dict = {"episode": ep}
     first = np.argmax(cov, axis=0)  # first covered frame per query
@@ -77,7 +87,9 @@ def evaluate_episode(rec_dir: Path, cache_dir: Path) -> dict:
         disp_est = qw[:, k] - qw[t0, k]
         m = cov[:, k]
         flow_err.extend(np.linalg.norm(disp_est[m] - disp_gt[m], axis=-1))
-        gtc = gt_contact[:, idx[0]].any(-1)
+        pos_gt = (gt_tracks[:, idx] * w[None, :, None]).sum(1)  # (T, 3) the query's true position
+        near = np.linalg.norm(pos_gt[:, None] - gt_center[:, : holding.shape[1]], axis=-1) <= CONTACT_RADIUS_M
+        gtc = gt_contact[:, idx[0]].any(-1) | (near & holding).any(-1)
         pred = contact[:, k] > 0.5
         tp += int((pred & gtc & m).sum())
         fp += int((pred & ~gtc & m).sum())

@@ -148,3 +148,37 @@ def assign_tips(tips_uv: np.ndarray, prev_uv: np.ndarray) -> np.ndarray:
     keep = np.linalg.norm(tips_uv - prev_uv, axis=1).sum()
     swap = np.linalg.norm(tips_uv[::-1] - prev_uv, axis=1).sum()
     return tips_uv[::-1].copy() if swap < keep else tips_uv
+
+
+def point_on_ray_at_distance(ray: np.ndarray, center: np.ndarray, distance: float, z_ref: float) -> np.ndarray:
+    """The point of the camera ray ``z * ray`` at ``distance`` from ``center``, camera frame, metres.
+
+    A jaw branch is a rigid bar of known length hinged at its base, so once the base is in 3D and the tip
+    is seen at some pixel, the tip's depth follows from geometry instead of from the (thin, unreliable)
+    depth at the tip pixel: ``|z ray - center| = distance`` has up to two solutions (the tip in front of or
+    behind the base); the one whose depth is nearer ``z_ref`` (a rough measured depth) is returned. When the
+    ray passes farther than ``distance`` from ``center`` (the pixel lies beyond the bar's reach), the ray's
+    closest point to ``center`` is moved onto the sphere: the result is always at ``distance`` from
+    ``center``.
+
+    Args:
+        ray: (3,) ray direction with ``ray[2] == 1`` (``K^-1 (u, v, 1)``).
+        center: (3,) the hinge (jaw base), camera frame, metres.
+        distance: bar length, metres (> 0).
+        z_ref: depth used to choose between the two solutions, metres; NaN picks the one nearer the base.
+
+    Returns:
+        (3,) point, camera frame, metres.
+    """
+    r = np.asarray(ray, dtype=np.float64)
+    c = np.asarray(center, dtype=np.float64)
+    a = float(r @ r)
+    b = float(r @ c)
+    disc = b * b - a * (float(c @ c) - distance * distance)
+    if disc < 0:
+        p = (b / a) * r  # closest point of the ray to the centre, then onto the sphere
+        d = p - c
+        return c + d * (distance / max(float(np.linalg.norm(d)), 1e-12))
+    roots = np.array([(b - np.sqrt(disc)) / a, (b + np.sqrt(disc)) / a])
+    ref = z_ref if np.isfinite(z_ref) else c[2]
+    return roots[int(np.argmin(np.abs(roots - ref)))] * r

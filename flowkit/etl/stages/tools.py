@@ -10,6 +10,13 @@
   (the pivot is on the instrument's axis, the visible clevis surface in front of it). A tip without
   any depth takes its base's depth, and the base the depth of the tips. The two tips share their mean depth, so that the opening is measured mostly in
   the image plane, where it is precise (depth is the weak axis of a 5 mm baseline).
+  Rigid-bar constraint (``jaw_length_mm > 0``, default 10): the mask depth at a tip pixel is the weakest
+  of all (a thin jaw over the tissue; it read 1.5-10 mm too near on the simulator), whereas the base is
+  on the large clevis and a jaw branch is a rigid bar of known length. The tips' midpoint is therefore
+  placed on its pixel's ray at ``jaw_length_mm`` from the lifted base
+  (:func:`flowkit.geometry.jaws.point_on_ray_at_distance`; of the two solutions, in front of and behind
+  the base, the one nearer the tips' mask depth), or, when that ray passes beyond reach, at that distance
+  towards the ray's closest point; the two tips keep their image-plane offsets around it.
   ``depth_source: point`` lifts each keypoint at its own pixel, exactly like the queries
   (:func:`flowkit.geometry.lifting.lift_points`).
 - Jaw closure: ``g_t = 1`` when the 3D distance between the two tip keypoints is below
@@ -42,6 +49,7 @@ from flowkit.errors import ConfigError, StageError
 from flowkit.etl.registry import register_stage
 from flowkit.etl.stage import Arrays, EpisodeStage, StageConfig, StageOutput
 from flowkit.geometry.frames import backproject, transform_points, world_to_object
+from flowkit.geometry.jaws import point_on_ray_at_distance
 from flowkit.geometry.lifting import LiftParams, lift_points
 
 
@@ -89,6 +97,10 @@ class ToolsStereoConfig(StageConfig):
     base_depth_offset_mm: float = 3.0
     """Added to the base's tool-mask depth, millimetres: the pivot lies on the instrument's axis, behind the
     visible clevis surface by about the wrist radius (dVRK PSM: 2.8 mm). Used with ``depth_source: tool_mask``."""
+    jaw_length_mm: float = 10.0
+    """Pivot-to-tip length of a jaw branch, millimetres (as ``tracks2d.jaw_length_mm``); with
+    ``depth_source: tool_mask`` the tips' midpoint is put this far from the base in 3D (its depth from the
+    rigid-bar constraint, module docstring). 0 keeps the tool-mask depth of the tips."""
     midpoint: str = "grasp_center"
     """p^jaw: ``grasp_center`` (halfway between base and tips midpoint) or ``tips`` (tips midpoint)."""
 
@@ -107,6 +119,8 @@ class ToolsStereoConfig(StageConfig):
             )
         if self.midpoint not in ("grasp_center", "tips"):
             raise ConfigError(f"ToolsStereoConfig.midpoint must be 'grasp_center' or 'tips', got {self.midpoint!r}")
+        if not self.jaw_length_mm >= 0:
+            raise ConfigError(f"ToolsStereoConfig.jaw_length_mm must be >= 0 (mm), got {self.jaw_length_mm!r}")
         if self.mask_radius_px < 1 or self.min_mask_pixels < 1:
             raise ConfigError(
                 f"ToolsStereoConfig needs mask_radius_px >= 1 and min_mask_pixels >= 1, got "
@@ -124,7 +138,7 @@ class ToolsStereo(EpisodeStage):
 
     name = "tools"
     impl = "stereo"
-    version = "2"
+    version = "3"
     config_cls = ToolsStereoConfig
     inputs = ("tracks2d", "disparity", "depth", "lift3d", "prompts")
     optional_inputs = ("masks",)
@@ -236,9 +250,23 @@ def _lift_on_tool_mask(
         z[:2] = z[:2].mean()
     ok = usable & np.isfinite(z) & (z > 0)
     out = np.full((3, 3), np.nan)
-    if ok.any():
-        p_rect = backproject(uv[ok], z[ok], rect.K_rect)
-        out[ok] = world_to_object(transform_points(rect.T_world_rect, p_rect), origin)
+    if not ok.any():
+        return out, ok
+    p_rect = np.full((3, 3), np.nan)
+    p_rect[ok] = backproject(uv[ok], z[ok], rect.K_rect)
+    tips_ok = [k for k in (0, 1) if ok[k]]
+    if cfg.jaw_length_mm > 0 and ok[2] and tips_ok:
+        # The tips' midpoint is about one jaw length from the pivot: its depth from that rigid-bar
+        # constraint (module docstring), the tips keep their image-plane offsets around it.
+        m_uv = uv[tips_ok].mean(axis=0)
+        ray = np.linalg.solve(rect.K_rect, np.array([m_uv[0], m_uv[1], 1.0]))
+        ray = ray / ray[2]
+        mid = point_on_ray_at_distance(ray, p_rect[2], cfg.jaw_length_mm * 1e-3, float(np.mean(z[tips_ok])))
+        if mid[2] > 0:
+            for k in tips_ok:
+                p_rect[k] = backproject(uv[k][None], np.array([mid[2]]), rect.K_rect)[0]
+            p_rect[tips_ok] += mid - p_rect[tips_ok].mean(axis=0)
+    out[ok] = world_to_object(transform_points(rect.T_world_rect, p_rect[ok]), origin)
     return out, ok
 
 

@@ -106,3 +106,23 @@ def test_tracks2d_detects_opening_jaws_that_lk_alone_loses():
     # The opening follows the drawn angle: 2 L sin(half angle).
     opening = [np.linalg.norm(o["tool_kp_uv"][0, 0] - o["tool_kp_uv"][0, 1]) for o in out]
     np.testing.assert_allclose(opening, 2 * L * np.sin(np.radians(angles)), atol=2.5)
+
+
+def test_point_on_ray_at_distance_known_answers():
+    from flowkit.geometry.jaws import point_on_ray_at_distance
+
+    center = np.array([0.0, 0.0, 0.1])
+    ray = np.array([0.05, 0.0, 1.0])  # the point (0.005, 0, 0.1) is 5 mm from the centre
+    p = point_on_ray_at_distance(ray, center, 0.005, z_ref=0.1)
+    np.testing.assert_allclose(p, [0.005, 0.0, 0.1], atol=1e-9)  # of the two roots (0.1, 0.0995), the one nearer z_ref
+    # a 10 mm bar: two solutions, in front of and behind the centre; z_ref chooses
+    front = point_on_ray_at_distance(ray, center, 0.010, z_ref=0.09)
+    back = point_on_ray_at_distance(ray, center, 0.010, z_ref=0.11)
+    for q in (front, back):
+        np.testing.assert_allclose(np.linalg.norm(q - center), 0.010, rtol=1e-9)
+        np.testing.assert_allclose(q[:2] / q[2], ray[:2], rtol=1e-9)  # on the ray
+    assert front[2] < 0.1 < back[2]
+    # beyond reach (the ray passes 10 mm from the centre, the bar is 5 mm): at 5 mm towards the ray
+    far = point_on_ray_at_distance(np.array([0.1, 0.0, 1.0]), center, 0.005, z_ref=0.1)
+    np.testing.assert_allclose(np.linalg.norm(far - center), 0.005, rtol=1e-9)
+    assert far[0] > 0.004

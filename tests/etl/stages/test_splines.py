@@ -92,3 +92,83 @@ def test_config_validation():
         SplinesBsplineConfig(min_samples=3)
     with pytest.raises(ConfigError, match="noise_mm"):
         SplinesBsplineConfig(noise_mm=-1.0)
+
+
+def test_noise_estimate_recovers_sigma_despite_motion():
+    from flowkit.etl.stages.splines import estimate_noise_m
+
+    T, sigma = 200, 0.3 * MM
+    truth = _curve(T)
+    truth[100:] += np.array([15.0, 0.0, 0.0]) * MM  # a sudden 15 mm jump (lift): the median ignores it
+    noisy = truth + np.random.default_rng(1).normal(0, sigma, truth.shape)
+    vis = np.ones(T, bool)
+    vis[50:60] = False
+    assert estimate_noise_m(noisy, vis) == pytest.approx(sigma, rel=0.2)
+    assert np.isnan(estimate_noise_m(noisy, np.arange(T) < 3))
+
+
+def test_estimated_noise_follows_the_data_better_than_a_fixed_overestimate():
+    T, sigma = 120, 0.2 * MM
+    truth = _curve(T)
+    noisy = truth + np.random.default_rng(2).normal(0, sigma, truth.shape)
+    inputs = {"lift3d": {"queries_obj_m": noisy[:, None].astype(np.float32), "visibility": np.ones((T, 1), bool)}}
+    rms = {}
+    for name, cfg in {
+        "estimated": SplinesBsplineConfig(noise_mm=0.01, estimate_noise=True),
+        "fixed_1mm": SplinesBsplineConfig(noise_mm=1.0, estimate_noise=False),
+    }.items():
+        smooth = SplinesBspline(cfg).process(make_ctx(T), inputs)[0]["queries_smooth_m"][:, 0].astype(np.float64)
+        rms[name] = np.sqrt(np.mean((smooth - truth) ** 2))
+    assert rms["estimated"] < 0.6 * sigma  # smoothed below the noise
+    assert rms["estimated"] < 0.5 * rms["fixed_1mm"]  # a 5x overestimated sigma bends the curve
+
+
+def _rot_z(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def test_rigid_fit_recovers_a_known_motion():
+    from flowkit.geometry.rigid import rigid_fit
+
+    src = np.random.default_rng(3).normal(0, 10 * MM, (8, 3))
+    R0, t0 = _rot_z(0.3), np.array([1.0, -2.0, 0.5]) * MM
+    R, t, rms = rigid_fit(src, src @ R0.T + t0)
+    np.testing.assert_allclose(R, R0, atol=1e-9)
+    np.testing.assert_allclose(t, t0, atol=1e-12)
+    assert rms < 1e-12
+    with pytest.raises(ValueError, match="rigid_fit"):
+        rigid_fit(src[:2], src[:2])
+
+
+def test_predict_occluded_follows_a_rigid_object_and_refuses_a_deforming_one():
+    from flowkit.etl.stages.splines import predict_occluded
+
+    T, K = 10, 12
+    base = np.random.default_rng(4).normal(0, 10 * MM, (K, 3))
+    q = np.stack([base @ _rot_z(0.05 * t).T + np.array([0.5 * t, 0.0, 0.0]) * MM for t in range(T)])
+    vis = np.ones((T, K), bool)
+    vis[4:, 0] = False  # query 0 occluded from frame 4 on (last seen at 3)
+    vis[:2, 1] = False  # query 1 occluded at the start (first seen at 2)
+    filled, pred = predict_occluded(q, vis, min_support=6, rigid_tol_m=0.5 * MM, neighbors=8)
+    np.testing.assert_array_equal(pred, ~vis)
+    np.testing.assert_allclose(filled, q, atol=1e-9)  # exact for a rigid motion
+    # every other query moves independently: no rigid motion fits, nothing is predicted
+    wobble = q + np.random.default_rng(5).normal(0, 3 * MM, q.shape)
+    _, pred = predict_occluded(wobble, vis, min_support=6, rigid_tol_m=0.5 * MM, neighbors=8)
+    assert not pred.any()
+
+
+def test_predicted_samples_extend_coverage_but_not_visibility():
+    T, K = 30, 8
+    base = np.random.default_rng(6).normal(0, 10 * MM, (K, 3))
+    q = np.stack([base + np.array([0.3 * t, 0.0, 0.0]) * MM for t in range(T)]).astype(np.float32)
+    vis = np.ones((T, K), bool)
+    vis[12:, 0] = False  # lost for 18 frames > max_gap_frames: not covered without prediction
+    inputs = {"lift3d": {"queries_obj_m": np.where(vis[..., None], q, np.nan), "visibility": vis}}
+    off, _ = SplinesBspline(SplinesBsplineConfig()).process(make_ctx(T), inputs)
+    on, out = SplinesBspline(SplinesBsplineConfig(predict_occluded=True)).process(make_ctx(T), inputs)
+    assert not off["coverage"][12:, 0].any()
+    assert on["coverage"][:, 0].all()
+    np.testing.assert_allclose(on["queries_smooth_m"][:, 0], q[:, 0], atol=0.05 * MM)
+    assert out.meta["predicted_fraction"] == pytest.approx(18 / (T * K))

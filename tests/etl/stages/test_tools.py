@@ -83,15 +83,45 @@ def test_tool_mask_depth_pools_the_tools_pixels_and_tips_share_depth():
     depth[0, 28:33, 38:43] = np.nan
     inputs["depth"] = {"depth_m": depth}
     inputs["masks"] = {"tool_mask": tool}
-    arrays, _ = ToolsStereo(ToolsStereoConfig(base_depth_offset_mm=0.0)).process(ctx, inputs)
+    # jaw_length_mm=0: the tool-mask depths as they are (the rigid-bar constraint is tested below)
+    arrays, _ = ToolsStereo(ToolsStereoConfig(base_depth_offset_mm=0.0, jaw_length_mm=0.0)).process(ctx, inputs)
     p = arrays["jaw_points_obj_m"][0, 0].astype(np.float64) + np.array([0.0, 0.0, Z])
     # tip 1 has no tool depth within 6 px, so the doubled window pools the clevis (0.1, not the tissue's
     # 0.2); tip 2 has 0.12; both take the mean 0.11; base 0.1
     np.testing.assert_allclose(p[:, 2], [0.11, 0.11, Z], atol=1e-6)
     np.testing.assert_allclose(arrays["jaw_opening_m"][0, 0], 8 * 0.11 / 80, rtol=1e-5)
     # the pivot lies behind the clevis surface: base + 3 mm (the tips keep their own depths)
-    offset, _ = ToolsStereo(ToolsStereoConfig(base_depth_offset_mm=3.0)).process(ctx, inputs)
+    offset, _ = ToolsStereo(ToolsStereoConfig(base_depth_offset_mm=3.0, jaw_length_mm=0.0)).process(ctx, inputs)
     p = offset["jaw_points_obj_m"][0, 0].astype(np.float64) + np.array([0.0, 0.0, Z])
     np.testing.assert_allclose(p[:, 2], [0.11, 0.11, 0.103], atol=1e-6)
     point, _ = ToolsStereo(ToolsStereoConfig(depth_source="point")).process(ctx, inputs)
     assert not np.isfinite(point["jaw_points_obj_m"][0, 0, 0]).any()  # the tip's own pixel has no depth
+
+
+def test_rigid_bar_constraint_puts_the_tips_one_jaw_length_from_the_base():
+    """The tips' mask depth is off (0.11 m); the jaw-length constraint recovers the true 0.105 m."""
+    prompts = Prompts(
+        object=ObjectPrompt(points=((10.0, 10.0),)),
+        tools=(ToolPrompt(name="psm1", jaw_tips=((40, 30), (48, 30)), jaw_base=(44, 20)),),
+    )
+    ctx = make_ctx(1, prompts=prompts)
+    kp = np.array([[[[40, 30], [48, 30], [44, 20]]]], np.float64)
+    inputs = _inputs(kp, np.ones((1, 1, 3), bool))
+    depth = np.full((1, H, W), 0.2, np.float32)
+    tool = np.zeros((1, H, W), np.uint8)
+    tool[0, 14:27, 38:51] = 1
+    depth[0, 14:27, 38:51] = Z  # base at 100 mm
+    tool[0, 28:33, 38:51] = 1
+    depth[0, 28:33, 38:51] = 0.11  # the tips' pixels read 110 mm
+    inputs["depth"] = {"depth_m": depth}
+    inputs["masks"] = {"tool_mask": tool}
+    K = ctx.rect.K_rect
+    ray = lambda u, v: np.linalg.solve(K, [u, v, 1.0])  # noqa: E731
+    base, mid = Z * ray(44, 20), 0.105 * ray(44, 30)
+    L = float(np.linalg.norm(mid - base))
+    cfg = ToolsStereoConfig(base_depth_offset_mm=0.0, jaw_length_mm=1000 * L)
+    arrays, _ = ToolsStereo(cfg).process(ctx, inputs)
+    p = arrays["jaw_points_obj_m"][0, 0].astype(np.float64) + np.array([0.0, 0.0, Z])
+    np.testing.assert_allclose(p[:, 2], [0.105, 0.105, Z], atol=1e-6)
+    np.testing.assert_allclose(np.linalg.norm(p[:2].mean(axis=0) - p[2]), L, rtol=1e-5)
+    np.testing.assert_allclose(arrays["jaw_opening_m"][0, 0], 8 * 0.105 / K[0, 0], rtol=1e-5)
