@@ -166,6 +166,38 @@ class EpisodeArrays:
         return None if self.ee_pose_world is None else int(np.asarray(self.ee_pose_world).shape[1])
 
 
+def pad_queries(arrays: EpisodeArrays, num_queries: int) -> EpisodeArrays:
+    """``arrays`` with exactly ``num_queries`` queries: the missing ones appended as never covered.
+
+    The queries stage samples fewer than ``queries.num_queries`` points when the frame-0 object mask has
+    fewer valid pixels, but every episode of a dataset needs the same K. Padded queries are NaN, not
+    covered, not visible and have contact 0, so their contact-flow targets are invalid (masked out).
+    """
+    from dataclasses import replace
+
+    K = arrays.num_queries
+    if K == num_queries:
+        return arrays
+    if K > num_queries:
+        raise InputError(
+            f"episode {arrays.name!r}: it has {K} queries but the dataset has K={num_queries}; extract it with "
+            f"--set queries.num_queries={num_queries} or write it to a new dataset"
+        )
+    T, pad = arrays.num_frames, num_queries - K
+
+    def grow(a, fill, dtype):
+        a = np.asarray(a, dtype=dtype)
+        return np.concatenate([a, np.full((T, pad) + a.shape[2:], fill, dtype=dtype)], axis=1)
+
+    return replace(
+        arrays,
+        queries_smooth_m=grow(arrays.queries_smooth_m, np.nan, np.float32),
+        coverage=grow(arrays.coverage, False, bool),
+        visibility=grow(arrays.visibility, False, bool),
+        contact=grow(arrays.contact, 0.0, np.float32),
+    )
+
+
 @dataclass(frozen=True)
 class LazyEpisode:
     """An :class:`EpisodeSource` whose arrays are produced by ``loader()`` only when needed."""

@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 
 from flowkit.dataset.config import DatasetWriterConfig
-from flowkit.dataset.episode import EpisodeArrays, LazyEpisode, load_gt_actions
+from flowkit.dataset.episode import EpisodeArrays, LazyEpisode, load_gt_actions, pad_queries
 from flowkit.dataset.writer import WriteResult, write_dataset
 from flowkit.errors import ConfigError
 from flowkit.etl.cache import StageCache
@@ -71,7 +71,7 @@ def cached_episode_arrays(cache_dir: Path, episode: str, *, spec, task: str, hor
     vis = np.asarray(lift["visibility"], bool)
     quality = {"queries_lost_at_end": float(1.0 - vis[-1].mean()) if vis.size else 1.0,
                "mean_visibility": float(vis.mean()) if vis.size else 0.0}
-    return EpisodeArrays(
+    arrays = EpisodeArrays(
         name=episode, task=task, fps=float(info["fps"]), horizon=horizon, frames=frames,
         points_obj_m=np.asarray(clouds["points_obj_m"], np.float32), count=np.asarray(clouds["count"]),
         queries_smooth_m=np.asarray(splines["queries_smooth_m"], np.float32),
@@ -84,6 +84,9 @@ def cached_episode_arrays(cache_dir: Path, episode: str, *, spec, task: str, hor
         ee_pose_world=None if actions is None else actions[0],
         jaw_angle_rad=None if actions is None else actions[1],
     )
+    # every episode of a dataset has the pipeline's K, even when its frame-0 mask gave fewer queries
+    num_queries = pipeline_resolved["stages"].get("queries", {}).get("config", {}).get("num_queries")
+    return pad_queries(arrays, int(num_queries)) if num_queries is not None else arrays
 
 
 def write_dataset_from_cache(report, pipeline, opts, specs) -> WriteResult | None:

@@ -27,7 +27,7 @@ import numpy as np
 import flowkit
 from flowkit.dataset import backend, keys
 from flowkit.dataset.config import DatasetWriterConfig
-from flowkit.dataset.episode import EpisodeArrays, EpisodeSource
+from flowkit.dataset.episode import EpisodeArrays, EpisodeSource, pad_queries
 from flowkit.dataset.features import DatasetLayout, build_features
 from flowkit.dataset.meta import (
     FORMAT_TAG,
@@ -355,6 +355,10 @@ class _StagedSession:
     def add(self, arrays: EpisodeArrays) -> None:
         """Write one episode (frames streamed, then ``save_episode``) and its meta/flowkit file."""
         fps, warnings = dataset_fps(arrays.fps, arrays.name)
+        if self.layout is not None and arrays.num_queries < self.layout.K:
+            log.info("episode %r: %d queries padded to the dataset's K=%d (never covered)",
+                     arrays.name, arrays.num_queries, self.layout.K)
+            arrays = pad_queries(arrays, self.layout.K)
         per_frame = episode_frame_arrays(arrays, include_actions=self.cfg.include_actions)
         frames = iter(arrays.frames)
         first = next(frames, None)

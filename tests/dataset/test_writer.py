@@ -14,6 +14,7 @@ from flowkit.dataset.backend import probe_video_backend
 from flowkit.dataset.config import DatasetWriterConfig
 from flowkit.dataset.meta import episode_meta_path, read_dataset_meta
 from flowkit.dataset.reader import episode_arrays, load_dataset
+from flowkit.dataset.episode import pad_queries
 from flowkit.dataset.writer import episode_frame_arrays, write_dataset
 from flowkit.errors import ConfigError, InputError
 from tests.dataset.conftest import REPO_ID, TEST_CFG
@@ -137,11 +138,28 @@ def test_frame_count_mismatch_keeps_committed_episodes(tmp_path):
 
 
 def test_incompatible_episode_rejected(plain_copy):
-    with pytest.raises(InputError, match="layout"):
-        write_dataset(plain_copy, REPO_ID, [make_episode("wide", K=6, seed=3)], TEST_CFG)
+    with pytest.raises(InputError, match="layout"):  # more queries than the dataset: refused
+        write_dataset(plain_copy, REPO_ID, [make_episode("wide", K=12, seed=3)], TEST_CFG)
     with pytest.raises(InputError, match="fps"):
         write_dataset(plain_copy, REPO_ID, [make_episode("fast", fps=30, seed=3)], TEST_CFG)
     assert _lerobot(plain_copy).num_episodes == 2
+
+
+def test_fewer_queries_are_padded_as_never_covered(plain_copy):
+    # a small frame-0 mask gives fewer queries than the dataset's K=8: the rest are padded, masked out
+    narrow = make_episode("narrow", K=5, seed=3)
+    write_dataset(plain_copy, REPO_ID, [narrow], TEST_CFG)
+    ds = _lerobot(plain_copy)
+    assert ds.num_episodes == 3
+    got = episode_arrays(ds, 2, [keys.QUERY_VISIBILITY, keys.CONTACT, keys.CONTACT_FLOW_VALID, keys.QUERIES])
+    expected = episode_frame_arrays(narrow)
+    assert got[keys.QUERY_VISIBILITY].shape == (8, 8)
+    np.testing.assert_array_equal(got[keys.QUERY_VISIBILITY][:, :5], expected[keys.QUERY_VISIBILITY])
+    np.testing.assert_allclose(got[keys.QUERIES][:, :5], expected[keys.QUERIES], atol=1e-6)
+    assert not got[keys.QUERY_VISIBILITY][:, 5:].any() and not got[keys.CONTACT_FLOW_VALID][:, 5:].any()
+    assert (got[keys.CONTACT][:, 5:] == 0).all()
+    with pytest.raises(InputError, match="5 queries but the dataset has K=4"):
+        pad_queries(narrow, 4)
 
 
 def test_bad_inputs_name_the_field():
