@@ -6,6 +6,8 @@ name: default
 dataset:
   horizon: 16            # H, contact-flow horizon in frames (paper Eq. 2)
   vcodec: h264           # chosen by benchmarks/bench_dataset.py (docs/dataset.md)
+  commit_every: 100      # stage-and-swap commit after at most 100 episodes ...
+  commit_interval_s: 60  # ... or 60 s of writing (each commit reopens the dataset; docs/dataset.md)
 stages:
   rectify:
     impl: opencv

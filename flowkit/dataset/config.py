@@ -30,6 +30,12 @@ class DatasetWriterConfig:
     """Episodes written per stage-and-swap commit. 1: a crash loses at most the episode being written;
     larger values make fewer, bigger parquet/mp4 files but lose up to this many episodes on a crash."""
 
+    commit_interval_s: float | None = None
+    """Also commit after the episode during which this many seconds have passed since the commit began
+    (None: only ``commit_every`` counts). Each commit reopens the dataset through LeRobot, which costs
+    more as the dataset grows, so ``flowkit extract`` commits by time (pipelines/default.yaml): a crash
+    then loses at most this long of writing, and the stage cache keeps everything needed to redo it."""
+
     streaming_encoding: bool = True
     """Encode video while frames arrive instead of writing a PNG per frame first (LeRobot
     ``streaming_encoding``): about 5x the write throughput at 640x480 (docs/dataset.md). False uses
@@ -56,6 +62,10 @@ class DatasetWriterConfig:
         if not isinstance(self.commit_every, int) or self.commit_every < 1:
             raise ConfigError(
                 f"DatasetWriterConfig.commit_every must be an integer >= 1, got {self.commit_every!r}"
+            )
+        if self.commit_interval_s is not None and not self.commit_interval_s > 0:
+            raise ConfigError(
+                f"DatasetWriterConfig.commit_interval_s must be > 0 seconds or None, got {self.commit_interval_s!r}"
             )
         if self.encoder_threads is not None and self.encoder_threads < 1:
             raise ConfigError(

@@ -127,8 +127,8 @@ def write_dataset(
     ``episodes`` yields :class:`~flowkit.dataset.episode.EpisodeSource` objects (an
     :class:`EpisodeArrays`, a :class:`~flowkit.dataset.episode.LazyEpisode`, ...); a source whose
     ``name`` is already recorded in ``meta/flowkit`` is skipped without calling ``load()``. Episodes are
-    committed ``cfg.commit_every`` at a time by stage and swap, so after a crash (even SIGKILL) ``root``
-    holds the last commit and rerunning the same call completes the dataset. When an episode fails, the
+    committed ``cfg.commit_every`` at a time (or every ``cfg.commit_interval_s`` seconds) by stage and
+    swap, so after a crash (even SIGKILL) ``root`` holds the last commit and rerunning the same call completes the dataset. When an episode fails, the
     episodes already written in its commit are kept and the error is re-raised. ``cfg`` None means
     ``DatasetWriterConfig()``.
     """
@@ -158,7 +158,9 @@ def write_dataset(
                 frames_written += arrays.num_frames
                 known.add(name)
                 written.append(name)
-                if session.num_added >= cfg.commit_every:
+                if session.num_added >= cfg.commit_every or (
+                    cfg.commit_interval_s is not None and session.age_s >= cfg.commit_interval_s
+                ):
                     session.commit()
                     session = None
         except BaseException:
@@ -292,6 +294,7 @@ class _StagedSession:
     def __init__(self, root: Path, repo_id: str, cfg: DatasetWriterConfig) -> None:
         self.root, self.repo_id, self.cfg = root, repo_id, cfg
         self.staging = staging_path(root)
+        self.started = time.perf_counter()
         self.num_added = 0
         self.dataset: Any = None
         self.layout: DatasetLayout | None = None
@@ -351,6 +354,11 @@ class _StagedSession:
                 "vcodec": self.cfg.vcodec,
             },
         )
+
+    @property
+    def age_s(self) -> float:
+        """Seconds since this commit began (opening the staging copy included)."""
+        return time.perf_counter() - self.started
 
     def add(self, arrays: EpisodeArrays) -> None:
         """Write one episode (frames streamed, then ``save_episode``) and its meta/flowkit file."""

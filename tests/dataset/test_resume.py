@@ -159,3 +159,18 @@ def test_sigkill_mid_write_then_rerun_equals_clean_run(tmp_path):
         for key in keys.IMAGE_KEYS:
             diff = (ia[key] - ib[key]).abs().max().item()
             assert diff < 2 / 255, f"frame {i} {key} differs by {diff}"
+
+
+@pytest.mark.parametrize("interval_s, commits", [(None, 1), (1e-9, 3)])
+def test_commit_interval_bounds_the_work_a_crash_can_lose(tmp_path, monkeypatch, interval_s, commits):
+    from dataclasses import replace
+
+    from flowkit.dataset import writer
+
+    calls = []
+    real_commit = writer._StagedSession.commit
+    monkeypatch.setattr(writer._StagedSession, "commit", lambda self: (calls.append(self.num_added), real_commit(self)))
+    cfg = replace(TEST_CFG, commit_every=100, commit_interval_s=interval_s)
+    result = write_dataset(tmp_path / "ds", REPO_ID, [make_episode(f"rec_{i}", seed=i) for i in range(3)], cfg)
+    assert result.num_episodes == 3 and len(calls) == commits and sum(calls) == 3
+    assert load_dataset(tmp_path / "ds").num_episodes == 3
