@@ -214,12 +214,12 @@ class StereoView:
     """(H, W, 3) uint8."""
     depth_left_m: np.ndarray
     """(H, W) float32 z in the left camera frame, metres."""
-    depth_right_m: np.ndarray
-    """(H, W) float32 z in the right camera frame, metres."""
+    depth_right_m: np.ndarray | None
+    """(H, W) float32 z in the right camera frame, metres (None unless rendered with ``right_depth``)."""
     seg_left: np.ndarray
     """(H, W) int32 pybullet body unique id per pixel (-1 background)."""
-    seg_right: np.ndarray
-    """(H, W) int32."""
+    seg_right: np.ndarray | None
+    """(H, W) int32 (None unless rendered with ``right_depth``)."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -279,13 +279,15 @@ class StereoRig:
             uv = uvw[..., :2] / uvw[..., 2:3]
         return uv, z
 
-    def render(self, pybullet_client, lighting: Lighting, *, client_id: int) -> StereoView:
+    def render(self, pybullet_client, lighting: Lighting, *, client_id: int, right_depth: bool = True) -> StereoView:
         """Render both eyes with TinyRenderer (works headless).
 
         Args:
             pybullet_client: the ``pybullet`` module.
             lighting: light for this episode.
             client_id: physics client to render.
+            right_depth: also convert and return the right eye's depth and segmentation (geometry tests);
+                the recorder only keeps the right RGB, so it skips them.
         """
         p = pybullet_client
         cfg = self.config
@@ -308,6 +310,9 @@ class StereoRig:
             )
             rgba = np.asarray(rgba, dtype=np.uint8).reshape(cfg.height, cfg.width, 4)
             out[f"rgb_{side}"] = np.ascontiguousarray(rgba[..., :3])
+            if side == "right" and not right_depth:
+                out["depth_right_m"], out["seg_right"] = None, None
+                continue
             out[f"depth_{side}_m"] = render_depth_m(
                 np.asarray(depth, dtype=np.float64).reshape(cfg.height, cfg.width), cfg.near_m, cfg.far_m
             )

@@ -7,12 +7,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import pybullet as p
-from scipy.spatial.transform import Rotation, Slerp
 
 from flowkit.errors import ConfigError
 from flowkit.sim.camera import VIEWPOINTS, Lighting, StereoCameraConfig, StereoRig, viewpoint_pose
 from flowkit.sim.grasp import GraspConfig, Grasper
-from flowkit.sim.tasks.base import EXPERT_MODES, EpisodeContext, Outcome, get_task
+from flowkit.sim.tasks.base import EXPERT_MODES, EpisodeContext, Outcome, get_task, interp_pose
 from flowkit.sim.world import PhysicsConfig, SimulationUnstableError, SimWorld
 
 #: Depth agreement (m) between a tracked point and the rendered surface for it to count as visible.
@@ -25,6 +24,9 @@ class EpisodeConfig:
 
     task: str
     robot: str = "dvrk"
+    robot_options: tuple[tuple[str, float], ...] = ()
+    """Overrides of the robot's config fields, ``get_robot(robot, **dict(robot_options))``, e.g.
+    ``(("noise_std_mm", 0.5), ("lag_time_constant_s", 0.05))`` for a less precise LapSurgie."""
     seed: int = 0
     camera: StereoCameraConfig = field(default_factory=StereoCameraConfig)
     viewpoint: str = "default"
@@ -47,6 +49,10 @@ class EpisodeConfig:
     """Keep the left metric depth per frame (``gt/depth_left_m``)."""
     keep_right_depth: bool = False
     """Keep the right metric depth too (geometry tests)."""
+    render_frames: bool = True
+    """Render stereo images, depth and masks at every recorded frame. False runs the physics, the expert, the
+    ground-truth tracks, contact and joints, and the success check (which renders the one segmentation it
+    reads) only: success-rate and stability benchmarks. Such an episode has no images and cannot be written."""
 
     def __post_init__(self) -> None:
         if self.viewpoint not in VIEWPOINTS:
@@ -57,6 +63,8 @@ class EpisodeConfig:
             raise ConfigError(f"EpisodeConfig.fps = {self.fps!r}; give frames per second in [1, 120]")
         if self.seed < 0:
             raise ConfigError(f"EpisodeConfig.seed = {self.seed!r}; seeds are non-negative integers")
+        if not all(isinstance(kv, tuple) and len(kv) == 2 and isinstance(kv[0], str) for kv in self.robot_options):
+            raise ConfigError(f"EpisodeConfig.robot_options = {self.robot_options!r}; give (field name, value) pairs")
         if self.max_frames is not None and self.max_frames < 1:
             raise ConfigError(f"EpisodeConfig.max_frames = {self.max_frames!r}; give >= 1 or None")
 
@@ -69,14 +77,15 @@ class EpisodeData:
     task_description: str
     rig: StereoRig
     arm_names: tuple[str, ...]
-    rgb_left: np.ndarray  # (T, H, W, 3) uint8
-    rgb_right: np.ndarray  # (T, H, W, 3) uint8
+    # Images, masks and visibility are None when ``config.render_frames`` is False.
+    rgb_left: np.ndarray | None  # (T, H, W, 3) uint8
+    rgb_right: np.ndarray | None  # (T, H, W, 3) uint8
     depth_left_m: np.ndarray | None  # (T, H, W) float32
     depth_right_m: np.ndarray | None  # (T, H, W) float32
-    masks_object: np.ndarray  # (T, H, W) uint8 {0, 1}
-    masks_tools: np.ndarray  # (T, H, W) uint8, 0 background, k + 1 for arm k
+    masks_object: np.ndarray | None  # (T, H, W) uint8 {0, 1}
+    masks_tools: np.ndarray | None  # (T, H, W) uint8, 0 background, k + 1 for arm k
     tracks_world_m: np.ndarray  # (T, M, 3) float32
-    track_visible: np.ndarray  # (T, M) bool
+    track_visible: np.ndarray | None  # (T, M) bool
     contact: np.ndarray  # (T, M, A) bool
     jaw_closed: np.ndarray  # (T, A) bool
     jaw_points_world_m: np.ndarray  # (T, A, 3, 3) tip a, tip b, base
@@ -93,15 +102,7 @@ class EpisodeData:
     @property
     def num_frames(self) -> int:
         """T."""
-        return int(self.rgb_left.shape[0])
-
-
-def _interp_pose(T0: np.ndarray, T1: np.ndarray, a: float) -> np.ndarray:
-    rots = Rotation.from_matrix(np.stack([T0[:3, :3], T1[:3, :3]]))
-    T = np.eye(4)
-    T[:3, :3] = Slerp([0.0, 1.0], rots)(a).as_matrix()
-    T[:3, 3] = (1 - a) * T0[:3, 3] + a * T1[:3, 3]
-    return T
+        return len(self.phases)
 
 
 def _park_pose(arm) -> np.ndarray:
@@ -132,7 +133,7 @@ def run_episode(cfg: EpisodeConfig) -> EpisodeData:
             return _render_left_seg(rig, lighting, world.client_id)
 
         scene = task.build(world, rng, center_world_m=center, render_seg_left=render_seg_left)
-        robot = get_robot(cfg.robot)
+        robot = get_robot(cfg.robot, **dict(cfg.robot_options))
         robot.home()
         robot.connect(world.client_id)
         arm_names = tuple(robot.arm_names)
@@ -184,7 +185,7 @@ def run_episode(cfg: EpisodeConfig) -> EpisodeData:
                     if step % ctrl_every == 0 and seg.targets:
                         a = min(1.0, (i + ctrl_every) / n_steps)
                         for n, T1 in seg.targets.items():
-                            arms[n].servo(_interp_pose(starts[n], T1, a))
+                            arms[n].servo(interp_pose(starts[n], T1, a))
                     physics_step()
                     step += 1
                     if step % frame_every == 0:
@@ -237,7 +238,20 @@ class _Recorder:
         self.count = 0
 
     def frame(self, phase: str) -> None:
-        view = self.rig.render(p, self.lighting, client_id=self.world.client_id)
+        b = self.buf
+        obj = self.scene.object
+        pts = self.world.object_points_world(obj)
+        self.last_points = pts
+        b["tracks"].append(pts.astype(np.float32))
+        if self.cfg.render_frames:
+            self._images(pts)
+        self._robot_state(pts, phase)
+        self.count += 1
+
+    def _images(self, pts: np.ndarray) -> None:
+        """Stereo images, depth, masks and point visibility of the current state."""
+        view = self.rig.render(p, self.lighting, client_id=self.world.client_id,
+                               right_depth=self.cfg.keep_right_depth)
         b = self.buf
         b["rgb_left"].append(view.rgb_left)
         b["rgb_right"].append(view.rgb_right)
@@ -246,24 +260,27 @@ class _Recorder:
         if self.cfg.keep_right_depth:
             b["depth_right"].append(view.depth_right_m)
         obj = self.scene.object
-        b["mask_obj"].append((view.seg_left == obj.body_id).astype(np.uint8))
+        obj_pixels = np.isin(view.seg_left, obj.body_ids)
+        b["mask_obj"].append(obj_pixels.astype(np.uint8))
         tools = np.zeros(view.seg_left.shape, np.uint8)
         for k, n in enumerate(self.names):
             tools[view.seg_left == self.tool_ids[n]] = k + 1
         b["mask_tools"].append(tools)
-        pts = self.world.object_points_world(obj)
-        self.last_points = pts
-        b["tracks"].append(pts.astype(np.float32))
         uv, z = self.rig.project(pts)
         H, W = view.seg_left.shape
         ui, vi = np.round(uv[:, 0]).astype(int), np.round(uv[:, 1]).astype(int)
         inside = (z > 0) & (ui >= 0) & (ui < W) & (vi >= 0) & (vi < H)
         vis = np.zeros(len(pts), bool)
         ii = np.nonzero(inside)[0]
-        vis[ii] = (view.seg_left[vi[ii], ui[ii]] == obj.body_id) & (
+        vis[ii] = obj_pixels[vi[ii], ui[ii]] & (
             np.abs(view.depth_left_m[vi[ii], ui[ii]] - z[ii]) < VISIBILITY_DEPTH_TOL_M
         )
         b["visible"].append(vis)
+
+    def _robot_state(self, pts: np.ndarray, phase: str) -> None:
+        """Contact, jaw and joint state of every arm (ground truth and action labels)."""
+        b = self.buf
+        obj = self.scene.object
         contact = np.zeros((len(pts), len(self.names)), bool)
         jc, jp, jq, ee, ja = [], [], [], [], []
         for k, n in enumerate(self.names):
@@ -289,17 +306,19 @@ class _Recorder:
         b["ee"].append(np.stack(ee))
         b["jaw_angle"].append(ja)
         b["phase"].append(phase)
-        self.count += 1
 
     def finish(self, task, outcome, arm_names, active, max_speed) -> EpisodeData:
         b = self.buf
+
+        def stacked(key: str) -> np.ndarray | None:
+            return np.stack(b[key]) if b[key] else None
+
         return EpisodeData(
             config=self.cfg, task_description=task.description, rig=self.rig, arm_names=arm_names,
-            rgb_left=np.stack(b["rgb_left"]), rgb_right=np.stack(b["rgb_right"]),
-            depth_left_m=np.stack(b["depth_left"]) if b["depth_left"] else None,
-            depth_right_m=np.stack(b["depth_right"]) if b["depth_right"] else None,
-            masks_object=np.stack(b["mask_obj"]), masks_tools=np.stack(b["mask_tools"]),
-            tracks_world_m=np.stack(b["tracks"]), track_visible=np.stack(b["visible"]),
+            rgb_left=stacked("rgb_left"), rgb_right=stacked("rgb_right"),
+            depth_left_m=stacked("depth_left"), depth_right_m=stacked("depth_right"),
+            masks_object=stacked("mask_obj"), masks_tools=stacked("mask_tools"),
+            tracks_world_m=np.stack(b["tracks"]), track_visible=stacked("visible"),
             contact=np.stack(b["contact"]), jaw_closed=np.array(b["jaw_closed"], bool),
             jaw_points_world_m=np.stack(b["jaw_points"]).astype(np.float32),
             robot_joints=np.stack(b["joints"]).astype(np.float32),

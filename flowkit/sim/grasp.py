@@ -43,9 +43,23 @@ class GraspConfig:
 
 
 def _quat_xyzw(R: np.ndarray) -> list[float]:
-    from scipy.spatial.transform import Rotation
-
-    return Rotation.from_matrix(R).as_quat().tolist()
+    """Unit quaternion (x, y, z, w) of a rotation matrix (Shepperd's method; called every physics step)."""
+    m = np.asarray(R, dtype=np.float64)
+    tr = m[0, 0] + m[1, 1] + m[2, 2]
+    if tr > 0.0:
+        s = 2.0 * np.sqrt(tr + 1.0)
+        q = ((m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s, 0.25 * s)
+    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
+        s = 2.0 * np.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2])
+        q = (0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s, (m[2, 1] - m[1, 2]) / s)
+    elif m[1, 1] > m[2, 2]:
+        s = 2.0 * np.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2])
+        q = ((m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s, (m[0, 2] - m[2, 0]) / s)
+    else:
+        s = 2.0 * np.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1])
+        q = ((m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s, (m[1, 0] - m[0, 1]) / s)
+    q = np.asarray(q)
+    return (q / np.linalg.norm(q)).tolist()
 
 
 @dataclass
@@ -71,6 +85,8 @@ class Grasper:
         self.proxy_id = p.createMultiBody(0.0, -1, -1, basePosition=[0, 0, 0], physicsClientId=cid)
         self.grasp: Grasp | None = None
         self._was_closed = bool(arm.jaw_closed)
+        self._synced_joints: np.ndarray | None = None
+        self._T_proxy: np.ndarray | None = None
         self.sync()
 
     @property
@@ -85,11 +101,20 @@ class Grasper:
         return T
 
     def sync(self) -> None:
-        """Move the proxy to the arm and attach/detach on jaw transitions. Call before every physics step."""
-        T = self.proxy_pose()
-        p.resetBasePositionAndOrientation(
-            self.proxy_id, T[:3, 3].tolist(), _quat_xyzw(T[:3, :3]), physicsClientId=self.world.client_id
-        )
+        """Move the proxy to the arm and attach/detach on jaw transitions. Call before every physics step.
+
+        The arm moves only on control steps (several physics steps apart), so the proxy is moved only when
+        the arm's joints changed since the last call (the proxy is static between moves).
+        """
+        q = np.asarray(self.arm.joint_positions, dtype=np.float64)
+        if self._synced_joints is None or not np.array_equal(q, self._synced_joints):
+            self._T_proxy = self.proxy_pose()
+            p.resetBasePositionAndOrientation(
+                self.proxy_id, self._T_proxy[:3, 3].tolist(), _quat_xyzw(self._T_proxy[:3, :3]),
+                physicsClientId=self.world.client_id,
+            )
+            self._synced_joints = q
+        T = self._T_proxy
         closed = bool(self.arm.jaw_closed)
         if closed and not self._was_closed:
             self._try_attach(T)
@@ -127,7 +152,7 @@ class Grasper:
                 arc_param=k / max(len(line) - 1, 1),
             )
         else:
-            nodes = self.world.soft_nodes(obj.body_id)
+            nodes = self.world.object_points_world(obj)
             d = np.linalg.norm(nodes - mid, axis=1)
             order = np.argsort(d)
             chosen = [int(i) for i in order if d[i] <= self.config.soft_radius_m]
@@ -137,7 +162,8 @@ class Grasper:
             ids = []
             for i in chosen:
                 local = T_inv[:3, :3] @ nodes[i] + T_inv[:3, 3]
-                ids.append(p.createSoftBodyAnchor(obj.body_id, i, self.proxy_id, -1, local.tolist(), physicsClientId=cid))
+                body, node = obj.locate_node(i)
+                ids.append(p.createSoftBodyAnchor(body, node, self.proxy_id, -1, local.tolist(), physicsClientId=cid))
             self.grasp = Grasp(
                 object_name=obj.name, grasp_point_world_m=nodes[chosen].mean(axis=0), constraint_ids=ids,
                 anchored_nodes=chosen,
@@ -152,7 +178,7 @@ class Grasper:
             line = obj.centerline_body_m @ T[:3, :3].T + T[:3, 3]
             d = float(np.min(np.linalg.norm(line - mid, axis=1))) - obj.grasp_radius_m
             return d if d <= self.config.rigid_tolerance_m else None
-        d = float(np.min(np.linalg.norm(self.world.soft_nodes(obj.body_id) - mid, axis=1)))
+        d = float(np.min(np.linalg.norm(self.world.object_points_world(obj) - mid, axis=1)))
         return d if d <= self.config.soft_max_reach_m else None
 
     def release(self) -> None:

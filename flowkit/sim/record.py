@@ -222,6 +222,9 @@ def write_videos(folder: Path, data: EpisodeData, fmt: str) -> list[str]:
 
 def write_episode(data: EpisodeData, folder: Path, *, fmt: str = "mp4", save_depth: bool = True) -> Path:
     """Write one episode folder (videos, calibration, meta, prompts, gt/); returns the folder."""
+    if data.rgb_left is None:
+        raise ConfigError(f"episode {data.config.task} seed {data.config.seed} was run with "
+                          "EpisodeConfig.render_frames=False: it has no images to write")
     folder = Path(folder)
     gt = folder / "gt"
     gt.mkdir(parents=True, exist_ok=True)

@@ -60,7 +60,9 @@ class SceneObject:
     ``surface_points_body_m``: (M, 3) sampled surface points in the body frame (rigid objects), the
     points whose tracks are written to ``gt/``. ``centerline_body_m``: (C, 3) points used to decide whether
     the jaw holds the object (rigid). ``grasp_radius_m``: half-thickness added to the centreline distance.
-    For soft bodies the nodes are the tracked points.
+    For soft bodies the nodes are the tracked points. A soft object may consist of several soft bodies
+    (``part_body_ids``, e.g. the two halves of a shell that meet at an opening): its nodes are the parts'
+    nodes concatenated in that order, and ``body_id`` is the first part.
     """
 
     name: str
@@ -71,6 +73,24 @@ class SceneObject:
     grasp_radius_m: float = 0.0
     num_nodes: int = 0
     graspable: bool = True
+    part_body_ids: tuple[int, ...] = ()
+    part_num_nodes: tuple[int, ...] = ()
+
+    @property
+    def body_ids(self) -> tuple[int, ...]:
+        """Every pybullet body of the object (segmentation ids): the parts, or just ``body_id``."""
+        return self.part_body_ids or (self.body_id,)
+
+    def locate_node(self, index: int) -> tuple[int, int]:
+        """(soft body id, node index in that body) of the object's node ``index`` (concatenated order)."""
+        if not self.part_body_ids:
+            return self.body_id, int(index)
+        i = int(index)
+        for body, n in zip(self.part_body_ids, self.part_num_nodes):
+            if i < n:
+                return body, i
+            i -= n
+        raise IndexError(f"{self.name}: node {index} out of range ({sum(self.part_num_nodes)} nodes)")
 
 
 @dataclass
@@ -155,14 +175,21 @@ class SimWorld:
         return body
 
     def add_soft_sheet(
-        self, name: str, obj_path, position_world_m, *, texture: tuple[str, int], friction: float = 0.6
+        self, name: str, obj_path, position_world_m, *, texture: tuple[str, int], friction: float = 0.6,
+        mass_kg: float | None = None, register: bool = True,
     ) -> SceneObject:
-        """Load a triangulated sheet as a mass-spring soft body (needs a deformable world)."""
+        """Load a triangulated sheet as a mass-spring soft body (needs a deformable world).
+
+        ``mass_kg``: total mass (default ``PhysicsConfig.sheet_mass_kg``); keep the stiffness / mass ratio of
+        the default material when a sheet is split into parts. ``register=False`` returns the body without
+        adding it to the scene (parts of :meth:`add_soft_object`).
+        """
         if not self.deformable:
             raise ConfigError("add_soft_sheet needs SimWorld(deformable=True) (RESET_USE_DEFORMABLE_WORLD)")
         ph = self.physics
         body = p.loadSoftBody(
-            str(obj_path), basePosition=list(position_world_m), scale=1.0, mass=ph.sheet_mass_kg,
+            str(obj_path), basePosition=list(position_world_m), scale=1.0,
+            mass=ph.sheet_mass_kg if mass_kg is None else mass_kg,
             useNeoHookean=0, useBendingSprings=1, useMassSpring=1,
             springElasticStiffness=ph.spring_stiffness, springDampingStiffness=ph.spring_damping,
             springBendingStiffness=ph.bending_stiffness, useSelfCollision=0, frictionCoeff=friction,
@@ -176,8 +203,20 @@ class SimWorld:
         p.changeDynamics(body, -1, activationState=p.ACTIVATION_STATE_DISABLE_SLEEPING, physicsClientId=self.client_id)
         nodes = self.soft_nodes(body)
         obj = SceneObject(name=name, body_id=body, kind="soft", num_nodes=len(nodes))
-        self.objects[name] = obj
+        if register:
+            self.objects[name] = obj
         self._prev_nodes[body] = nodes
+        return obj
+
+    def add_soft_object(self, name: str, parts: list[SceneObject]) -> SceneObject:
+        """Register soft bodies made by ``add_soft_sheet(..., register=False)`` as one object ``name``."""
+        if not parts or any(q.kind != "soft" for q in parts):
+            raise ConfigError(f"add_soft_object({name!r}) needs one or more soft parts")
+        obj = SceneObject(
+            name=name, body_id=parts[0].body_id, kind="soft", num_nodes=sum(q.num_nodes for q in parts),
+            part_body_ids=tuple(q.body_id for q in parts), part_num_nodes=tuple(q.num_nodes for q in parts),
+        )
+        self.objects[name] = obj
         return obj
 
     def register(self, obj: SceneObject) -> SceneObject:
@@ -218,9 +257,11 @@ class SimWorld:
         return float(np.linalg.norm(v))
 
     def object_points_world(self, obj: SceneObject) -> np.ndarray:
-        """(M, 3) world positions of the object's tracked points (soft: all nodes)."""
+        """(M, 3) world positions of the object's tracked points (soft: all nodes of all parts)."""
         if obj.kind == "soft":
-            return self.soft_nodes(obj.body_id)
+            if len(obj.body_ids) == 1:
+                return self.soft_nodes(obj.body_id)
+            return np.concatenate([self.soft_nodes(b) for b in obj.body_ids])
         T = self.body_pose(obj.body_id)
         return obj.surface_points_body_m @ T[:3, :3].T + T[:3, 3]
 
@@ -240,17 +281,18 @@ class SimWorld:
         for obj in self.objects.values():
             if obj.kind != "soft":
                 continue
-            nodes = self.soft_nodes(obj.body_id)
-            if not np.all(np.isfinite(nodes)):
-                raise SimulationUnstableError(f"soft body {obj.name}: node positions became NaN/inf")
-            prev = self._prev_nodes.get(obj.body_id, nodes)
-            speed = float(np.max(np.linalg.norm(nodes - prev, axis=1))) / max(elapsed_s, 1e-9)
-            self._prev_nodes[obj.body_id] = nodes
-            fastest = max(fastest, speed)
-            if speed > self.physics.max_node_speed_m_s:
-                raise SimulationUnstableError(
-                    f"soft body {obj.name}: a node moved at {speed:.2f} m/s "
-                    f"(> PhysicsConfig.max_node_speed_m_s = {self.physics.max_node_speed_m_s})"
-                )
+            for body in obj.body_ids:
+                nodes = self.soft_nodes(body)
+                if not np.all(np.isfinite(nodes)):
+                    raise SimulationUnstableError(f"soft body {obj.name}: node positions became NaN/inf")
+                prev = self._prev_nodes.get(body, nodes)
+                speed = float(np.max(np.linalg.norm(nodes - prev, axis=1))) / max(elapsed_s, 1e-9)
+                self._prev_nodes[body] = nodes
+                fastest = max(fastest, speed)
+                if speed > self.physics.max_node_speed_m_s:
+                    raise SimulationUnstableError(
+                        f"soft body {obj.name}: a node moved at {speed:.2f} m/s "
+                        f"(> PhysicsConfig.max_node_speed_m_s = {self.physics.max_node_speed_m_s})"
+                    )
         self.max_node_speed_seen_m_s = max(self.max_node_speed_seen_m_s, fastest)
         return fastest

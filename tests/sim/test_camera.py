@@ -105,3 +105,34 @@ def test_viewpoints_differ_and_jitter_is_seeded():
     assert np.allclose(a, b)
     # The extreme view is lower (more grazing) than the default one.
     assert e[2, 3] < viewpoint_pose("default", np.zeros(3))[2, 3]
+
+
+def test_rendered_depth_through_written_calibration_and_depth_stage_sub_mm(client, tmp_path):
+    """Rendered left depth -> disparity with the calibration file the recorder writes -> flowkit's ``depth``
+    stage reproduces the rendered depth (sub-millimetre), and rectification of the ideal rig is the identity."""
+    from types import SimpleNamespace
+
+    from flowkit.calib.loaders import load_calibration
+    from flowkit.calib.rectify import compute_rectification
+    from flowkit.etl.stages.depth import StereoDepthStage
+
+    _scene(client)
+    rig = StereoRig(config=StereoCameraConfig(width=160, height=120),
+                    T_world_cam=viewpoint_pose("default", np.zeros(3), np.random.default_rng(5)))
+    rig.calibration().save(tmp_path / "calibration.json")
+    calib = load_calibration(tmp_path / "calibration.json")  # what `flowkit extract` reads
+    rect = compute_rectification(calib)
+    # Ideal rig (R = I, no distortion, K1 = K2): the rectified left camera is the raw left camera.
+    assert np.allclose(rect.R1, np.eye(3), atol=1e-9) and np.allclose(rect.K_rect, rig.K, atol=1e-6)
+    assert rect.baseline_m == pytest.approx(rig.config.baseline_m, rel=1e-9)
+    assert np.allclose(rect.T_world_rect, rig.T_world_cam, atol=1e-9)
+    depth = rig.render(p, Lighting(), client_id=client).depth_left_m
+    seen = depth < 0.99 * rig.config.far_m
+    assert seen.mean() > 0.9
+    disparity = np.where(seen, rect.K_rect[0, 0] * rect.baseline_m / depth, 0.0).astype(np.float32)
+    stage = StereoDepthStage()
+    (out,) = stage.process_frames(SimpleNamespace(rect=rect), {}, iter([{"disparity.disparity_px": disparity}]))
+    z = out["depth_m"]
+    assert np.all(np.isnan(z[~seen]))
+    err = np.abs(z[seen] - depth[seen])
+    assert err.max() < 1e-4, err.max()  # 0.1 mm: float32 round trip only

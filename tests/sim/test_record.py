@@ -103,3 +103,24 @@ def test_record_mcap_has_image_and_camera_info_topics(tmp_path):
     assert topics["/stereo/left/camera_info"] == "sensor_msgs/msg/CameraInfo"
     assert topics["/stereo/right/image_raw"].startswith("sensor_msgs/msg/")
     assert not (res[0].path / "left.mp4").exists()
+
+
+def test_render_frames_off_keeps_physics_and_ground_truth(tmp_path):
+    """Rendering does not act on the physics: without per-frame rendering the episode is the same (tracks,
+    joints, outcome); it has no images and cannot be written."""
+    from dataclasses import replace
+
+    from flowkit.sim.camera import StereoCameraConfig
+    from flowkit.sim.episode import EpisodeConfig, run_episode
+    from flowkit.sim.record import write_episode
+
+    cfg = EpisodeConfig(task="needle_pickup", seed=3, camera=StereoCameraConfig(width=64, height=48), fps=5.0)
+    full = run_episode(cfg)
+    bare = run_episode(replace(cfg, render_frames=False))
+    assert bare.rgb_left is None and bare.masks_object is None and bare.track_visible is None
+    assert bare.num_frames == full.num_frames > 10
+    assert np.array_equal(bare.tracks_world_m, full.tracks_world_m)
+    assert np.array_equal(bare.robot_joints, full.robot_joints, equal_nan=True)
+    assert bare.outcome == full.outcome and full.outcome.success
+    with pytest.raises(ConfigError, match="render_frames"):
+        write_episode(bare, tmp_path / "ep")

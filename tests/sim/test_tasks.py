@@ -53,9 +53,15 @@ def test_needle_handover_success_and_wrong_region(tiny_camera):
     assert not bad.outcome.success and "outside" in bad.outcome.reason
 
 
-@pytest.mark.xfail(strict=True, reason="known: the rendered shell bridges its slit, the tumour stays covered")
 def test_bimanual_reveal_success(tiny_camera):
-    assert _run("bimanual_reveal", tiny_camera).outcome.success
+    d = _run("bimanual_reveal", tiny_camera)
+    assert d.outcome.success, d.outcome.reason
+    # Each arm held its own half of the shell: contact on nodes of the -x half for one, the +x half for the other.
+    shell_halves = d.tracks_world_m.shape[1] // 2
+    held = [np.nonzero(d.contact[..., k].any(axis=0))[0] for k in range(2)]
+    assert all(len(h) > 0 for h in held)
+    assert {bool(np.all(h < shell_halves)) for h in held} == {True, False}
+    assert all(np.all(h < shell_halves) or np.all(h >= shell_halves) for h in held)
 
 
 def test_bimanual_reveal_fails_without_closing(tiny_camera):

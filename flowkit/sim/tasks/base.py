@@ -171,6 +171,59 @@ def grasp_pose(
     return T
 
 
+def interp_pose(T0: np.ndarray, T1: np.ndarray, a: float) -> np.ndarray:
+    """(4, 4) pose a fraction ``a`` in [0, 1] from ``T0`` to ``T1``: linear position, slerped rotation."""
+    from scipy.spatial.transform import Rotation, Slerp
+
+    rots = Rotation.from_matrix(np.stack([T0[:3, :3], T1[:3, :3]]))
+    T = np.eye(4)
+    T[:3, :3] = Slerp([0.0, 1.0], rots)(a).as_matrix()
+    T[:3, 3] = (1 - a) * T0[:3, 3] + a * T1[:3, 3]
+    return T
+
+
+def path_reachable(arm, waypoints: list[np.ndarray], *, samples: int = 8) -> bool:
+    """True when the arm's IK reaches the whole path from its current tip pose through ``waypoints``.
+
+    Each leg is sampled at ``samples`` poses the way the episode interpolates segments, and each solve is
+    seeded with the previous solution, as consecutive servo steps are. Pure: the arm does not move.
+    """
+    q = arm.joint_positions[:-1]
+    T_prev = arm.tip_pose()
+    for T in waypoints:
+        for a in np.linspace(1.0 / samples, 1.0, samples):
+            res = arm.solve_ik(interp_pose(T_prev, T, float(a)), q)
+            if not res.success:
+                return False
+            q = res.q
+        T_prev = T
+    return True
+
+
+def reachable_hinge(arm, hinge_dir_world: np.ndarray, plan) -> np.ndarray:
+    """The jaw hinge direction, ``hinge_dir_world`` or its opposite, whose plan the arm can follow.
+
+    The jaws are symmetric, so flipping the hinge is the same grasp turned 180 degrees about the approach
+    axis; it often keeps a wrist joint inside its limits. ``plan(hinge) -> list of (4, 4) waypoints``.
+    Returns ``hinge_dir_world`` when both or neither are reachable (the episode then reports the failure).
+    """
+    h = np.asarray(hinge_dir_world, float)
+    if path_reachable(arm, plan(h)) or not path_reachable(arm, plan(-h)):
+        return h
+    return -h
+
+
+def first_reachable(arm, hinge_dir_world: np.ndarray, plans) -> tuple[np.ndarray, int]:
+    """(hinge, k): the first of ``plans`` (callables hinge -> waypoints, most ambitious first) that the arm
+    can follow with ``hinge_dir_world`` or its opposite (:func:`reachable_hinge`); (hinge, 0) when none."""
+    h = np.asarray(hinge_dir_world, float)
+    for k, plan in enumerate(plans):
+        for cand in (h, -h):
+            if path_reachable(arm, plan(cand)):
+                return cand, k
+    return h, 0
+
+
 def translated(T: np.ndarray, delta_world_m) -> np.ndarray:
     """Copy of pose ``T`` moved by ``delta_world_m`` (3,) in the world frame."""
     out = np.array(T, dtype=np.float64)

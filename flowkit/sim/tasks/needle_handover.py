@@ -14,6 +14,7 @@ from flowkit.sim.tasks.base import (
     Segment,
     TaskScene,
     grasp_pose,
+    reachable_hinge,
     register_task,
     translated,
 )
@@ -44,7 +45,8 @@ class NeedleHandover(NeedlePickup):
         """Arm 1 grasps near the tail, presents; arm 2 grasps in RECEIVE_REGION; arm 1 opens and retracts."""
         giver, taker = ctx.active_arms[0], ctx.active_arms[1]
         rng = ctx.rng
-        yield from pickup_segments(ctx, giver, rng.uniform(0.15, 0.3), close=True)
+        yield from pickup_segments(ctx, giver, rng.uniform(0.15, 0.3), close=True,
+                                   carry_to_world_m=ctx.scene.extra["present_world_m"])
         needle = ctx.scene.object
         delta = ctx.scene.extra["present_world_m"] - needle_centroid(ctx.world, needle)
         yield Segment(duration_s=1.0 * rng.uniform(0.85, 1.2),
@@ -56,7 +58,10 @@ class NeedleHandover(NeedlePickup):
             lo, hi = RECEIVE_REGION
             s2 = rng.uniform(lo + 0.08, hi - 0.08)
         pt, tangent = needle_frame_at(ctx.world, needle, s2)
-        T2 = grasp_pose(ctx.arms[taker], pt, tangent)
+        arm2 = ctx.arms[taker]
+        hinge = reachable_hinge(arm2, tangent, lambda h: [translated(grasp_pose(arm2, pt, h), (0, 0, 0.015)),
+                                                          grasp_pose(arm2, pt, h)])
+        T2 = grasp_pose(arm2, pt, hinge)
         yield Segment(duration_s=1.2 * rng.uniform(0.85, 1.2), targets={taker: translated(T2, (0, 0, 0.015))},
                       jaw={taker: "open"}, label="receive_approach")
         yield Segment(duration_s=0.6, targets={taker: T2}, label="receive_descend")

@@ -20,6 +20,7 @@ from flowkit.sim.tasks.base import (
     Task,
     TaskScene,
     grasp_pose,
+    reachable_hinge,
     register_task,
     translated,
 )
@@ -74,7 +75,7 @@ class NeedlePickup(Task):
     def expert(self, ctx: EpisodeContext) -> Iterator[Segment]:
         """Grasp at s in [0.25, 0.45] across the wire, lift, carry the centroid onto the target, hold."""
         yield from pickup_segments(ctx, ctx.active_arms[0], ctx.rng.uniform(0.25, 0.45),
-                                   close=ctx.mode != "no_close")
+                                   close=ctx.mode != "no_close", carry_to_world_m=ctx.scene.extra["target_world_m"])
         arm_name = ctx.active_arms[0]
         arm = ctx.arms[arm_name]
         needle = ctx.scene.object
@@ -94,16 +95,31 @@ class NeedlePickup(Task):
         return Outcome(success=True, reason=f"needle held {1000 * err:.1f} mm from the target")
 
 
-def pickup_segments(ctx: EpisodeContext, arm_name: str, s: float, *, close: bool) -> Iterator[Segment]:
-    """Approach the needle at arc parameter ``s`` with open jaws, descend, close, lift 2-3 cm."""
+def pickup_segments(
+    ctx: EpisodeContext, arm_name: str, s: float, *, close: bool, carry_to_world_m: np.ndarray | None = None
+) -> Iterator[Segment]:
+    """Approach the needle at arc parameter ``s`` with open jaws, descend, close, lift 2-3 cm.
+
+    ``carry_to_world_m``: where the needle centroid goes next (the caller's carry segment); the jaw hinge
+    (along the needle or against it) is chosen so that the arm can follow the whole plan to there.
+    """
     arm = ctx.arms[arm_name]
     rng = ctx.rng
     speed = rng.uniform(0.85, 1.2)
     pt, tangent = needle_frame_at(ctx.world, ctx.scene.object, s)
-    T_grasp = grasp_pose(arm, pt, tangent)
+    lift = rng.uniform(0.02, 0.03)
+    centroid = needle_centroid(ctx.world, ctx.scene.object)
+
+    def plan(hinge: np.ndarray) -> list[np.ndarray]:
+        T = grasp_pose(arm, pt, hinge)
+        waypoints = [translated(T, (0, 0, 0.02)), T, translated(T, (0, 0, lift))]
+        if carry_to_world_m is not None:
+            waypoints.append(translated(T, np.asarray(carry_to_world_m) - centroid))
+        return waypoints
+
+    T_grasp = grasp_pose(arm, pt, reachable_hinge(arm, tangent, plan))
     yield Segment(duration_s=1.0 * speed, targets={arm_name: translated(T_grasp, (0, 0, 0.02))},
                   jaw={arm_name: "open"}, label="approach")
     yield Segment(duration_s=0.6 * speed, targets={arm_name: T_grasp}, label="descend")
     yield Segment(duration_s=0.3, jaw={arm_name: "close"} if close else {}, label="grasp")
-    yield Segment(duration_s=0.7 * speed, targets={arm_name: translated(T_grasp, (0, 0, rng.uniform(0.02, 0.03)))},
-                  label="lift")
+    yield Segment(duration_s=0.7 * speed, targets={arm_name: translated(T_grasp, (0, 0, lift))}, label="lift")

@@ -14,6 +14,7 @@ from flowkit.sim.tasks.base import (
     Segment,
     Task,
     TaskScene,
+    first_reachable,
     grasp_pose,
     register_task,
     translated,
@@ -25,6 +26,8 @@ from flowkit.sim.world import SimWorld
 REVEAL_FRACTION = 0.5
 FLAP_NODES = (11, 11)
 FLAP_SIZE_M = (0.075, 0.065)
+#: When the fold point is out of reach: fractions of the fold motion (lifted edge -> fold point) tried next.
+FOLD_FALLBACKS = (0.85, 0.7, 0.55)
 
 
 @register_task
@@ -68,7 +71,24 @@ class SingleReveal(Task):
         k = int(np.clip(len(edge) // 2 + rng.integers(-2, 3), 1, len(edge) - 2))
         target = edge[k] + np.array([0.0, 0.003, 0.0])  # just inside the edge
         hinge_dir = edge[k + 1] - edge[k - 1]
-        T_grasp = grasp_pose(arm, target, hinge_dir)
+        hinge = nodes[ctx.scene.extra["hinge"]].mean(axis=0)
+        lift = rng.uniform(0.025, 0.035)
+        fold = np.array([target[0], hinge[1] - rng.uniform(0.0, 0.012), hinge[2] + rng.uniform(0.03, 0.04)])
+
+        def plan_for(fold_point: np.ndarray):
+            def plan(h: np.ndarray) -> list[np.ndarray]:
+                T = grasp_pose(arm, target, h)
+                return [translated(T, (0.0, 0.0, 0.02)), T, translated(T, (0.0, 0.0, lift)),
+                        translated(T, fold_point - target)]
+            return plan
+
+        # Fold as far back over the hinge as the arm reaches: the drawn fold point first, then pulled back
+        # toward the lifted edge in steps (LapSurgie's arms run out of reach high above the hinge).
+        lifted = target + np.array([0.0, 0.0, lift])
+        folds = [fold] + [lifted + a * (fold - lifted) for a in FOLD_FALLBACKS]
+        hinge_choice, k_fold = first_reachable(arm, hinge_dir, [plan_for(q) for q in folds])
+        fold = folds[k_fold]
+        T_grasp = grasp_pose(arm, target, hinge_choice)
         T_pre = translated(T_grasp, (0.0, 0.0, 0.02))
         yield Segment(duration_s=1.0 * speed, targets={arm_name: T_pre}, jaw={arm_name: "open"}, label="approach")
         yield Segment(duration_s=0.6 * speed, targets={arm_name: T_grasp}, label="descend")
@@ -76,10 +96,7 @@ class SingleReveal(Task):
             yield Segment(duration_s=0.3, jaw={arm_name: "close"}, label="grasp")
         else:
             yield Segment(duration_s=0.3, label="grasp")
-        hinge = nodes[ctx.scene.extra["hinge"]].mean(axis=0)
-        lift = rng.uniform(0.025, 0.035)
         yield Segment(duration_s=0.8 * speed, targets={arm_name: translated(T_grasp, (0.0, 0.0, lift))}, label="lift")
-        fold = np.array([target[0], hinge[1] - rng.uniform(0.0, 0.012), hinge[2] + rng.uniform(0.03, 0.04)])
         yield Segment(duration_s=1.5 * speed, targets={arm_name: translated(T_grasp, fold - target)}, label="retract")
         yield Segment(duration_s=0.6, label="hold")
 
