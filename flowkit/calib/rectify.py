@@ -9,6 +9,7 @@ it appears in the left one (``CALIB_ZERO_DISPARITY``: both principal points coin
 from __future__ import annotations
 
 import dataclasses
+import functools
 import threading
 from collections import OrderedDict
 from dataclasses import dataclass
@@ -78,9 +79,22 @@ class Rectification:
                     f"{what} is {w}x{h} but calibration says {cw}x{ch}",
                     "recalibrate or pass the calibration that matches this recording",
                 )
+        if self.is_identity:  # an ideal rig (e.g. the simulator's): remapping would copy every pixel as is
+            return np.array(left, copy=True), np.array(right, copy=True)
         out_l = cv2.remap(np.asarray(left), *self.map_left, interpolation=cv2.INTER_LINEAR)
         out_r = cv2.remap(np.asarray(right), *self.map_right, interpolation=cv2.INTER_LINEAR)
         return out_l, out_r
+
+    @functools.cached_property
+    def is_identity(self) -> bool:
+        """True when both remap tables map every pixel onto itself (no distortion, no rotation, same
+        intrinsics, to the tables' 1/32-pixel resolution), so :meth:`rectify` can skip ``cv2.remap``."""
+        w, h = self.image_size
+        grid = np.stack(np.meshgrid(np.arange(w), np.arange(h)), axis=-1)
+        return all(
+            xy.shape == grid.shape and np.array_equal(xy, grid) and not np.any(frac)
+            for xy, frac in (self.map_left, self.map_right)
+        )
 
     def depth_from_disparity(self, disparity_px: np.ndarray) -> np.ndarray:
         """Depth along the rectified optical axis, ``depth_m = fx * baseline_m / d``.

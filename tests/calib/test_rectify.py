@@ -186,3 +186,21 @@ def test_to_dict_is_json_serialisable_and_has_no_maps(rig: StereoCalibration) ->
     assert "map_left" not in d and d["baseline_m"] == pytest.approx(rig.baseline_m)
     np.testing.assert_array_equal(np.array(d["Q"]), rect.Q)
     assert isinstance(rect, Rectification)
+
+
+def test_ideal_rig_skips_the_remap_with_identical_output() -> None:
+    rng = np.random.default_rng(0)
+    left = rng.integers(0, 256, (HEIGHT, WIDTH, 3), dtype=np.uint8)
+    right = rng.integers(0, 256, (HEIGHT, WIDTH, 3), dtype=np.uint8)
+    ideal = compute_rectification(ideal_rig())
+    assert ideal.is_identity
+    out_l, out_r = ideal.rectify(left, right)
+    # what cv2.remap would have given, and a copy (writing into it leaves the input alone)
+    np.testing.assert_array_equal(out_l, cv2.remap(left, *ideal.map_left, interpolation=cv2.INTER_LINEAR))
+    np.testing.assert_array_equal(out_r, right)
+    out_l[:] = 0
+    assert left.any()
+    # a real rig (rotation, distortion) is remapped
+    real = compute_rectification(make_rig())
+    assert not real.is_identity
+    assert not np.array_equal(real.rectify(left, right)[0], left)
