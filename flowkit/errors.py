@@ -24,6 +24,10 @@ class ConfigError(FlowkitError):
     """A pipeline or stage configuration value is invalid."""
 
 
+class UnreachableTargetError(FlowkitError):
+    """An inverse-kinematics target cannot be reached within the joint limits (or the port constraint)."""
+
+
 class StageError(FlowkitError):
     """A stage failed on an episode; carries the episode and stage name."""
 

@@ -27,15 +27,11 @@ from typing import TYPE_CHECKING, ClassVar, Literal
 
 import numpy as np
 
-from flowkit.errors import ConfigError, FlowkitError
+from flowkit.errors import ConfigError, FlowkitError, UnreachableTargetError
 from flowkit.robots.transforms import as_pose_matrix
 
 if TYPE_CHECKING:
     from flowkit.robots.pybullet_binding import PybulletBody
-
-
-class UnreachableTargetError(FlowkitError):
-    """An inverse-kinematics target cannot be reached within the joint limits (or the port constraint)."""
 
 
 # ---------------------------------------------------------------------------------------------------------
