@@ -7,7 +7,8 @@ the distal direction (base -> tips, from the previous frame) and the projected j
 
 1. removes the tool's body (clevis, shaft) by a morphological opening with a disk of radius
    ``body_radius_frac * length_px``, wider than a jaw branch but narrower than the body, so that only
-   thin protrusions remain (those reaching at least ``min_reach_frac * length_px`` out of the body);
+   thin protrusions remain (those reaching at least ``min_reach_frac * length_px`` out of the body and,
+   with ``attached_only``, touching it: ``exclude`` can cut a grasped needle's far end off the body);
    of these it keeps the pixels whose distance ``r`` from the base lies in
    ``[min_frac, max_frac] * length_px`` (the clevis around the pivot is closer, a grasped object or the
    shaft farther) and whose angle to the distal direction is at most ``half_angle_deg``;
@@ -41,6 +42,7 @@ class JawDetectorParams:
     second_frac: float = 0.6
     tip_band_px: float = 1.5
     min_pixels: int = 3
+    attached_only: bool = True
 
 
 @dataclass(frozen=True)
@@ -51,6 +53,9 @@ class JawDetection:
     tips_uv: np.ndarray
     open: bool
     distal_dir: np.ndarray
+    bar_axis: np.ndarray | None = None
+    """Closed jaws only: (2, 2) a point (u, v) of the bar and its unit direction, the principal axis of the
+    branch's pixels when they are elongated (eigenvalue ratio >= 4); None otherwise."""
 
 
 def detect_jaw_tips(
@@ -99,13 +104,19 @@ def detect_jaw_tips(
         thin &= ~np.asarray(exclude[v0:v1, u0:u1], dtype=bool)
     thin = thin.astype(np.uint8)
     # A branch sticks out of the body by a good part of its length; slivers along the body's outline
-    # left by the opening do not.
+    # left by the opening do not. A branch also grows out of the body: a piece cut off from it by
+    # excluded pixels (the far end of a grasped needle beyond its object mask) is not one.
     reach = cv2.distanceTransform((body == 0).astype(np.uint8), cv2.DIST_L2, 3)
     n_cc, labels = cv2.connectedComponents(thin, connectivity=8)
     if n_cc > 1:
         best = np.zeros(n_cc)
         np.maximum.at(best, labels.ravel(), reach.ravel())
         ok_cc = best >= params.min_reach_frac * length_px
+        if params.attached_only:
+            touching = cv2.dilate(body, np.ones((3, 3), np.uint8)) > 0
+            attached = np.zeros(n_cc, dtype=bool)
+            attached[np.unique(labels[touching & (thin > 0)])] = True
+            ok_cc &= attached
         ok_cc[0] = False
         thin = ok_cc[labels].astype(np.uint8)
     vs, us = np.nonzero(thin)
@@ -132,13 +143,34 @@ def detect_jaw_tips(
         is_open = False
     mid = tips.mean(axis=0)
     n = float(np.hypot(mid[0], mid[1]))
-    return JawDetection(tips_uv=tips + base, open=is_open, distal_dir=mid / n if n > 0 else d)
+    axis = None if is_open else _bar_axis(rel, base)
+    return JawDetection(tips_uv=tips + base, open=is_open, distal_dir=mid / n if n > 0 else d, bar_axis=axis)
+
+
+def _bar_axis(rel: np.ndarray, base: np.ndarray) -> np.ndarray | None:
+    """Principal axis (point, unit direction) of one bar's pixels ``rel`` (relative to ``base``), or None
+    when they are too few or not elongated enough for a direction."""
+    if rel.shape[0] < 10:
+        return None
+    c = rel.mean(axis=0)
+    w, v = np.linalg.eigh(np.cov((rel - c).T))
+    if not w[1] >= 4.0 * max(w[0], 1e-9):
+        return None
+    return np.stack([c + base, v[:, 1]])
 
 
 def _tip(rel: np.ndarray, r: np.ndarray, phi: np.ndarray, k: int, params: JawDetectorParams) -> tuple[np.ndarray, float, float]:
     """Average of the pixels near the farthest pixel ``k`` of one branch: (tip rel. to base, angle, distance)."""
     sel = (r >= r[k] - params.tip_band_px) & (np.abs(phi - phi[k]) <= 0.5 * params.split_deg)
     return rel[sel].mean(axis=0), float(phi[sel].mean()), float(r[k])
+
+
+def project_onto_line(p: np.ndarray, p0: np.ndarray, u: np.ndarray, *, max_shift: float) -> np.ndarray:
+    """``p`` (2,) moved onto the line through ``p0`` with unit direction ``u``, or unchanged when that
+    would move it farther than ``max_shift`` (pixels)."""
+    rel = np.asarray(p, dtype=np.float64) - p0
+    shift = rel - (rel @ u) * u
+    return p - shift if float(np.hypot(shift[0], shift[1])) <= max_shift else np.asarray(p, dtype=np.float64)
 
 
 def assign_tips(tips_uv: np.ndarray, prev_uv: np.ndarray) -> np.ndarray:

@@ -15,7 +15,10 @@
   on the large clevis and a jaw branch is a rigid bar of known length. The tips' midpoint is therefore
   placed on its pixel's ray at ``jaw_length_mm`` from the lifted base
   (:func:`flowkit.geometry.jaws.point_on_ray_at_distance`; of the two solutions, in front of and behind
-  the base, the one nearer the tips' mask depth), or, when that ray passes beyond reach, at that distance
+  the base, ``jaw_direction: away`` (default) takes the one behind it: the instrument enters from the
+  camera side, so its jaws point away from the camera (on the simulator the true tips are 8-9 mm behind
+  the pivot in every frame, whereas the tips' mask depth picked the front solution in 5-40 % of the
+  frames); ``mask_depth`` takes the one nearer the tips' mask depth), or, when that ray passes beyond reach, at that distance
   towards the ray's closest point; the two tips keep their image-plane offsets around it.
   ``depth_source: point`` lifts each keypoint at its own pixel, exactly like the queries
   (:func:`flowkit.geometry.lifting.lift_points`).
@@ -101,6 +104,10 @@ class ToolsStereoConfig(StageConfig):
     """Pivot-to-tip length of a jaw branch, millimetres (as ``tracks2d.jaw_length_mm``); with
     ``depth_source: tool_mask`` the tips' midpoint is put this far from the base in 3D (its depth from the
     rigid-bar constraint, module docstring). 0 keeps the tool-mask depth of the tips."""
+    jaw_direction: str = "away"
+    """Which of the two rigid-bar solutions the tips take: ``away`` (behind the base, farther from the
+    camera: the instrument enters the scene from the camera side, through a port beside the endoscope, so
+    its jaws point away from it) or ``mask_depth`` (the one nearer the tips' tool-mask depth)."""
     midpoint: str = "grasp_center"
     """p^jaw: ``grasp_center`` (halfway between base and tips midpoint) or ``tips`` (tips midpoint)."""
 
@@ -116,6 +123,10 @@ class ToolsStereoConfig(StageConfig):
         if self.depth_source not in ("tool_mask", "point"):
             raise ConfigError(
                 f"ToolsStereoConfig.depth_source must be 'tool_mask' or 'point', got {self.depth_source!r}"
+            )
+        if self.jaw_direction not in ("away", "mask_depth"):
+            raise ConfigError(
+                f"ToolsStereoConfig.jaw_direction must be 'away' or 'mask_depth', got {self.jaw_direction!r}"
             )
         if self.midpoint not in ("grasp_center", "tips"):
             raise ConfigError(f"ToolsStereoConfig.midpoint must be 'grasp_center' or 'tips', got {self.midpoint!r}")
@@ -138,7 +149,7 @@ class ToolsStereo(EpisodeStage):
 
     name = "tools"
     impl = "stereo"
-    version = "3"
+    version = "4"
     config_cls = ToolsStereoConfig
     inputs = ("tracks2d", "disparity", "depth", "lift3d", "prompts")
     optional_inputs = ("masks",)
@@ -261,7 +272,9 @@ def _lift_on_tool_mask(
         m_uv = uv[tips_ok].mean(axis=0)
         ray = np.linalg.solve(rect.K_rect, np.array([m_uv[0], m_uv[1], 1.0]))
         ray = ray / ray[2]
-        mid = point_on_ray_at_distance(ray, p_rect[2], cfg.jaw_length_mm * 1e-3, float(np.mean(z[tips_ok])))
+        L = cfg.jaw_length_mm * 1e-3
+        z_ref = p_rect[2][2] + L if cfg.jaw_direction == "away" else float(np.mean(z[tips_ok]))
+        mid = point_on_ray_at_distance(ray, p_rect[2], L, z_ref)
         if mid[2] > 0:
             for k in tips_ok:
                 p_rect[k] = backproject(uv[k][None], np.array([mid[2]]), rect.K_rect)[0]

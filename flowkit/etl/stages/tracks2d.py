@@ -16,17 +16,23 @@ Jaw keypoints are re-acquired the same way, predicted by the mean motion of the 
 keypoints, or by the motion of the tool mask's centroid when all three are lost.
 
 Jaw keypoints (``jaw_detect: true``): the jaws are thin and fast, so LK alone loses the tips within a
-few frames. The base (pivot, on the textured clevis) is tracked by LK as above and, when LK and NCC both
-fail, carried by the motion of the tool mask's centroid. The tips are re-detected every frame from the
-tool's silhouette around the base (:func:`flowkit.geometry.jaws.detect_jaw_tips`): the silhouette is the
+few frames. The base (pivot, on the clevis) is tracked by LK as above, with a wider window
+(``jaw_win_size_px``: a narrow one is mostly jaw branch, which swings when the jaw opens and drags the
+base), and, when LK and NCC both fail or LK left it with no pixel of its tool within ``base_on_tool_px``
+(dragged onto the tissue), carried by the motion of the tool mask's centroid; when the jaws are detected
+closed as one elongated bar, the base is moved onto the bar's axis line (``base_on_bar``: the jaw axis
+passes through the pivot, and LK drifts across it when the tool rolls). The tips are re-detected every
+frame from the tool's silhouette around the base (:func:`flowkit.geometry.jaws.detect_jaw_tips`): the silhouette is the
 tool's mask bit plus the weakly saturated (metal) or dark (shaft) pixels connected to the base (tissue is
 strongly saturated red; other tools' pixels are excluded); the search is centred on the direction from
 the centroid of the tool's body (pixels 0.6-2 jaw lengths from the base) to the base, and bounded by the
 projected jaw length ``fx * jaw_length_mm / z_base`` (``z_base``: median depth of the tool's pixels
 around the base, when the pipeline has depth). Tips never lie on object pixels (a grasped needle is metal
-too) and at most ``jaw_max_reach`` jaw lengths from the base. When no branch sticks out of the body
-(closed jaws seen end-on, or buried in the grasped object), the tip is the farthest silhouette pixel
-within 60 degrees of the jaw direction. Fusion: a detection replaces the LK tips (matched to the previous
+too), on protrusions that touch the body, and at most ``jaw_max_reach`` jaw lengths from the base. A
+motion gate (:func:`gate_tips`) keeps the previous tip offsets when a detection jumps by more than
+``jaw_gate_frac`` jaw lengths, for at most ``jaw_gate_frames`` frames in a row. When no branch sticks
+out of the body (closed jaws seen end-on, or buried in the grasped object), the tip is the farthest
+silhouette pixel within 60 degrees of the jaw direction. Fusion: a detection replaces the LK tips (matched to the previous
 tips so that tip 1 stays tip 1); without one, the LK tips stand while within reach of the base.
 
 Outputs per frame (stacked into ``(T, ...)``), all in the left rectified image, pixels:
@@ -53,7 +59,7 @@ from flowkit.errors import ConfigError, PluginUnavailableError, StageError
 from flowkit.etl.registry import register_stage
 from flowkit.etl.stage import Arrays, FrameStage, StageConfig, StageOutput
 from flowkit.etl.stages.masks import frame_array, rectified_prompts
-from flowkit.geometry.jaws import assign_tips, detect_jaw_tips
+from flowkit.geometry.jaws import assign_tips, detect_jaw_tips, project_onto_line
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -97,9 +103,30 @@ class TracksLkConfig(StageConfig):
     """A detected tip lies at most this many projected jaw lengths from the base (the rendered jaw is a
     little longer than its pivot-to-tip length); farther ones are pulled back along their ray."""
 
+    jaw_win_size_px: int = 31
+    """LK window side for the jaw keypoints, pixels (odd): wider than the queries' so that the base
+    follows the clevis and shaft, not the jaw branches that swing around it when the jaw opens."""
+    jaw_gate_frac: float = 0.5
+    """Motion gate: a detected tip farther than this many projected jaw lengths from its previous offset
+    to the base is rejected and the previous offset kept; 0 disables the gate."""
+    jaw_gate_frames: int = 5
+    """The gate holds at most this many consecutive frames, then accepts the detection (recovers from a
+    wrong lock)."""
+    base_on_bar: bool = True
+    """When the jaws are detected closed as one elongated bar, put the base on the bar's axis line."""
+    base_on_tool_px: int = 2
+    """A tracked jaw base with no pixel of its tool (mask bit, or metal/dark and not another tool) within
+    this many pixels is lost (then carried by the tool mask's motion); negative disables the check."""
+
     def __post_init__(self) -> None:
-        if self.win_size_px < 3 or self.win_size_px % 2 == 0:
-            raise ConfigError(f"TracksLkConfig.win_size_px must be odd and >= 3, got {self.win_size_px!r}")
+        for n in ("win_size_px", "jaw_win_size_px"):
+            if getattr(self, n) < 3 or getattr(self, n) % 2 == 0:
+                raise ConfigError(f"TracksLkConfig.{n} must be odd and >= 3, got {getattr(self, n)!r}")
+        if not self.jaw_gate_frac >= 0 or self.jaw_gate_frames < 0:
+            raise ConfigError(
+                f"TracksLkConfig needs jaw_gate_frac >= 0 and jaw_gate_frames >= 0, got {self.jaw_gate_frac!r}, "
+                f"{self.jaw_gate_frames!r}"
+            )
         for n in ("max_level", "tool_margin_px", "search_radius_px"):
             if getattr(self, n) < 0:
                 raise ConfigError(f"TracksLkConfig.{n} must be >= 0, got {getattr(self, n)!r}")
@@ -211,7 +238,7 @@ class TracksLk(FrameStage):
 
     name = "tracks2d"
     impl = "lk"
-    version = "2"
+    version = "4"
     config_cls = TracksLkConfig
     inputs = ("frames", "masks", "queries", "prompts")
     optional_inputs = ("depth",)
@@ -261,6 +288,7 @@ class TracksLk(FrameStage):
             "maxLevel": cfg.max_level,
             "criteria": (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01),
         }
+        lk_kp = {**lk, "winSize": (cfg.jaw_win_size_px, cfg.jaw_win_size_px)}
         kernel = cv2.getStructuringElement(
             cv2.MORPH_ELLIPSE, (2 * cfg.tool_margin_px + 1, 2 * cfg.tool_margin_px + 1)
         )
@@ -289,7 +317,7 @@ class TracksLk(FrameStage):
                 jaws = _JawState(tool_kp0, centroids[0])
             else:
                 self._step(prev, gray, q, lk, occluder=tools_near)
-                self._step(prev, gray, kp, lk, occluder=None)
+                self._step(prev, gray, kp, lk_kp, occluder=None)
                 if cfg.reacquire:
                     self._reacquire_queries(gray, q, tools_near)
                     self._reacquire_keypoints(gray, kp, n_tools, centroids)
@@ -404,6 +432,11 @@ class TracksLk(FrameStage):
             mine = (tool_bits & np.uint8(1 << i)) > 0
             if not mine.any():
                 continue
+            others_all = (tool_bits & ~np.uint8(1 << i)) > 0
+            if kp.visible[b] and not _on_tool(rgb, mine, others_all, kp.uv[b], cfg):
+                # LK dragged the base off the textureless clevis onto the tissue: treat it as lost.
+                kp.visible[b] = False
+                kp.uv[b] = np.nan
             if not kp.visible[b] and kp.last_seen[b] >= 0:
                 # Base lost by LK and NCC: carry it with the tool mask's motion while the mask is there.
                 c_then, c_now = centroids[kp.last_seen[b]][i], centroids[-1][i]
@@ -442,10 +475,16 @@ class TracksLk(FrameStage):
             cand = None
             if det is not None:
                 cand = assign_tips(det.tips_uv + off, pred)
+                if cfg.base_on_bar and det.bar_axis is not None:
+                    # Closed jaws are one bar along the jaw axis, which passes through the pivot: move the
+                    # base onto the bar's line (LK drifts across it when the tool rolls).
+                    base = kp.uv[b] = project_onto_line(
+                        base, det.bar_axis[0] + off, det.bar_axis[1], max_shift=0.5 * L
+                    )
             else:
                 # No branch sticks out of the body (closed jaws pointing at the camera, or buried in a
                 # grasped object): the tip is the tool's farthest pixel in a narrow cone along the jaw.
-                tip = _farthest_in_cone(sil & ~near_obj, base - off, ref, L)
+                tip = _farthest_in_cone(_connected_to(sil & ~near_obj, base - off, L), base - off, ref, L)
                 if tip is not None:
                     cand = np.stack([tip, tip]) + off
             if cand is None:
@@ -460,6 +499,13 @@ class TracksLk(FrameStage):
             rel = cand - base
             r = np.linalg.norm(rel, axis=1, keepdims=True)
             cand = base + rel * np.minimum(1.0, cfg.jaw_max_reach * L / np.maximum(r, 1e-9))
+            # Motion gate: a tip that jumps relative to the base (to the far end of a grasped needle, a body
+            # corner) is held at its previous offset, for at most jaw_gate_frames frames in a row.
+            rel, jaws.held[i] = gate_tips(
+                cand - base, jaws.tips_rel[i], int(jaws.held[i]), gate_px=cfg.jaw_gate_frac * L,
+                max_held=cfg.jaw_gate_frames,
+            )
+            cand = base + rel
             kp.uv[tips] = cand
             kp.visible[tips] = True
             mid = cand.mean(axis=0) - base
@@ -468,6 +514,51 @@ class TracksLk(FrameStage):
                 jaws.distal_dir[i] = mid / n_mid
             jaws.tips_rel[i] = cand - base
             self._jaw_detected += 1
+
+
+def gate_tips(
+    rel: np.ndarray, prev_rel: np.ndarray, held: int, *, gate_px: float, max_held: int
+) -> tuple[np.ndarray, int]:
+    """Motion gate on one tool's detected tips, offsets from the base (2, 2) pixels.
+
+    A detection whose tip moved more than ``gate_px`` from ``prev_rel`` is rejected and ``prev_rel`` kept,
+    unless the gate already held ``max_held`` consecutive frames (``held``). ``gate_px <= 0`` or a NaN
+    ``prev_rel`` accepts. Returns (offsets (2, 2), new ``held`` count).
+    """
+    if gate_px <= 0 or not np.all(np.isfinite(prev_rel)):
+        return rel, 0
+    jump = float(np.max(np.linalg.norm(rel - prev_rel, axis=1)))
+    if jump > gate_px and held < max_held:
+        return prev_rel.copy(), held + 1
+    return rel, 0
+
+
+def _on_tool(rgb: np.ndarray, mine: np.ndarray, others: np.ndarray, uv: np.ndarray, cfg: TracksLkConfig) -> bool:
+    """Whether a pixel within ``cfg.base_on_tool_px`` of ``uv`` is this tool's: its mask bit, or metal/dark
+    and not another tool's (the mask often misses the clevis and the shaft, tissue is saturated)."""
+    if cfg.base_on_tool_px < 0:
+        return True
+    h, w = mine.shape
+    r = cfg.base_on_tool_px
+    u, v = int(round(uv[0])), int(round(uv[1]))
+    sl = np.s_[max(v - r, 0):min(v + r + 1, h), max(u - r, 0):min(u + r + 1, w)]
+    if mine[sl].any():
+        return True
+    patch = np.ascontiguousarray(rgb[sl])
+    if patch.size == 0:
+        return False
+    hsv = cv2.cvtColor(patch, cv2.COLOR_RGB2HSV)
+    metal = (hsv[..., 1] <= cfg.jaw_grey_max_saturation) | (hsv[..., 2] < cfg.jaw_grey_min_value)
+    return bool((metal & ~others[sl]).any())
+
+
+def _connected_to(mask: np.ndarray, base: np.ndarray, length_px: float) -> np.ndarray:
+    """The pixels of ``mask`` connected to its pixels within a quarter jaw length of ``base``."""
+    _, labels = cv2.connectedComponents(mask.astype(np.uint8), connectivity=8)
+    seed = np.zeros(mask.shape, np.uint8)
+    cv2.circle(seed, (int(round(base[0])), int(round(base[1]))), max(2, int(0.25 * length_px)), 1, -1)
+    ids = np.unique(labels[(seed > 0) & mask])
+    return np.isin(labels, ids[ids > 0])
 
 
 def _away_from_body(mine: np.ndarray, base: np.ndarray, length_px: float) -> np.ndarray | None:
@@ -511,6 +602,7 @@ class _JawState:
         self.length_px = np.zeros(n)
         self.distal_dir = np.zeros((n, 2))
         self.tips_rel = np.zeros((n, 2, 2))
+        self.held = np.zeros(n, dtype=int)  # consecutive frames the motion gate held the tips
         for i in range(n):
             base, mid = tool_kp0[i, 2], tool_kp0[i, :2].mean(axis=0)
             d = mid - base

@@ -126,3 +126,78 @@ def test_point_on_ray_at_distance_known_answers():
     far = point_on_ray_at_distance(np.array([0.1, 0.0, 1.0]), center, 0.005, z_ref=0.1)
     np.testing.assert_allclose(np.linalg.norm(far - center), 0.005, rtol=1e-9)
     assert far[0] > 0.004
+
+
+def test_branch_cut_off_from_the_body_is_not_a_tip():
+    # Closed, foreshortened jaw (14 px) holding a needle that continues to 28 px; the object mask covers
+    # the needle's middle, so its far end is a separate piece: not a branch (it does not touch the body).
+    m = np.zeros((H, W), np.uint8)
+    cv2.circle(m, (int(BASE[0]), int(BASE[1])), 5, 1, -1)
+    cv2.rectangle(m, (int(BASE[0]), int(BASE[1]) - 6), (W - 1, int(BASE[1]) + 6), 1, -1)
+    cv2.line(m, (int(BASE[0]), int(BASE[1])), (int(BASE[0]) - 28, int(BASE[1])), 1, 3)
+    exclude = np.zeros((H, W), bool)
+    exclude[:, int(BASE[0]) - 19:int(BASE[0]) - 15] = True
+    from flowkit.geometry.jaws import JawDetectorParams
+
+    kw = {"length_px": L, "exclude": exclude}
+    near = detect_jaw_tips(m > 0, BASE, np.array([-1.0, 0.0]), **kw)
+    assert near is not None
+    assert np.all(np.abs(near.tips_uv[:, 0] - (BASE[0] - 15)) <= 1.5), near.tips_uv  # the end next to the cut
+    far = detect_jaw_tips(m > 0, BASE, np.array([-1.0, 0.0]), params=JawDetectorParams(attached_only=False), **kw)
+    assert far is not None and far.tips_uv[0, 0] < BASE[0] - 25  # without the rule the needle's end wins
+
+
+def test_motion_gate_holds_a_jumping_tip_for_a_few_frames_then_accepts():
+    from flowkit.etl.stages.tracks2d import gate_tips
+
+    prev = np.array([[-20.0, 2.0], [-20.0, -2.0]])
+    small = prev + np.array([[3.0, 0.0], [0.0, 3.0]])
+    rel, held = gate_tips(small, prev, 0, gate_px=12.0, max_held=2)
+    np.testing.assert_array_equal(rel, small)  # moved 3 px < 12: accepted
+    assert held == 0
+    jump = prev + np.array([[-25.0, 0.0], [0.0, 0.0]])  # one tip ran 25 px along a needle
+    held = 0
+    for expect_held in (1, 2):
+        rel, held = gate_tips(jump, prev, held, gate_px=12.0, max_held=2)
+        np.testing.assert_array_equal(rel, prev)
+        assert held == expect_held
+    rel, held = gate_tips(jump, prev, held, gate_px=12.0, max_held=2)  # third frame in a row: accept
+    np.testing.assert_array_equal(rel, jump)
+    assert held == 0
+    rel, _ = gate_tips(jump, np.full((2, 2), np.nan), 0, gate_px=12.0, max_held=2)
+    np.testing.assert_array_equal(rel, jump)  # no previous tips: nothing to gate against
+    rel, _ = gate_tips(jump, prev, 0, gate_px=0.0, max_held=2)
+    np.testing.assert_array_equal(rel, jump)  # disabled
+
+
+def test_base_on_tissue_is_not_on_the_tool():
+    from flowkit.etl.stages.tracks2d import _on_tool
+
+    rgb = np.zeros((H, W, 3), np.uint8)
+    rgb[:] = (200, 80, 90)  # saturated tissue
+    rgb[10:30, 10:30] = (150, 150, 150)  # grey metal the tool mask misses
+    mine = np.zeros((H, W), bool)
+    mine[10:30, 50:70] = True
+    others = np.zeros((H, W), bool)
+    cfg = TracksLkConfig()
+    assert _on_tool(rgb, mine, others, np.array([60.0, 20.0]), cfg)  # on its mask
+    assert _on_tool(rgb, mine, others, np.array([31.0, 20.0]), cfg)  # metal within 2 px
+    assert not _on_tool(rgb, mine, others, np.array([40.0, 45.0]), cfg)  # tissue
+    others[10:30, 10:30] = True
+    assert not _on_tool(rgb, mine, others, np.array([20.0, 20.0]), cfg)  # another tool's metal
+    assert _on_tool(rgb, mine, others, np.array([40.0, 45.0]), TracksLkConfig(base_on_tool_px=-1))
+
+
+def test_closed_bar_axis_and_projection_onto_it():
+    from flowkit.geometry.jaws import project_onto_line
+
+    mask, _ = _tool(0.0)  # one bar from the base to the left, along v = 36
+    det = detect_jaw_tips(mask, BASE, np.array([-1.0, 0.2]), length_px=L)
+    assert det is not None and not det.open and det.bar_axis is not None
+    p0, u = det.bar_axis
+    assert abs(u[0]) > 0.99 and abs(p0[1] - BASE[1]) < 0.5  # horizontal, through the pivot's row
+    drifted = BASE + np.array([1.0, -4.0])  # LK drifted 4 px across the jaw axis
+    np.testing.assert_allclose(project_onto_line(drifted, p0, u, max_shift=6.0), BASE + [1.0, 0.0], atol=0.5)
+    np.testing.assert_array_equal(project_onto_line(drifted, p0, u, max_shift=3.0), drifted)  # too far: kept
+    mask_open, _ = _tool(25.0)
+    assert detect_jaw_tips(mask_open, BASE, np.array([-1.0, 0.0]), length_px=L).bar_axis is None

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
+from flowkit.errors import ConfigError
 from flowkit.etl.prompts import ObjectPrompt, Prompts, ToolPrompt
 from flowkit.etl.stages.tools import ToolsStereo, ToolsStereoConfig, jaw_closure
 
@@ -125,3 +127,39 @@ def test_rigid_bar_constraint_puts_the_tips_one_jaw_length_from_the_base():
     np.testing.assert_allclose(p[:, 2], [0.105, 0.105, Z], atol=1e-6)
     np.testing.assert_allclose(np.linalg.norm(p[:2].mean(axis=0) - p[2]), L, rtol=1e-5)
     np.testing.assert_allclose(arrays["jaw_opening_m"][0, 0], 8 * 0.105 / K[0, 0], rtol=1e-5)
+
+
+def test_jaw_direction_away_takes_the_solution_behind_the_base():
+    """Tips' mask depth reads in front of the base (98 mm): ``mask_depth`` follows it onto the front solution
+    of the rigid-bar constraint, ``away`` (default) keeps the true one behind the base (105 mm)."""
+    prompts = Prompts(
+        object=ObjectPrompt(points=((10.0, 10.0),)),
+        tools=(ToolPrompt(name="psm1", jaw_tips=((40, 30), (48, 30)), jaw_base=(44, 20)),),
+    )
+    ctx = make_ctx(1, prompts=prompts)
+    kp = np.array([[[[40, 30], [48, 30], [44, 20]]]], np.float64)
+    inputs = _inputs(kp, np.ones((1, 1, 3), bool))
+    depth = np.full((1, H, W), 0.2, np.float32)
+    tool = np.zeros((1, H, W), np.uint8)
+    tool[0, 14:27, 38:51] = 1
+    depth[0, 14:27, 38:51] = Z
+    tool[0, 28:33, 38:51] = 1
+    depth[0, 28:33, 38:51] = 0.098
+    inputs["depth"] = {"depth_m": depth}
+    inputs["masks"] = {"tool_mask": tool}
+    K = ctx.rect.K_rect
+    ray = lambda u, v: np.linalg.solve(K, [u, v, 1.0])
+    base, mid = Z * ray(44, 20), 0.105 * ray(44, 30)
+    L = float(np.linalg.norm(mid - base))
+    r = ray(44, 30)  # |z r - base| = L: z^2 (r.r) - 2 z (r.base) + |base|^2 - L^2 = 0
+    z_front = min(np.roots([r @ r, -2 * r @ base, base @ base - L * L]))
+    assert z_front < Z - 1e-3
+    tip_z = {}
+    for direction in ("away", "mask_depth"):
+        cfg = ToolsStereoConfig(base_depth_offset_mm=0.0, jaw_length_mm=1000 * L, jaw_direction=direction)
+        arrays, _ = ToolsStereo(cfg).process(ctx, inputs)
+        tip_z[direction] = float(arrays["jaw_points_obj_m"][0, 0, 0, 2]) + Z
+    assert tip_z["away"] == pytest.approx(0.105, abs=1e-6)
+    assert tip_z["mask_depth"] == pytest.approx(z_front, abs=1e-6)
+    with pytest.raises(ConfigError, match="jaw_direction"):
+        ToolsStereoConfig(jaw_direction="towards")
