@@ -85,13 +85,16 @@ def _read_log(log: Path | None) -> list[dict]:
     return [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
 
 
-def success_rates(tasks, robots, seeds: int, log: Path | None, options: dict[str, float] | None = None) -> list[dict]:
-    """Run (or resume from ``log``) seeds 0..seeds-1 of every task and robot; returns all episode rows."""
+def success_rates(tasks, robots, seeds: int, log: Path | None, options: dict[str, float] | None = None,
+                  first_seed: int = 0) -> list[dict]:
+    """Run (or resume from ``log``) seeds first_seed..first_seed+seeds-1 of every task and robot; returns
+    their episode rows."""
     rows = _read_log(log)
     labels = {robot_label(r, options or {}): r for r in robots}
     done = {(r["task"], r["robot"], r["seed"]) for r in rows}
     # Seeds outermost: a run stopped early has about the same number of seeds for every task and robot.
-    for s in range(seeds):
+    chosen = range(first_seed, first_seed + seeds)
+    for s in chosen:
         for label, robot in labels.items():
             for task in tasks:
                 if (task, label, s) in done:
@@ -103,7 +106,7 @@ def success_rates(tasks, robots, seeds: int, log: Path | None, options: dict[str
                         f.write(json.dumps(row) + "\n")
                 print(f"{task:16s} {label:10s} seed {s:3d} {'ok ' if row['success'] else 'FAIL'} "
                       f"{row['wall_s']:6.1f} s  {row['reason'][:100]}", flush=True)
-    return [r for r in rows if r["task"] in tasks and r["robot"] in labels and r["seed"] < seeds]
+    return [r for r in rows if r["task"] in tasks and r["robot"] in labels and r["seed"] in chosen]
 
 
 def summarize_success(rows: list[dict]) -> dict:
@@ -245,6 +248,7 @@ def main() -> None:
     sub = ap.add_subparsers(dest="section", required=True)
     s = sub.add_parser("success", help="scripted-expert success per task and robot (+ soft-body stability)")
     s.add_argument("--seeds", type=int, default=50)
+    s.add_argument("--first-seed", type=int, default=0, help="seeds first-seed .. first-seed+seeds-1")
     s.add_argument("--tasks", nargs="*", default=None)
     s.add_argument("--robots", nargs="*", default=["dvrk", "lapsurgie"])
     s.add_argument("--log", type=Path, default=None, help="JSON lines, one per episode; resumes from it")
@@ -269,7 +273,8 @@ def main() -> None:
     args = ap.parse_args()
     if args.section == "success":
         options = {k: float(v) for k, v in (o.split("=", 1) for o in args.robot_option)}
-        rows = success_rates(args.tasks or available_tasks(), args.robots, args.seeds, args.log, options)
+        rows = success_rates(args.tasks or available_tasks(), args.robots, args.seeds, args.log, options,
+                             first_seed=args.first_seed)
         results = {"success": summarize_success(rows), "stability": summarize_stability(rows)}
     elif args.section == "throughput":
         res = [tuple(int(v) for v in r.split("x")) for r in args.resolutions]
