@@ -102,6 +102,12 @@ class ModelConfig(Config):
     keeps that many FPS-selected points of each cloud (faster cross-attention, see docs/model.md)."""
     euler_steps: int = 10
     """Default number of fixed Euler steps from tau = 0 to 1 at inference (Eq. 9)."""
+    motion_scale_m: float = 0.0
+    """0: each cloud's points enter the backbone with their positions only. > 0: every point of P_t also
+    carries its offset from its nearest neighbour in P_{t-1} (and every point of P_{t-1} the offset to
+    its nearest neighbour in P_t), divided by this scale (metres, about one frame's motion, e.g. 0.001).
+    Without it the model has to compare positions across the two token sets to see motion, and on
+    needle_pickup it did not (predictions changed by 0.03 mm when P_{t-1} was replaced by P_t)."""
 
     def __post_init__(self) -> None:
         c = type(self).__name__
@@ -129,6 +135,8 @@ class ModelConfig(Config):
         _check(self.query_knn >= 1, c, "query_knn", self.query_knn, "use k >= 1")
         _check(self.cloud_tokens >= 0, c, "cloud_tokens", self.cloud_tokens, "use 0 (all points) or > 0")
         _check(self.euler_steps >= 1, c, "euler_steps", self.euler_steps, "use at least one Euler step")
+        _check(self.motion_scale_m >= 0, c, "motion_scale_m", self.motion_scale_m,
+               "use 0 (no motion features) or a positive scale in metres, e.g. 0.001")
 
     def build(self):
         """The :class:`flowkit.model.generator.ContactFlowGenerator` this config describes."""

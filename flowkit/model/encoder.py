@@ -40,6 +40,23 @@ class Conditioning:
     tokens: Tensor
 
 
+def cloud_motion(cloud_prev: Tensor, cloud_now: Tensor, *, at_prev: bool = True) -> Tensor:
+    """Nearest-neighbour motion P_{t-1} -> P_t at each point of one cloud, metres, object frame.
+
+    Args:
+        cloud_prev, cloud_now: (B, N, 3) P_{t-1} and P_t (padding rows repeat real points, so they get
+            the motion of the point they repeat).
+        at_prev: True: for each p in P_{t-1}, NN_{P_t}(p) - p; False: for each p in P_t, p - NN_{P_{t-1}}(p).
+
+    Returns:
+        (B, N, 3) forward displacements; zero wherever the two clouds coincide (a static object).
+    """
+    src, dst = (cloud_prev, cloud_now) if at_prev else (cloud_now, cloud_prev)
+    nn_idx = torch.cdist(src, dst).argmin(dim=-1, keepdim=True)  # (B, N, 1)
+    offset = gather_points(dst, nn_idx)[:, :, 0] - src
+    return offset if at_prev else -offset
+
+
 class ObservationEncoder(nn.Module):
     """g_phi: previous and current object clouds plus queries -> :class:`Conditioning` (Eq. 5)."""
 
@@ -47,7 +64,9 @@ class ObservationEncoder(nn.Module):
         super().__init__()
         self.cfg = cfg
         c = cfg.width
-        self.backbone = PointNet2Backbone(cfg.sa_points, cfg.sa_radii, cfg.sa_samples, cfg.sa_mlp, c)
+        self.backbone = PointNet2Backbone(
+            cfg.sa_points, cfg.sa_radii, cfg.sa_samples, cfg.sa_mlp, c, point_features=3 if cfg.motion_scale_m > 0 else 0
+        )
         self.pos_scale = float(cfg.sa_radii[-1]) * 4.0
         self.pos_embed = nn.Sequential(nn.Linear(3, c), nn.GELU(), nn.Linear(c, c))
         # Token types: 0 = P_{t-1}, 1 = P_t, 2 = query. Lets attention tell the two frames apart (motion).
@@ -69,7 +88,11 @@ class ObservationEncoder(nn.Module):
         b, n = cloud_now.shape[:2]
         k = queries.shape[1]
         clouds = torch.cat([cloud_prev, cloud_now], dim=0)  # one backbone pass for both frames
-        xyzs, levels, first_idx = self.backbone.abstract(clouds)
+        motion = None
+        if self.cfg.motion_scale_m > 0:
+            motion = torch.cat([cloud_motion(cloud_prev, cloud_now), cloud_motion(cloud_prev, cloud_now, at_prev=False)])
+            motion = motion / self.cfg.motion_scale_m
+        xyzs, levels, first_idx = self.backbone.abstract(clouds, motion)
         i_near, w = knn_weights(queries, cloud_now, k=self.cfg.query_knn)  # (B, K, k) neighbours in P_t
 
         n_tok = self.cfg.cloud_tokens

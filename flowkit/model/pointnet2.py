@@ -164,9 +164,11 @@ class PointNet2Backbone(nn.Module):
         sa_samples: tuple[int, ...],
         sa_mlp: tuple[int, ...],
         width: int,
+        point_features: int = 0,
     ):
         super().__init__()
-        self.point_embed = SharedMLP([3, sa_mlp[0] // 2])
+        self.point_features = point_features
+        self.point_embed = SharedMLP([3 + point_features, sa_mlp[0] // 2])
         dims = [sa_mlp[0] // 2, *sa_mlp]
         self.sa = nn.ModuleList(
             SetAbstraction(p, r, s, dims[i], dims[i + 1])
@@ -178,10 +180,18 @@ class PointNet2Backbone(nn.Module):
             self.fp.append(FeaturePropagation(coarse, dims[i], width))
         self.scale = float(sa_radii[-1]) * 4.0
 
-    def abstract(self, xyz: Tensor) -> tuple[list[Tensor], list[Tensor], Tensor]:
+    def abstract(self, xyz: Tensor, point_feat: Tensor | None = None) -> tuple[list[Tensor], list[Tensor], Tensor]:
         """The set-abstraction pass: per-level positions and features (level 0 = the input points) and
-        the first level's FPS indices (B, M1)."""
-        feats = [self.point_embed(xyz / self.scale)]
+        the first level's FPS indices (B, M1).
+
+        ``point_feat`` (B, N, point_features) are extra per-point inputs (e.g. motion), required exactly
+        when the backbone was built with ``point_features > 0``.
+        """
+        if (point_feat is None) != (self.point_features == 0):
+            raise ValueError(f"backbone built with point_features={self.point_features}; "
+                             f"got point_feat {None if point_feat is None else tuple(point_feat.shape)}")
+        x = xyz / self.scale
+        feats = [self.point_embed(x if point_feat is None else torch.cat([x, point_feat], dim=-1))]
         xyzs = [xyz]
         first_idx: Tensor | None = None
         for sa in self.sa:
@@ -205,9 +215,10 @@ class PointNet2Backbone(nn.Module):
             x = fp(fine, xyzs[i + 1], x, skip)
         return x
 
-    def forward(self, xyz: Tensor) -> tuple[Tensor, Tensor]:
-        """xyz (B, N, 3) metres -> (features (B, N, width), first-level FPS indices (B, M1))."""
-        xyzs, feats, first_idx = self.abstract(xyz)
+    def forward(self, xyz: Tensor, point_feat: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """xyz (B, N, 3) metres (and the optional extra inputs of :meth:`abstract`) -> (features
+        (B, N, width), first-level FPS indices (B, M1))."""
+        xyzs, feats, first_idx = self.abstract(xyz, point_feat)
         return self.propagate(xyzs, feats), first_idx
 
 
