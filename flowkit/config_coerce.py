@@ -18,12 +18,36 @@ Every refusal raises :class:`flowkit.errors.ConfigError` naming ``where`` (e.g. 
 
 from __future__ import annotations
 
+import dataclasses
 import types
 import typing
 from collections.abc import Mapping
 from typing import Any
 
 from flowkit.errors import ConfigError
+
+
+def build_config(cls: type, values: Mapping[str, Any] | None, where: str) -> Any:
+    """``cls(**values)`` for a config dataclass, every value coerced to its field's annotated type.
+
+    Unknown fields, a non-mapping and values the dataclass refuses raise :class:`ConfigError` naming
+    ``where`` (e.g. ``pipelines/default.yaml: stages.disparity``). The body of every ``from_dict``.
+    """
+    if values is not None and not isinstance(values, Mapping):
+        raise ConfigError(f"{where}: expected a mapping of fields for {cls.__name__}, got {values!r}")
+    values = dict(values or {})
+    known = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(values) - known)
+    if unknown:
+        raise ConfigError(f"{where}: unknown field(s) {unknown} for {cls.__name__}; known fields: {sorted(known)}")
+    hints = typing.get_type_hints(cls)
+    coerced = {k: coerce_value(v, hints.get(k), f"{where}.{k}") for k, v in values.items()}
+    try:
+        return cls(**coerced)
+    except ConfigError:
+        raise
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"{where}: {exc}") from exc
 
 
 def coerce_value(value: Any, hint: Any, where: str) -> Any:

@@ -15,7 +15,6 @@ Two shapes of stage exist:
 from __future__ import annotations
 
 import dataclasses
-import typing
 from abc import ABC, abstractmethod
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
@@ -23,7 +22,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from flowkit.config_coerce import coerce_value
+from flowkit.config_coerce import build_config
 from flowkit.errors import ConfigError
 
 Arrays = dict[str, np.ndarray]
@@ -55,23 +54,7 @@ class StageConfig:
 
         ``where`` names the source for the message, e.g. ``pipelines/default.yaml: stages.disparity``.
         """
-        values = dict(values or {})
-        known = {f.name: f for f in dataclasses.fields(cls)}
-        unknown = sorted(set(values) - set(known))
-        if unknown:
-            raise ConfigError(
-                f"{where}: unknown field(s) {unknown} for {cls.__name__}; known fields: {sorted(known)}"
-            )
-        hints = typing.get_type_hints(cls)
-        coerced: dict[str, Any] = {}
-        for name, value in values.items():
-            coerced[name] = coerce_value(value, hints.get(name), f"{where}.{name}")
-        try:
-            return cls(**coerced)
-        except ConfigError:
-            raise
-        except (TypeError, ValueError) as exc:
-            raise ConfigError(f"{where}: {exc}") from exc
+        return build_config(cls, values, where)
 
     def replace(self, **changes: Any) -> StageConfig:
         """A copy with ``changes`` applied (validated again)."""

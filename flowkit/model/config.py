@@ -8,12 +8,11 @@ keyword-only dataclasses validated in ``__post_init__``, convertible to and from
 from __future__ import annotations
 
 import dataclasses
-import typing
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any, Self
 
-from flowkit.config_coerce import coerce_value
+from flowkit.config_coerce import build_config
 from flowkit.errors import ConfigError
 
 
@@ -31,23 +30,7 @@ class Config:
 
         ``where`` names the source in messages, e.g. ``pipelines/train/cpu_small.yaml: model``.
         """
-        if values is not None and not isinstance(values, Mapping):
-            raise ConfigError(f"{where}: expected a mapping of fields for {cls.__name__}, got {values!r}")
-        values = dict(values or {})
-        known = {f.name: f for f in dataclasses.fields(cls)}
-        unknown = sorted(set(values) - set(known))
-        if unknown:
-            raise ConfigError(
-                f"{where}: unknown field(s) {unknown} for {cls.__name__}; known fields: {sorted(known)}"
-            )
-        hints = typing.get_type_hints(cls)
-        coerced = {k: coerce_value(v, hints.get(k), f"{where}.{k}") for k, v in values.items()}
-        try:
-            return cls(**coerced)
-        except ConfigError:
-            raise
-        except (TypeError, ValueError) as exc:
-            raise ConfigError(f"{where}: {exc}") from exc
+        return build_config(cls, values, where)
 
     def replace(self, **changes: Any) -> Self:
         """A copy with ``changes`` applied (validated again)."""
