@@ -100,38 +100,10 @@ def test_tool_mask_depth_pools_the_tools_pixels_and_tips_share_depth():
     assert not np.isfinite(point["jaw_points_obj_m"][0, 0, 0]).any()  # the tip's own pixel has no depth
 
 
-def test_rigid_bar_constraint_puts_the_tips_one_jaw_length_from_the_base():
-    """The tips' mask depth is off (0.11 m); the jaw-length constraint recovers the true 0.105 m."""
-    prompts = Prompts(
-        object=ObjectPrompt(points=((10.0, 10.0),)),
-        tools=(ToolPrompt(name="psm1", jaw_tips=((40, 30), (48, 30)), jaw_base=(44, 20)),),
-    )
-    ctx = make_ctx(1, prompts=prompts)
-    kp = np.array([[[[40, 30], [48, 30], [44, 20]]]], np.float64)
-    inputs = _inputs(kp, np.ones((1, 1, 3), bool))
-    depth = np.full((1, H, W), 0.2, np.float32)
-    tool = np.zeros((1, H, W), np.uint8)
-    tool[0, 14:27, 38:51] = 1
-    depth[0, 14:27, 38:51] = Z  # base at 100 mm
-    tool[0, 28:33, 38:51] = 1
-    depth[0, 28:33, 38:51] = 0.11  # the tips' pixels read 110 mm
-    inputs["depth"] = {"depth_m": depth}
-    inputs["masks"] = {"tool_mask": tool}
-    K = ctx.rect.K_rect
-    ray = lambda u, v: np.linalg.solve(K, [u, v, 1.0])  # noqa: E731
-    base, mid = Z * ray(44, 20), 0.105 * ray(44, 30)
-    L = float(np.linalg.norm(mid - base))
-    cfg = ToolsStereoConfig(base_depth_offset_mm=0.0, jaw_length_mm=1000 * L)
-    arrays, _ = ToolsStereo(cfg).process(ctx, inputs)
-    p = arrays["jaw_points_obj_m"][0, 0].astype(np.float64) + np.array([0.0, 0.0, Z])
-    np.testing.assert_allclose(p[:, 2], [0.105, 0.105, Z], atol=1e-6)
-    np.testing.assert_allclose(np.linalg.norm(p[:2].mean(axis=0) - p[2]), L, rtol=1e-5)
-    np.testing.assert_allclose(arrays["jaw_opening_m"][0, 0], 8 * 0.105 / K[0, 0], rtol=1e-5)
-
-
-def test_jaw_direction_away_takes_the_solution_behind_the_base():
-    """Tips' mask depth reads in front of the base (98 mm): ``mask_depth`` follows it onto the front solution
-    of the rigid-bar constraint, ``away`` (default) keeps the true one behind the base (105 mm)."""
+def _rigid_bar_scene(tips_depth_m: float):
+    """One tool: base pixel (44, 20) on a mask patch at depth Z, tips (40|48, 30) on a patch reading
+    ``tips_depth_m``; the true tips' midpoint lies at 0.105 m on its ray. Returns (ctx, inputs, ray, base, L):
+    ``ray(u, v)`` the unit-depth ray, ``base`` the base's 3D point, ``L`` the true base-to-tips distance."""
     prompts = Prompts(
         object=ObjectPrompt(points=((10.0, 10.0),)),
         tools=(ToolPrompt(name="psm1", jaw_tips=((40, 30), (48, 30)), jaw_base=(44, 20)),),
@@ -144,13 +116,34 @@ def test_jaw_direction_away_takes_the_solution_behind_the_base():
     tool[0, 14:27, 38:51] = 1
     depth[0, 14:27, 38:51] = Z
     tool[0, 28:33, 38:51] = 1
-    depth[0, 28:33, 38:51] = 0.098
+    depth[0, 28:33, 38:51] = tips_depth_m
     inputs["depth"] = {"depth_m": depth}
     inputs["masks"] = {"tool_mask": tool}
     K = ctx.rect.K_rect
-    ray = lambda u, v: np.linalg.solve(K, [u, v, 1.0])
+
+    def ray(u, v):
+        return np.linalg.solve(K, [u, v, 1.0])
+
     base, mid = Z * ray(44, 20), 0.105 * ray(44, 30)
-    L = float(np.linalg.norm(mid - base))
+    return ctx, inputs, ray, base, float(np.linalg.norm(mid - base))
+
+
+def test_rigid_bar_constraint_puts_the_tips_one_jaw_length_from_the_base():
+    """The tips' mask depth is off (0.11 m); the jaw-length constraint recovers the true 0.105 m."""
+    ctx, inputs, _, _, L = _rigid_bar_scene(0.11)  # base at 100 mm, the tips' pixels read 110 mm
+    K = ctx.rect.K_rect
+    cfg = ToolsStereoConfig(base_depth_offset_mm=0.0, jaw_length_mm=1000 * L)
+    arrays, _ = ToolsStereo(cfg).process(ctx, inputs)
+    p = arrays["jaw_points_obj_m"][0, 0].astype(np.float64) + np.array([0.0, 0.0, Z])
+    np.testing.assert_allclose(p[:, 2], [0.105, 0.105, Z], atol=1e-6)
+    np.testing.assert_allclose(np.linalg.norm(p[:2].mean(axis=0) - p[2]), L, rtol=1e-5)
+    np.testing.assert_allclose(arrays["jaw_opening_m"][0, 0], 8 * 0.105 / K[0, 0], rtol=1e-5)
+
+
+def test_jaw_direction_away_takes_the_solution_behind_the_base():
+    """Tips' mask depth reads in front of the base (98 mm): ``mask_depth`` follows it onto the front solution
+    of the rigid-bar constraint, ``away`` (default) keeps the true one behind the base (105 mm)."""
+    ctx, inputs, ray, base, L = _rigid_bar_scene(0.098)
     r = ray(44, 30)  # |z r - base| = L: z^2 (r.r) - 2 z (r.base) + |base|^2 - L^2 = 0
     z_front = min(np.roots([r @ r, -2 * r @ base, base @ base - L * L]))
     assert z_front < Z - 1e-3
