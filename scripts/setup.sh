@@ -28,12 +28,36 @@ if [ ! -x "$VENV/bin/python" ]; then
   echo "creating $VENV"
   "$PY" -m venv "$VENV"
 fi
-"$VENV/bin/python" -m pip install -q --upgrade pip >/dev/null 2>&1 || true
+
+# The CUDA build of torch that lerobot 0.4.4 resolves to is several GB from PyPI; a dropped connection must
+# not fail the install. pip resumes a partial download itself (--resume-retries, pip >= 25.1) and keeps
+# finished wheels in its cache, so each retry only fetches what is still missing.
+PIP_ATTEMPTS="${PIP_ATTEMPTS:-5}"
+pip_install() {
+  local attempt=1 resume=()
+  if "$VENV/bin/python" -m pip install --help 2>/dev/null | grep -q -- '--resume-retries'; then
+    resume=(--resume-retries 20)
+  fi
+  while true; do
+    if "$VENV/bin/python" -m pip install -q --progress-bar off ${resume[@]+"${resume[@]}"} "$@"; then
+      return 0
+    fi
+    if [ "$attempt" -ge "$PIP_ATTEMPTS" ]; then
+      echo "pip install $* failed $attempt times; check the network or the package index and re-run make" >&2
+      return 1
+    fi
+    echo "pip install $* failed (attempt $attempt of $PIP_ATTEMPTS); retrying in $((attempt * 20)) s" >&2
+    sleep $((attempt * 20))
+    attempt=$((attempt + 1))
+  done
+}
+
+pip_install --upgrade pip || echo "could not upgrade pip; going on with $("$VENV/bin/python" -m pip --version)" >&2
 # lerobot 0.4.4 (Python 3.11) needs torch < 2.11; pin a release that is known to resolve and run on the CPU.
 if ! "$VENV/bin/python" -c 'import torch, torchvision' >/dev/null 2>&1; then
-  "$VENV/bin/python" -m pip install -q 'torch==2.9.1' 'torchvision==0.24.1'
+  pip_install 'torch==2.9.1' 'torchvision==0.24.1'
 fi
-"$VENV/bin/python" -m pip install -q -e '.[dev]'
+pip_install -e '.[dev]'
 "$VENV/bin/python" -c 'import flowkit, lerobot, open3d, cv2, pybullet, rerun, mcap_ros2' \
   || { echo "flowkit's dependencies did not import; see the messages above" >&2; exit 1; }
 touch "$VENV/.flowkit-installed"
