@@ -17,11 +17,11 @@ def register(app: typer.Typer, friendly) -> None:
         no_decode: bool = typer.Option(False, "--no-decode", help="Skip decoding the videos."),
     ) -> None:
         """Check a dataset against schemas/dataset.schema.json and load it with LeRobotDataset."""
-        from rich.console import Console
+        from flowkit.cli.console import cli_console
 
         from flowkit.dataset.validate import validate as run_validate
 
         report = run_validate(path, decode_videos=not no_decode)
-        Console().print(report.render(), highlight=False)
+        cli_console().print(report.render(), highlight=False)
         if not report.ok:
             raise typer.Exit(1)

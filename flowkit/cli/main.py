@@ -14,14 +14,14 @@ from pathlib import Path
 from typing import Optional
 
 import typer
-from rich.console import Console
 
+from flowkit.cli.console import cli_console
 from flowkit.errors import FlowkitError
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help=__doc__.splitlines()[0] if __doc__ else None,
                   pretty_exceptions_enable=False)
-console = Console(stderr=True)
-out_console = Console()
+console = cli_console(stderr=True)
+out_console = cli_console()
 
 
 def _friendly(fn):

@@ -36,7 +36,7 @@ def register(app: typer.Typer, friendly) -> None:
         expert_mode: str = typer.Option("success", help="Scripted expert behaviour (success or a failure mode)."),
     ) -> None:
         """Record scripted-expert stereo demonstrations with ground truth in gt/."""
-        from rich.console import Console
+        from flowkit.cli.console import cli_console
         from rich.table import Table
 
         from flowkit.sim.record import RecordConfig, record
@@ -51,9 +51,9 @@ def register(app: typer.Typer, friendly) -> None:
         for r in results:
             table.add_row(r.path.name, str(r.num_frames), "[green]yes" if r.success else "[red]no", r.reason,
                           f"{r.wall_s:.1f}")
-        Console().print(table)
+        cli_console().print(table)
         ok = sum(r.success for r in results)
-        Console().print(f"{ok}/{len(results)} successful demonstrations in {out} (failures are kept with their outcome)")
+        cli_console().print(f"{ok}/{len(results)} successful demonstrations in {out} (failures are kept with their outcome)")
 
     @sim.command("view")
     @friendly
@@ -65,10 +65,10 @@ def register(app: typer.Typer, friendly) -> None:
         save: Optional[Path] = typer.Option(None, "--save", help="Write an .rrd instead of spawning a viewer."),
     ) -> None:
         """Show a task scene (frame 0: stereo images, depth, masks, prompts) in rerun."""
-        from rich.console import Console
+        from flowkit.cli.console import cli_console
 
         from flowkit.viz.sim import view_scene
 
         rrd = view_scene(task, robot, seed=seed, viewpoint=viewpoint, save=save)
         if rrd is not None:
-            Console().print(f"rerun recording: {rrd}  (open with: rerun {rrd})")
+            cli_console().print(f"rerun recording: {rrd}  (open with: rerun {rrd})")

@@ -26,7 +26,7 @@ def register(app: typer.Typer, friendly) -> None:
         rerun: bool = typer.Option(False, "--rerun", help="Log training scalars to rerun."),
     ) -> None:
         """Train the flow-matching contact-flow generator (PointNet++ encoder, DiT velocity field)."""
-        from rich.console import Console
+        from flowkit.cli.console import cli_console
 
         from flowkit.train.config import load_preset
         from flowkit.train.trainer import train as run_train
@@ -44,7 +44,7 @@ def register(app: typer.Typer, friendly) -> None:
         result = run_train(cfg)
         if int(os.environ.get("RANK", "0")) != 0:  # under torchrun only rank 0 reports
             return
-        c = Console()
+        c = cli_console()
         c.print(f"run: {result.run_dir}  step {result.step}  final loss {result.final_loss:.4f}")
         if result.val_metrics:
             c.print(validation_table(result.val_metrics))
