@@ -61,6 +61,8 @@ def extract(
     rerun: bool = typer.Option(False, "--rerun", help="Stream every stage to a rerun viewer."),
     save: Optional[Path] = typer.Option(None, "--save", help="Save a rerun recording (.rrd) of every stage."),
     no_dataset: bool = typer.Option(False, "--no-dataset", help="Only fill the stage cache."),
+    overlap_write: bool = typer.Option(True, "--overlap-write/--no-overlap-write",
+                                       help="Write finished episodes into the dataset while the next ones extract."),
     verify: str = typer.Option("full", help="Cache verification: full (sha256) or size."),
 ) -> None:
     """Extract contact flow from stereo recordings into a LeRobot dataset (every stage cached, resumable)."""
@@ -72,7 +74,8 @@ def extract(
                           threads=threads, frame_memory_mb=frame_memory_mb,
                           calibration=calibration, left_topic=left_topic, right_topic=right_topic,
                           stamp_tolerance_s=stamp_tolerance, rerun_save=save, rerun_spawn=rerun,
-                          write_dataset=not no_dataset, task=task, verify=verify)
+                          write_dataset=not no_dataset, overlap_write=overlap_write,
+                          task=task, verify=verify)
     progress = RichExtractProgress(console)
     t0 = time.perf_counter()
     try:
@@ -92,7 +95,12 @@ def extract(
         line = f"dataset: {report.out}"
         if ds.frames_written:
             line += (f"  ({len(ds.written)} episode(s), {ds.frames_written} frames written in {ds.seconds:.1f} s, "
-                     f"{ds.frames_per_s:.1f} frames/s, {100 * ds.seconds / max(wall_s, 1e-9):.0f} % of this run)")
+                     f"{ds.frames_per_s:.1f} frames/s")
+            if report.dataset_tail_s < ds.seconds - 0.05:  # overlapped with the extraction
+                line += (f", beside the extraction; writing added {report.dataset_tail_s:.1f} s after the last "
+                         f"episode, {100 * report.dataset_tail_s / max(wall_s, 1e-9):.0f} % of this run)")
+            else:
+                line += f", {100 * ds.seconds / max(wall_s, 1e-9):.0f} % of this run)"
         elif ds.skipped:
             line += f"  (nothing new: {len(ds.skipped)} episode(s) already in it)"
         out_console.print(line)

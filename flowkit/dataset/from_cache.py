@@ -6,7 +6,9 @@ skipped without touching their cache entries, so a re-run on a grown input folde
 
 from __future__ import annotations
 
+import itertools
 import json
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
@@ -91,21 +93,30 @@ def cached_episode_arrays(cache_dir: Path, episode: str, *, spec, task: str, hor
 
 def write_dataset_from_cache(report, pipeline, opts, specs) -> WriteResult | None:
     """Write every successfully extracted episode of ``report`` into the LeRobot dataset at ``opts.out``."""
+    return write_dataset_from_results(report.episodes, report.cache_dir, pipeline, opts, specs)
+
+
+def write_dataset_from_results(results: Iterable[Any], cache_dir: Path, pipeline, opts, specs) -> WriteResult | None:
+    """Write the successful episodes among ``results`` (runner ``EpisodeResult`` objects, in the order the
+    dataset gets them) into the LeRobot dataset at ``opts.out``, reading each one's arrays from the stage
+    cache at ``cache_dir``. ``results`` may be a generator that yields episodes as they finish extracting
+    (the runner's overlapped writing); it is consumed lazily. None when no result was successful.
+    """
     cfg, horizon = writer_config(pipeline.dataset)
-    ok = {e.episode for e in report.episodes if e.ok}
     by_name = {s.name: s for s in specs}
     resolved = pipeline.resolved()
 
     def source(name: str) -> LazyEpisode:
         spec = by_name[name]
-        info = json.loads((Path(report.cache_dir) / "episodes" / name / "episode.json").read_text())
+        info = json.loads((Path(cache_dir) / "episodes" / name / "episode.json").read_text())
         task = _task_string(info.get("meta", {}), name, Path(spec.path), opts.task)
         return LazyEpisode(name=name, loader=lambda: cached_episode_arrays(
-            report.cache_dir, name, spec=spec, task=task, horizon=horizon, pipeline_resolved=resolved,
+            cache_dir, name, spec=spec, task=task, horizon=horizon, pipeline_resolved=resolved,
             include_actions=cfg.include_actions))
 
-    episodes = [source(s.name) for s in specs if s.name in ok]
-    if not episodes:
+    sources = (source(r.episode) for r in results if r.ok)
+    first = next(sources, None)
+    if first is None:
         return None
     repo_id = f"flowkit/{Path(opts.out).absolute().name}"
-    return write_dataset(Path(opts.out), repo_id, episodes, cfg)
+    return write_dataset(Path(opts.out), repo_id, itertools.chain([first], sources), cfg)

@@ -11,6 +11,8 @@ import hashlib
 import json
 import multiprocessing as mp
 import os
+import queue
+import threading
 import time
 import traceback
 from collections.abc import Callable, Iterator
@@ -76,6 +78,10 @@ class ExtractOptions:
     """Stream to a rerun viewer (spawned) while running."""
     write_dataset: bool = True
     """Write the LeRobot dataset into ``out`` when the pipeline has the stages it needs."""
+    overlap_write: bool = True
+    """With several episodes, write each finished one into the dataset (in a thread of this process)
+    while the next ones extract in worker processes, instead of writing them all after the last one.
+    The dataset is the same either way (episodes in input order)."""
     task: str | None = None
     """Task string for every episode (default: meta.json of the recording, else the folder name)."""
 
@@ -140,6 +146,9 @@ class ExtractReport:
     out: Path
     pipeline: dict[str, Any]
     dataset: Any = None
+    dataset_tail_s: float = 0.0
+    """Seconds the dataset writer still ran after the last episode was extracted (all of its time when
+    writing is not overlapped): what writing added to the run's wall time."""
     rerun_path: Path | None = None
 
     @property
@@ -508,7 +517,9 @@ def extract(opts: ExtractOptions, *, progress: Any = None) -> ExtractReport:
         if progress is not None:
             progress.start([s.name for s in specs], pipeline.stage_names[: (pipeline.index(opts.until) + 1)
                                                                          if opts.until else None])
-        if opts.workers == 1 or len(specs) == 1:
+        write = opts.write_dataset and _pipeline_makes_dataset(pipeline, opts)
+        writer = _OverlappedWriter(pipeline, opts, specs, cache_dir) if write and opts.overlap_write and len(specs) > 1 else None
+        if writer is None and (opts.workers == 1 or len(specs) == 1):
             _worker_init(opts.threads or os.cpu_count() or 1)
             for spec in specs:
                 cb = (lambda ep, st, d, n: progress.update(ep, st, d, n)) if progress is not None else None
@@ -517,16 +528,28 @@ def extract(opts: ExtractOptions, *, progress: Any = None) -> ExtractReport:
                 if progress is not None:
                     progress.episode_done(res)
         else:
-            results = _extract_parallel(specs, pipeline, opts, progress)
+            if writer is not None:
+                writer.start()
+            try:
+                results = _extract_parallel(specs, pipeline, opts, progress,
+                                            on_result=writer.episode_done if writer is not None else None)
+            except BaseException:
+                if writer is not None:
+                    writer.abandon()
+                raise
         report = ExtractReport(episodes=results, cache_dir=cache_dir, out=out, pipeline=resolved)
         if opts.rerun_save is not None or opts.rerun_spawn:
             from flowkit.viz.cache import log_extraction
 
             report.rerun_path = log_extraction(report, save=opts.rerun_save, spawn=opts.rerun_spawn)
-        if opts.write_dataset and _pipeline_makes_dataset(pipeline, opts):
+        t_tail = time.perf_counter()
+        if writer is not None:
+            report.dataset = writer.finish()
+        elif write:
             from flowkit.dataset.from_cache import write_dataset_from_cache
 
             report.dataset = write_dataset_from_cache(report, pipeline, opts, specs)
+        report.dataset_tail_s = time.perf_counter() - t_tail if write else 0.0
     return report
 
 
@@ -543,7 +566,65 @@ def _pipeline_makes_dataset(pipeline: Pipeline, opts: ExtractOptions) -> bool:
     return True
 
 
-def _extract_parallel(specs, pipeline: Pipeline, opts: ExtractOptions, progress) -> list[EpisodeResult]:
+class _OverlappedWriter:
+    """Writes finished episodes into the LeRobot dataset from a thread while later ones extract.
+
+    Episodes reach the writer in input order (a result that finishes early waits for the ones before it),
+    so the dataset equals the one written after the last episode. The writer reads each episode's arrays
+    from the stage cache, which its worker process completed before reporting. An error in the writer is
+    raised by :meth:`finish`, after the extraction itself has ended.
+    """
+
+    def __init__(self, pipeline: Pipeline, opts: ExtractOptions, specs, cache_dir: Path):
+        self._args = (cache_dir, pipeline, opts, specs)
+        self._order = [s.name for s in specs]
+        self._finished: dict[str, EpisodeResult] = {}
+        self._next = 0
+        self._queue: queue.Queue = queue.Queue()
+        self._result: Any = None
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._run, name="flowkit-dataset-writer", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def episode_done(self, res: EpisodeResult) -> None:
+        """Hand over one finished episode (any order; called from the main thread)."""
+        self._finished[res.episode] = res
+        while self._next < len(self._order) and self._order[self._next] in self._finished:
+            self._queue.put(self._finished.pop(self._order[self._next]))
+            self._next += 1
+
+    def _results(self) -> Iterator[EpisodeResult]:
+        while (res := self._queue.get()) is not None:
+            yield res
+
+    def _run(self) -> None:
+        from flowkit.dataset.from_cache import write_dataset_from_results
+
+        try:
+            self._result = write_dataset_from_results(self._results(), *self._args)
+        except BaseException as exc:  # re-raised in finish()
+            self._error = exc
+            while self._queue.get() is not None:  # let the extraction go on; its results are cached
+                pass
+
+    def finish(self) -> Any:
+        """Wait for the writer; its :class:`~flowkit.dataset.WriteResult` (None: nothing to write)."""
+        self._queue.put(None)
+        self._thread.join()
+        if self._error is not None:
+            raise self._error
+        return self._result
+
+    def abandon(self) -> None:
+        """The extraction failed: stop the writer after what it has (its commits stay loadable)."""
+        self._queue.put(None)
+        self._thread.join()
+
+
+def _extract_parallel(specs, pipeline: Pipeline, opts: ExtractOptions, progress,
+                      on_result: Callable[[EpisodeResult], None] | None = None) -> list[EpisodeResult]:
     ctx = mp.get_context("spawn")
     threads = opts.threads or max(1, (os.cpu_count() or 1) // opts.workers)
     raw = {"raw": _pipeline_raw(pipeline), "source": pipeline.source}
@@ -571,6 +652,8 @@ def _extract_parallel(specs, pipeline: Pipeline, opts: ExtractOptions, progress)
                     results.append(res)
                     if progress is not None:
                         progress.episode_done(res)
+                    if on_result is not None:
+                        on_result(res)
                 if pending:
                     time.sleep(0.05)
     order = {s.name: i for i, s in enumerate(specs)}
