@@ -49,6 +49,9 @@ def register(app: typer.Typer, friendly) -> None:
         if result.val_metrics:
             c.print(validation_table(result.val_metrics))
         c.print(f"checkpoint: {result.checkpoint}  (metrics per evaluation: {result.run_dir / 'metrics.csv'})")
+        if result.best is not None:
+            c.print(f"best validation {result.best['metric']} {result.best['value']:.3f} at step {result.best['step']}: "
+                    f"{result.run_dir / 'checkpoints' / 'best'}")
 
 
 # (model metric, the trivial baseline it must beat, what that baseline predicts); F1 higher is better,

@@ -8,6 +8,8 @@ it holds ``training_state.pt`` (step, optimizer, scheduler, torch RNG) for an ex
 
 from __future__ import annotations
 
+import json
+import math
 import os
 import shutil
 from pathlib import Path
@@ -20,6 +22,9 @@ from flowkit.model.checkpoint import CHECKPOINTS_DIR, EMA_FILE, LATEST_FILE, MOD
 from flowkit.model.generator import ContactFlowGenerator
 
 STATE_FILE = "training_state.pt"
+BEST_DIR = "best"  # checkpoints/best/: EMA model files of the best validation so far (no training state)
+BEST_INFO = "best.json"
+HIGHER_IS_BETTER = frozenset({"contact_f1"})
 
 
 def step_dir_name(step: int) -> str:
@@ -72,6 +77,42 @@ def save_checkpoint(
         for old in steps[:-keep]:
             if old != final:
                 shutil.rmtree(old, ignore_errors=True)
+    return final
+
+
+def best_checkpoint_info(run_dir: Path) -> dict | None:
+    """``checkpoints/best/best.json`` (``step``, ``metric``, ``value``), or None when there is no best yet."""
+    info = Path(run_dir) / CHECKPOINTS_DIR / BEST_DIR / BEST_INFO
+    if not info.is_file():
+        return None
+    return json.loads(info.read_text())
+
+
+def is_better(metric: str, value: float, best: float | None) -> bool:
+    """Whether validation ``metric`` = ``value`` beats ``best`` (None: nothing yet; NaN never wins)."""
+    if not math.isfinite(value):
+        return False
+    if best is None or not math.isfinite(best):
+        return True
+    return value > best if metric in HIGHER_IS_BETTER else value < best
+
+
+def save_best(run_dir: Path, step: int, *, metric: str, value: float, ema: ContactFlowGenerator,
+              config_yaml: str) -> Path:
+    """Write the EMA weights of ``step`` as ``checkpoints/best/`` (a folder :func:`flowkit.model.Predictor.
+    from_checkpoint` loads) with ``best.json``; written under a temporary name, then swapped in."""
+    ckdir = Path(run_dir) / CHECKPOINTS_DIR
+    ckdir.mkdir(parents=True, exist_ok=True)
+    final, tmp, old = ckdir / BEST_DIR, ckdir / f".tmp_{BEST_DIR}", ckdir / f".old_{BEST_DIR}"
+    for p in (tmp, old):
+        if p.exists():
+            shutil.rmtree(p)
+    write_model_files(tmp, ema, ema=ema, config_yaml=config_yaml)
+    (tmp / BEST_INFO).write_text(json.dumps({"step": step, "metric": metric, "value": value}) + "\n")
+    if final.exists():
+        os.replace(final, old)
+    os.replace(tmp, final)
+    shutil.rmtree(old, ignore_errors=True)
     return final
 
 

@@ -16,6 +16,8 @@ import yaml
 from flowkit.errors import ConfigError
 from flowkit.model.config import Config, ModelConfig, _check
 
+BEST_METRICS = frozenset({"", "ade_mm", "fde_mm", "grasp_error_median_mm", "grasp_error_mm", "val_loss", "contact_f1"})
+
 PRESETS_DIR = Path(__file__).resolve().parents[2] / "pipelines" / "train"
 
 
@@ -146,6 +148,10 @@ class TrainConfig(Config):
     """Write a checkpoint every this many steps and at the end."""
     keep_checkpoints: int = 3
     """Keep the newest this many step folders (0 keeps all)."""
+    best_metric: str = "ade_mm"
+    """Validation metric that selects ``checkpoints/best/`` (EMA weights of the best evaluation so far):
+    ``ade_mm``, ``fde_mm``, ``grasp_error_median_mm``, ``grasp_error_mm``, ``val_loss`` (lower is better) or
+    ``contact_f1`` (higher); empty keeps no best checkpoint."""
     log_every: int = 10
     """Append the training loss to metrics.csv every this many steps."""
     eval_euler_steps: int = 10
@@ -180,6 +186,8 @@ class TrainConfig(Config):
                   "eval_samples"):
             _check(getattr(self, f) >= 1, c, f, getattr(self, f), "use a positive integer")
         _check(self.keep_checkpoints >= 0, c, "keep_checkpoints", self.keep_checkpoints, "use >= 0 (0 keeps all)")
+        _check(self.best_metric in BEST_METRICS, c, "best_metric", self.best_metric,
+               f"use one of {sorted(BEST_METRICS)}")
         _check(self.num_threads >= 0, c, "num_threads", self.num_threads, "use >= 0")
         _check(self.stop_after_steps >= 0, c, "stop_after_steps", self.stop_after_steps, "use >= 0 (0: run to steps)")
         _check(

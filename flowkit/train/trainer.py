@@ -26,7 +26,15 @@ from flowkit.model.checkpoint import NORMALIZATION_FILE
 from flowkit.model.generator import ContactFlowGenerator
 from flowkit.model.normalization import Normalization
 from flowkit.train.augment import mask_patches, random_rotations, rotate_batch
-from flowkit.train.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint, write_text_atomic
+from flowkit.train.checkpoint import (
+    best_checkpoint_info,
+    is_better,
+    latest_checkpoint,
+    load_checkpoint,
+    save_best,
+    save_checkpoint,
+    write_text_atomic,
+)
 from flowkit.train.config import TrainConfig
 from flowkit.train.data import Batch, FrameTable, Split, load_frame_table, split_episodes
 from flowkit.train.distributed import DistInfo, barrier, cleanup, init_distributed
@@ -57,6 +65,8 @@ class TrainResult:
     """Metrics of the final validation (empty without a validation split)."""
     losses: list[tuple[int, float]] = field(default_factory=list)
     """(step, training loss) of every step run in this process."""
+    best: dict | None = None
+    """``checkpoints/best/best.json`` (step, metric, value) when the run keeps a best checkpoint."""
 
 
 def step_seed(seed: int, step: int, rank: int = 0, stream: int = 0) -> int:
@@ -263,7 +273,7 @@ VAL_SCALARS: tuple[str, ...] = ("val_loss", *METRIC_NAMES, *SAMPLE_METRIC_NAMES,
 
 
 def _log_eval_checkpoint(done, window, n_window, t_window, cfg, ema, table, val_rows, device, scheduler,
-                         metrics_csv, rr_log) -> dict[str, float] | None:
+                         metrics_csv, rr_log, run_dir, config_yaml) -> dict[str, float] | None:
     """Rank-0 bookkeeping after step ``done``: metrics.csv/rerun rows and validation; returns val metrics."""
     row: dict[str, float] = {}
     val = None
@@ -273,6 +283,12 @@ def _log_eval_checkpoint(done, window, n_window, t_window, cfg, ema, table, val_
     if len(val_rows) and (done % cfg.eval_every == 0 or done == cfg.steps):
         val = evaluate(ema, table, val_rows, cfg, device)
         row.update(val)
+        if cfg.best_metric and cfg.best_metric in val:
+            best = best_checkpoint_info(run_dir)
+            value = float(val[cfg.best_metric])
+            if is_better(cfg.best_metric, value, None if best is None or best.get("metric") != cfg.best_metric
+                         else float(best["value"])):
+                save_best(run_dir, done, metric=cfg.best_metric, value=value, ema=ema, config_yaml=config_yaml)
     if row:
         row.update(step=done, lr=scheduler.get_last_lr()[0])
         metrics_csv.append(row)
@@ -398,7 +414,7 @@ def _train(cfg: TrainConfig, dist: DistInfo) -> TrainResult:
                 progress.update(task, completed=done, loss=f"{lv:.4f}")
             if dist.is_main:
                 val = _log_eval_checkpoint(done, window, n_window, t_window, cfg, ema, table, val_rows, device,
-                                           scheduler, metrics_csv, rr_log)
+                                           scheduler, metrics_csv, rr_log, run_dir, config_yaml)
                 if val is not None:
                     val_metrics = val
                 if done % cfg.log_every == 0 or done == cfg.steps:
@@ -421,5 +437,5 @@ def _train(cfg: TrainConfig, dist: DistInfo) -> TrainResult:
     return TrainResult(
         run_dir=run_dir, step=max(start, end), checkpoint=last_ckpt,
         final_loss=float(np.mean(window[-cfg.log_every:])) if window else math.nan,
-        val_metrics=val_metrics, losses=losses,
+        val_metrics=val_metrics, losses=losses, best=best_checkpoint_info(run_dir) if cfg.best_metric else None,
     )

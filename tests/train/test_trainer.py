@@ -27,6 +27,7 @@ from flowkit.train import (
     load_preset,
     train,
 )
+from flowkit.train.checkpoint import is_better
 from flowkit.train.data import load_frame_table
 from flowkit.train.trainer import METRICS_COLUMNS, evaluate, lr_factor
 
@@ -78,6 +79,19 @@ def test_run_layout_metrics_and_predictor(synth_ds, tmp_path):
     assert (run / "metrics.rrd").stat().st_size > 0
     flow, contact = Predictor.from_checkpoint(run).predict(np.zeros((64, 3)) + 0.001, np.zeros((64, 3)), np.zeros((8, 3)))
     assert flow.shape == (8, 4, 3) and contact.shape == (8, 4)
+    # checkpoints/best/ holds the evaluation with the lowest validation ADE (EMA weights), loadable as is
+    best_row = min(val, key=lambda r: float(r["ade_mm"]))
+    assert res.best == {"step": int(best_row["step"]), "metric": "ade_mm", "value": pytest.approx(float(best_row["ade_mm"]))}
+    best = Predictor.from_checkpoint(ck / "best")
+    step_ema = load_generator(ck / f"step_{int(best_row['step']):06d}", use_ema=True)
+    for a, b in zip(best.model.state_dict().values(), step_ema.state_dict().values()):
+        assert torch.equal(a, b)
+
+
+def test_best_metric_direction_and_nan():
+    assert is_better("ade_mm", 3.0, None) and is_better("ade_mm", 2.0, 3.0) and not is_better("ade_mm", 3.5, 3.0)
+    assert is_better("contact_f1", 0.8, 0.7) and not is_better("contact_f1", 0.6, 0.7)
+    assert not is_better("ade_mm", float("nan"), None) and is_better("ade_mm", 1.0, float("nan"))
 
 
 def test_same_seed_same_weights(synth_ds, tmp_path):
