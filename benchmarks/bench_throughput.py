@@ -1,7 +1,7 @@
 """Extraction throughput per stage at the recordings' resolution, and mask quality against gt/.
 
 Run: .venv/bin/python benchmarks/bench_throughput.py RECORDING [RECORDING ...] [--set stage.field=value ...]
-     [--workers N] [--threads N] [--cache DIR] [--no-iou] [--profile STAGE]
+     [--workers N] [--threads N] [--cache DIR] [--no-iou] [--profile STAGE] [--stage-cpu STAGES [--repeat N]]
 
 Each RECORDING is one episode folder written by ``flowkit sim record`` (or any input ``flowkit extract``
 accepts; mask IoU needs the simulator's ``gt/masks.npz``). Every stage is recomputed (``force``) into a
@@ -19,6 +19,12 @@ fresh cache; the LeRobot dataset is not written (it is benchmarked by bench_data
 
 ``--profile STAGE`` re-runs that stage alone under cProfile (inputs from the cache) and prints the top
 functions by cumulative time.
+
+``--stage-cpu STAGE[,STAGE...]`` then measures each frame stage's own compute per episode: the frames
+decoded and rectified once into memory and its inputs loaded from the cache beforehand, the stage run
+``--repeat`` times (default 3), the smallest CPU time per frame printed (no decoding, no cache writes; the
+minimum is the figure least disturbed by other load), with a check that the output equals the cache
+entry just written. Run with ``PYTHONPATH`` pointing at another checkout to compare code versions.
 """
 
 from __future__ import annotations
@@ -88,6 +94,60 @@ def profile_stage(opts, stage: str, top: int = 25) -> None:
     print(s.getvalue())
 
 
+def stage_cpu(recording: Path, stage_name: str, cache_dir: Path, repeat: int) -> tuple[float, bool]:
+    """Min over ``repeat`` runs of ``stage_name``'s CPU ms per frame on in-memory frames and cached inputs,
+    and whether its output equals the cache entry."""
+    from flowkit.calib.rectify import compute_rectification
+    from flowkit.etl.cache import StageCache
+    from flowkit.etl.context import EpisodeContext
+    from flowkit.etl.pipeline import load_pipeline
+    from flowkit.etl.runner import ExtractOptions, _calibration_for, _FrameFeeder, _prompts_for
+    from flowkit.etl.stage import FrameStage
+    from flowkit.io import discover_episodes, open_source
+
+    pipe = load_pipeline("default", ())
+    spec = discover_episodes(recording)[0]
+    source = open_source(spec)
+    calib = _calibration_for(source, ExtractOptions(input=recording, out=cache_dir / "unused"))
+    i = pipe.index(stage_name)
+    alpha = float(pipe.stages[pipe.index("rectify")].config.alpha) if "rectify" in pipe.stage_names else 0.0
+    rect = compute_rectification(calib, alpha=alpha)
+    prompts, _ = _prompts_for(source, spec.name)
+    w, h = source.image_size
+    ctx = EpisodeContext(episode=spec.name, num_frames=len(source), fps=float(source.fps), image_size=(w, h),
+                         calibration=calib, rect=rect, prompts=prompts, meta={})
+    sp = pipe.stages[i]
+    if not issubclass(sp.cls, FrameStage):
+        raise SystemExit(f"--stage-cpu: {stage_name} is not a frame stage")
+    cache = StageCache(cache_dir)
+    reads = list(sp.cls.inputs) + [n for n in sp.cls.optional_inputs if n in pipe.stage_names[:i]]
+    inputs, per_frame = {}, {}
+    for n in reads:
+        if n in ("frames", "prompts"):
+            continue
+        entry, _ = cache.lookup(spec.name, n, verify="size")
+        inputs[n] = {k: np.asarray(v) for k, v in entry.load_all().items()}
+        for a in entry.manifest.get("per_frame", []):
+            per_frame[f"{n}.{a}"] = inputs[n][a]
+    feeder = _FrameFeeder(source, rect, len(source), None, memory_bytes=1 << 40)
+    for _ in feeder.frames({}, want_images=True):  # decode + rectify once, kept in memory
+        pass
+    want_images = "frames" in reads and sp.build().reads_frames()
+    best, outs = float("inf"), []
+    for _ in range(repeat):
+        stage = sp.build()
+        items = list(feeder.frames(per_frame, want_images=want_images))
+        t0 = time.process_time()
+        outs = list(stage.process_frames(ctx, inputs, iter(items)))
+        stage.finalize(ctx)
+        best = min(best, time.process_time() - t0)
+    ref, _ = cache.lookup(spec.name, stage_name, verify="size")
+    same = ref is not None and all(
+        np.array_equal(np.stack([o[k] for o in outs]), ref.load(k), equal_nan=ref.load(k).dtype.kind == "f")
+        for k in outs[0])
+    return 1000 * best / len(source), same
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("recordings", nargs="+", type=Path)
@@ -97,6 +157,8 @@ def main() -> None:
     ap.add_argument("--cache", type=Path, default=None, help="cache folder (default: a temporary one)")
     ap.add_argument("--no-iou", action="store_true")
     ap.add_argument("--profile", default=None, help="profile this stage afterwards")
+    ap.add_argument("--stage-cpu", default=None, help="frame stages (comma-separated) to time in memory afterwards")
+    ap.add_argument("--repeat", type=int, default=3, help="--stage-cpu runs per stage and episode (minimum kept)")
     args = ap.parse_args()
 
     from flowkit.etl.runner import ExtractOptions, extract
@@ -149,6 +211,17 @@ def main() -> None:
                 continue
             tools = ", ".join(f"{v:.3f}" for k, v in res.items() if k != "object")
             print(f"| {r.name} | {res['object']:.3f} | {tools} |")
+    if args.stage_cpu:
+        names = args.stage_cpu.split(",")
+        print(f"\nStage compute alone, min CPU ms per frame over {args.repeat} runs (frames and inputs in memory; "
+              f"load average {os.getloadavg()[0]:.1f}):\n")
+        print("| episode | " + " | ".join(names) + " |\n|---|" + "---|" * len(names))
+        for r in args.recordings:
+            cells = []
+            for name in names:
+                ms, same = stage_cpu(r.absolute(), name, cache, args.repeat)
+                cells.append(f"{ms:.2f}" + ("" if same else " (output differs from the extraction's!)"))
+            print(f"| {r.name} | " + " | ".join(cells) + " |")
     if args.profile:
         profile_stage(opts, args.profile)
     if args.cache is None:

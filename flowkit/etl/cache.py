@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import fcntl
 import hashlib
+import io
 import json
 import os
 import shutil
@@ -114,10 +115,65 @@ class CacheEntry:
         return self.manifest.get("meta", {})
 
 
+class FrameFile:
+    """A ``.npy`` file of ``(num_frames, *frame_shape)`` written one frame at a time, in order.
+
+    Each frame is appended to the file and to a running sha256 as it arrives, so committing the entry
+    neither reads the file back to hash it nor pays a memory map's page faults; the file is
+    byte-identical to ``np.save`` of the stacked frames. ``file[t] = frame`` assigns like a numpy array
+    (cast to ``dtype``, broadcast to ``frame_shape``); frames must come as ``t = 0, 1, ...``.
+    """
+
+    def __init__(self, path: Path, num_frames: int, frame_shape: tuple[int, ...], dtype: np.dtype):
+        self.path = path
+        self.shape = (int(num_frames), *frame_shape)
+        self.dtype = dtype
+        self.frame_shape = frame_shape
+        self._next = 0
+        self._hash = hashlib.sha256()
+        self._f = open(path, "wb")
+        header = {"descr": np.lib.format.dtype_to_descr(dtype), "fortran_order": False, "shape": self.shape}
+        buf = io.BytesIO()
+        try:
+            np.lib.format.write_array_header_1_0(buf, header)
+        except ValueError:  # header too long for format 1.0: numpy's own fallback
+            buf = io.BytesIO()
+            np.lib.format.write_array_header_2_0(buf, header)
+        self._write(buf.getvalue())
+
+    def _write(self, data: bytes | memoryview) -> None:
+        self._f.write(data)
+        self._hash.update(data)
+
+    def __setitem__(self, t: int, frame: Any) -> None:
+        if t != self._next:
+            raise IndexError(f"{self.path.name}: frame {t} written after frame {self._next - 1}; frames go in order")
+        if t >= self.shape[0]:
+            raise IndexError(f"{self.path.name}: frame {t} is beyond the {self.shape[0]} frames declared")
+        a = np.asarray(frame)
+        if a.dtype != self.dtype or a.shape != self.frame_shape or not a.flags.c_contiguous:
+            out = np.empty(self.frame_shape, self.dtype)
+            out[...] = a  # numpy's assignment rules, as for a memory-mapped array
+            a = out
+        if a.nbytes:
+            self._write(memoryview(a).cast("B"))
+        self._next += 1
+
+    def close(self) -> str:
+        """Close the file after the last frame; returns its sha256 hex digest."""
+        if self._next != self.shape[0]:
+            raise ValueError(f"{self.path.name}: {self._next} of {self.shape[0]} frames written")
+        self._f.close()
+        return self._hash.hexdigest()
+
+    def discard(self) -> None:
+        self._f.close()
+
+
 class EntryWriter:
     """Writes one stage entry into a temporary folder and commits it atomically.
 
-    Use :meth:`open_frames` for per-frame arrays (memory-mapped ``(T, ...)``) and :meth:`put` for
+    Use :meth:`open_frames` for per-frame arrays (``(T, ...)``, written frame by frame) and :meth:`put` for
     whole arrays, then :meth:`commit`. Anything not committed is removed by :meth:`abort` or by the next
     run's :meth:`StageCache.clean_stale`.
     """
@@ -126,13 +182,16 @@ class EntryWriter:
         self.final = final
         self.tmp = final.parent / f".{final.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}"
         self.tmp.mkdir(parents=True, exist_ok=False)
-        self._arrays: dict[str, np.ndarray] = {}
+        self._arrays: dict[str, np.ndarray | FrameFile] = {}
 
-    def open_frames(self, name: str, num_frames: int, frame_shape: tuple[int, ...], dtype: np.dtype) -> np.ndarray:
-        """A writable memory-mapped ``(num_frames, *frame_shape)`` array stored as ``name.npy``."""
-        arr = np.lib.format.open_memmap(
-            self.tmp / f"{name}.npy", mode="w+", dtype=np.dtype(dtype), shape=(num_frames, *frame_shape)
-        )
+    def open_frames(self, name: str, num_frames: int, frame_shape: tuple[int, ...], dtype: np.dtype) -> FrameFile:
+        """A ``(num_frames, *frame_shape)`` array stored as ``name.npy``, written frame by frame in order.
+
+        ``writer.open_frames(...)[t] = frame`` for ``t = 0, 1, ...``; see :class:`FrameFile`.
+        """
+        if name in self._arrays:
+            raise ValueError(f"array {name!r} written twice")
+        arr = FrameFile(self.tmp / f"{name}.npy", num_frames, tuple(frame_shape), np.dtype(dtype))
         self._arrays[name] = arr
         return arr
 
@@ -151,16 +210,15 @@ class EntryWriter:
         """Flush arrays, write the manifest last, and rename the folder into place."""
         files = {}
         for name, arr in self._arrays.items():
-            if isinstance(arr, np.memmap):
-                arr.flush()
             path = self.tmp / f"{name}.npy"
+            digest = arr.close() if isinstance(arr, FrameFile) else None
             _fsync_file(path)
             files[name] = {
                 "file": path.name,
                 "dtype": str(arr.dtype),
                 "shape": list(arr.shape),
                 "bytes": path.stat().st_size,
-                "sha256": file_sha256(path),
+                "sha256": digest or file_sha256(path),
             }
         self._arrays.clear()
         manifest = {"format": MANIFEST_FORMAT, "version": 1, **manifest, "arrays": files}
@@ -180,6 +238,9 @@ class EntryWriter:
 
     def abort(self) -> None:
         """Remove the temporary folder."""
+        for arr in self._arrays.values():
+            if isinstance(arr, FrameFile):
+                arr.discard()
         self._arrays.clear()
         shutil.rmtree(self.tmp, ignore_errors=True)
 

@@ -216,17 +216,17 @@ class _FrameFeeder:
             right_all = self.cached.load("right")
             images = ((left_all[t], right_all[t], None) for t in range(self.num_frames))
         elif want_images and self._kept is not None:
-            images = ((left, None, self._right_fn(raw)) for left, raw in self._kept)
+            images = ((left, None, self._right_eye(raw)) for left, raw in self._kept)
         elif want_images:
             images = self._rectified()
         else:
             images = ((None, None, None) for _ in range(self.num_frames))
         t = -1
-        for t, (left, right, right_fn) in enumerate(images):
+        for t, (left, right, right_eye) in enumerate(images):
             if t >= self.num_frames:
                 raise InputError(f"episode {self.source.spec.name}: the recording yields more frames than "
                                  f"the {self.num_frames} it declared ({self.source.spec.path})")
-            item = _FrameItem(right_fn)
+            item = _FrameItem(right_eye)
             if left is not None:
                 item["left"] = left
             if right is not None:
@@ -240,11 +240,10 @@ class _FrameFeeder:
                 f"{t + 1} could be decoded ({self.source.spec.path}); the file is probably truncated: re-export it"
             )
 
-    def _right_fn(self, raw_right: np.ndarray) -> Callable[[], np.ndarray]:
-        rect = self.rect
-        return lambda: cv2.remap(raw_right, *rect.map_right, interpolation=cv2.INTER_LINEAR)
+    def _right_eye(self, raw_right: np.ndarray) -> _RightEye:
+        return _RightEye(raw_right, self.rect.map_right)
 
-    def _rectified(self) -> Iterator[tuple[np.ndarray, None, Callable[[], np.ndarray]]]:
+    def _rectified(self) -> Iterator[tuple[np.ndarray, None, _RightEye]]:
         """Rectified left images, with the right one rectified only when a stage asks for it."""
         rect = self.rect
         kept: list[tuple[np.ndarray, np.ndarray]] | None = [] if self.keep else None
@@ -260,9 +259,31 @@ class _FrameFeeder:
                 raw_r = raw_r.copy() if not raw_r.flags.owndata else raw_r
                 raw_r.flags.writeable = False
                 kept.append((left, raw_r))
-            yield left, None, self._right_fn(raw_r)
+            yield left, None, self._right_eye(raw_r)
         if kept is not None and len(kept) == self.num_frames:
             self._kept = kept  # complete passes only
+
+
+class _RightEye:
+    """The raw right image of one frame and the rectification maps, remapped on demand.
+
+    ``full()`` is byte-identical to :meth:`flowkit.calib.rectify.Rectification.rectify`'s right image
+    (same maps, same call); ``region(box)`` remaps only the box: ``cv2.remap`` computes every output
+    pixel from its own map entries, so the crop equals the same crop of ``full()``.
+    """
+
+    __slots__ = ("raw", "maps")
+
+    def __init__(self, raw: np.ndarray, maps: tuple[np.ndarray, np.ndarray]):
+        self.raw = raw
+        self.maps = maps
+
+    def full(self) -> np.ndarray:
+        return cv2.remap(self.raw, *self.maps, interpolation=cv2.INTER_LINEAR)
+
+    def region(self, x0: int, y0: int, x1: int, y1: int) -> np.ndarray:
+        mx, my = (np.ascontiguousarray(m[y0:y1, x0:x1]) for m in self.maps)
+        return cv2.remap(self.raw, mx, my, interpolation=cv2.INTER_LINEAR)
 
 
 class _FrameItem(dict):
@@ -270,22 +291,31 @@ class _FrameItem(dict):
 
     Masks and point tracking read only the left image, so their passes skip the right eye's remap
     (byte-identical to :meth:`flowkit.calib.rectify.Rectification.rectify`: same maps, same call).
+    Disparity matches only boxes around the masks and asks for just those with :meth:`right_region`.
     """
 
-    def __init__(self, right_fn: Callable[[], np.ndarray] | None):
+    def __init__(self, right_eye: _RightEye | Callable[[], np.ndarray] | None):
         super().__init__()
-        self._right_fn = right_fn
+        self._right_eye = right_eye
+
+    def right_region(self, x0: int, y0: int, x1: int, y1: int) -> np.ndarray:
+        """Rows ``y0:y1``, columns ``x0:x1`` of the rectified right image, remapping only that box
+        when the whole image has not been rectified yet."""
+        if not super().__contains__("right") and isinstance(self._right_eye, _RightEye):
+            return self._right_eye.region(x0, y0, x1, y1)
+        return self["right"][y0:y1, x0:x1]
 
     def __missing__(self, key: str) -> np.ndarray:
-        if key == "right" and self._right_fn is not None:
-            value = self._right_fn()
-            self._right_fn = None
+        if key == "right" and self._right_eye is not None:
+            eye = self._right_eye
+            value = eye.full() if isinstance(eye, _RightEye) else eye()
+            self._right_eye = None
             self["right"] = value
             return value
         raise KeyError(key)
 
     def __contains__(self, key: object) -> bool:
-        return super().__contains__(key) or (key == "right" and self._right_fn is not None)
+        return super().__contains__(key) or (key == "right" and self._right_eye is not None)
 
     def get(self, key: str, default: Any = None) -> Any:
         try:

@@ -116,3 +116,45 @@ def test_bad_sgbm_config():
         SGBMConfig(p1=100, p2=50)
     with pytest.raises(ConfigError, match="mode"):
         SGBMConfig(mode="fast")
+
+
+def test_right_crops_on_demand_give_the_same_disparity():
+    """The runner rectifies only the matched crops of the right image (``right_region``)."""
+    import cv2
+
+    from flowkit.etl.runner import _FrameItem, _RightEye
+
+    spec = SyntheticStereoSpec(width=160, height=120, num_frames=1, fx_px=140.0)
+    (left, right), = render_frames(spec)
+    # A non-trivial remap of a "raw" right image stands in for the rectification maps.
+    h, w = right.shape[:2]
+    mx, my = np.meshgrid(np.arange(w, dtype=np.float32) * 0.98 + 1.3, np.arange(h, dtype=np.float32) * 1.01 - 0.4)
+    maps = cv2.convertMaps(mx, my, cv2.CV_16SC2)
+    eye = _RightEye(right, maps)
+    rectified = eye.full()
+    np.testing.assert_array_equal(eye.region(30, 20, 90, 70), rectified[20:70, 30:90])
+    cfg = SGBMConfig(num_disparities=32, roi_margin_px=0)
+    obj = np.zeros((120, 160), np.uint8)
+    obj[70:100, 120:150] = 1
+    tools = np.zeros((120, 160), np.uint8)
+    tools[10:30, 60:80] = 1
+    masks = {"masks.object_mask": obj, "masks.tool_mask": tools}
+    (want,) = SGBMDisparityStage(cfg).process_frames(None, {}, iter([{"left": left, "right": rectified, **masks}]))
+    item = _FrameItem(eye)
+    item.update({"left": left, **masks})
+    (got,) = SGBMDisparityStage(cfg).process_frames(None, {}, iter([item]))
+    assert "right" not in dict.keys(item)  # never rectified as a whole
+    np.testing.assert_array_equal(got["disparity_px"], want["disparity_px"])
+    assert want["valid"].any()
+    full_fn, _ = compute_disparity(left, lambda x0, y0, x1, y1: rectified[y0:y1, x0:x1], cfg, roi=(40, 10, 150, 100))
+    full_arr, _ = compute_disparity(left, rectified, cfg, roi=(40, 10, 150, 100))
+    np.testing.assert_array_equal(full_fn, full_arr)
+
+
+def test_depth_from_disparity_edge_values():
+    d = np.array([[0.0, -2.0, np.nan, np.inf, 1e-30, 8.0, 200.0, 2.5]], np.float32)
+    z = depth_from_disparity(d, 100.0, 0.01, min_depth_m=0.01, max_depth_m=0.45)
+    assert np.all(np.isnan(z[0, :5]))  # zero, negative, NaN, inf (z = 0 < min) and tiny (z = inf) disparities
+    assert z.dtype == np.float32 and z[0, 5] == np.float32(1.0) / np.float32(8.0)
+    assert np.isnan(z[0, 6])  # 0.005 m: nearer than min_depth_m
+    assert z[0, 7] == np.float32(1.0) / np.float32(2.5)  # 0.4 m: inside the range

@@ -38,9 +38,11 @@ def depth_from_disparity(disparity_px: np.ndarray, fx_px: float, baseline_m: flo
                          min_depth_m: float = 0.0, max_depth_m: float = np.inf) -> np.ndarray:
     """Depth (metres, float32, NaN invalid) from disparity (pixels): Z = fx * B / d."""
     d = np.asarray(disparity_px, np.float32)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        z = np.float32(fx_px * baseline_m) / d
-    z[~(d > 0)] = np.nan
+    # Divide only where the disparity is valid (masked-ROI disparity is mostly NaN), then drop depths
+    # outside the range: the same float32 values as dividing everywhere and masking afterwards.
+    ok = d > 0
+    z = np.full(d.shape, np.nan, np.float32)
+    np.divide(np.float32(fx_px * baseline_m), d, out=z, where=ok)
     z[(z < min_depth_m) | (z > max_depth_m)] = np.nan
     return z
 

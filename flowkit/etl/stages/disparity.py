@@ -17,7 +17,7 @@ with the same outputs.
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
 
 import cv2
@@ -110,14 +110,20 @@ def make_sgbm(cfg: SGBMConfig) -> cv2.StereoSGBM:
     )
 
 
-def compute_disparity(left: np.ndarray, right: np.ndarray, cfg: SGBMConfig, *,
+RightCrop = Callable[[int, int, int, int], np.ndarray]
+"""``(x0, y0, x1, y1) -> `` rows ``y0:y1``, columns ``x0:x1`` of the rectified right image."""
+
+
+def compute_disparity(left: np.ndarray, right: np.ndarray | RightCrop, cfg: SGBMConfig, *,
                       matcher: cv2.StereoSGBM | None = None,
                       roi: tuple[int, int, int, int] | None = None,
                       rois: list[tuple[int, int, int, int]] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Disparity of a rectified pair.
 
     Args:
-        left, right: (H, W, 3) uint8 RGB or (H, W) uint8, rectified.
+        left: (H, W, 3) uint8 RGB or (H, W) uint8, rectified.
+        right: the same for the right image, or a function returning a crop of it (``RightCrop``), so
+            that a caller holding the raw image rectifies only the crops that are matched.
         roi: optional (x0, y0, x1, y1) pixel box in the left image; matching runs on that box (widened
             to the left by the search range) and everything outside it is invalid.
         rois: optional list of such boxes, each matched on its own crop (``roi`` is then ignored);
@@ -127,20 +133,32 @@ def compute_disparity(left: np.ndarray, right: np.ndarray, cfg: SGBMConfig, *,
         disparity_px: (H, W) float32, pixels, NaN where invalid; valid: (H, W) bool.
     """
     matcher = matcher if matcher is not None else make_sgbm(cfg)
-    if not cfg.color and left.ndim == 3:
-        left = cv2.cvtColor(left, cv2.COLOR_RGB2GRAY)
-        right = cv2.cvtColor(right, cv2.COLOR_RGB2GRAY)
+    if isinstance(right, np.ndarray):
+        right = _cropper(right)
     h, w = left.shape[:2]
     out = np.full((h, w), np.nan, np.float32)
-    if rois is not None:
-        for box in rois:
-            _match_box(left, right, cfg, matcher, box, out)
-        return out, np.isfinite(out)
-    _match_box(left, right, cfg, matcher, roi if roi is not None else (0, 0, w, h), out)
+    for box in rois if rois is not None else [roi if roi is not None else (0, 0, w, h)]:
+        _match_box(left, right, cfg, matcher, box, out)
     return out, np.isfinite(out)
 
 
-def _match_box(left: np.ndarray, right: np.ndarray, cfg: SGBMConfig, matcher: cv2.StereoSGBM,
+def _cropper(image: np.ndarray) -> RightCrop:
+    """The ``RightCrop`` of an image held whole."""
+
+    def crop(x0: int, y0: int, x1: int, y1: int) -> np.ndarray:
+        return image[y0:y1, x0:x1]
+
+    return crop
+
+
+def _grey(img: np.ndarray, cfg: SGBMConfig) -> np.ndarray:
+    """The crop SGBM matches: grey (``cvtColor`` is per pixel, so grey of a crop = crop of the grey)."""
+    if not cfg.color and img.ndim == 3:
+        return cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
+    return np.ascontiguousarray(img)
+
+
+def _match_box(left: np.ndarray, right: RightCrop, cfg: SGBMConfig, matcher: cv2.StereoSGBM,
                box: tuple[int, int, int, int], out: np.ndarray) -> None:
     """Match the (x0, y0, x1, y1) box of a rectified pair and write its disparities into ``out``."""
     h, w = left.shape[:2]
@@ -152,9 +170,12 @@ def _match_box(left: np.ndarray, right: np.ndarray, cfg: SGBMConfig, matcher: cv
     pad = cfg.num_disparities + cfg.min_disparity + cfg.block_size
     cx0 = max(0, x0 - pad)
     cy0, cy1 = max(0, y0 - cfg.block_size), min(h, y1 + cfg.block_size)
-    l_crop = np.ascontiguousarray(left[cy0:cy1, cx0:x1])
-    r_crop = np.ascontiguousarray(right[cy0:cy1, cx0:x1])
+    l_crop = _grey(left[cy0:cy1, cx0:x1], cfg)
+    r_crop = _grey(right(cx0, cy0, x1, cy1), cfg)
     raw = matcher.compute(l_crop, r_crop)  # int16, 1/16 px
+    if cfg.lr_check_px is None:
+        # Only the box (not the left padding, whose leftmost columns SGBM cannot match) is kept.
+        raw = raw[y0 - cy0:y1 - cy0, x0 - cx0:x1 - cx0]
     disp = raw.astype(np.float32) / 16.0
     valid = raw > (cfg.min_disparity - 1) * 16
     if cfg.lr_check_px is not None:
@@ -168,11 +189,11 @@ def _match_box(left: np.ndarray, right: np.ndarray, cfg: SGBMConfig, matcher: cv
         d_r = np.where(inside, disp_r[rows, np.clip(xr, 0, disp.shape[1] - 1)], np.nan)
         valid &= inside & (raw_r[rows, np.clip(xr, 0, disp.shape[1] - 1)] > (cfg.min_disparity - 1) * 16)
         valid &= np.abs(disp - d_r) <= cfg.lr_check_px
+        disp, valid = disp[y0 - cy0:y1 - cy0, x0 - cx0:x1 - cx0], valid[y0 - cy0:y1 - cy0, x0 - cx0:x1 - cx0]
     disp[~valid] = np.nan
-    # Copy the box (not the left padding, whose leftmost columns SGBM cannot match) into place; where
-    # boxes overlap, the first one matched keeps its pixels.
+    # Where boxes overlap, the first one matched keeps its pixels.
     dst = out[y0:y1, x0:x1]
-    np.copyto(dst, disp[y0 - cy0:y1 - cy0, x0 - cx0:x1 - cx0], where=np.isnan(dst))
+    np.copyto(dst, disp, where=np.isnan(dst))
 
 
 def component_boxes(object_mask: np.ndarray, tool_mask: np.ndarray, margin: int,
@@ -239,5 +260,7 @@ class SGBMDisparityStage(FrameStage):
                 x0, y0, x1, y1 = (int(v) for v in frame["masks.roi"])
                 m = cfg.roi_margin_px
                 roi = (x0 - m, y0 - m, x1 + m, y1 + m)
-            disp, valid = compute_disparity(frame["left"], frame["right"], cfg, matcher=matcher, roi=roi, rois=rois)
+            # The runner's frame item rectifies only the crops that are matched (right_region).
+            right = getattr(frame, "right_region", None) or frame["right"]
+            disp, valid = compute_disparity(frame["left"], right, cfg, matcher=matcher, roi=roi, rois=rois)
             yield {"disparity_px": disp, "valid": valid}

@@ -95,9 +95,10 @@ def _components_touching(mask: np.ndarray, seeds: np.ndarray) -> np.ndarray:
     n, labels = cv2.connectedComponents(mask.astype(np.uint8), connectivity=8)
     if n <= 1:
         return np.zeros(mask.shape, dtype=bool)
-    keep = np.unique(labels[seeds & mask])
-    keep = keep[keep > 0]
-    return np.isin(labels, keep)
+    keep = np.zeros(n, dtype=bool)  # a lookup table over labels: cheaper than np.isin
+    keep[labels[seeds & mask]] = True
+    keep[0] = False
+    return np.take(keep, labels)
 
 
 def _bbox(mask: np.ndarray, margin: int, shape: tuple[int, int]) -> tuple[int, int, int, int] | None:
@@ -222,9 +223,14 @@ class _ColorModel:
 
     @staticmethod
     def index(rgb: np.ndarray) -> np.ndarray:
-        """(H, W) int32 histogram bin of every pixel of an (H, W, 3) uint8 image."""
-        q = (rgb >> 4).astype(np.int32)
-        return (q[..., 0] << 8) | (q[..., 1] << 4) | q[..., 2]
+        """(H, W) uint16 histogram bin (0..4095) of every pixel of an (H, W, 3) uint8 image."""
+        q = rgb >> 4
+        idx = q[..., 0].astype(np.uint16)  # 12 bits: uint16 halves the memory traffic of int32
+        idx <<= 4
+        idx |= q[..., 1]
+        idx <<= 4
+        idx |= q[..., 2]
+        return idx
 
     @staticmethod
     def regions(obj: np.ndarray, tools_any: np.ndarray, band_px: int) -> tuple[np.ndarray, np.ndarray]:
@@ -256,7 +262,19 @@ class _ColorModel:
 
     def llr(self, idx: np.ndarray) -> np.ndarray:
         """log p(colour | object) - log p(colour | background) per pixel."""
-        return self.table[idx]
+        return np.take(self.table, idx)
+
+
+@dataclass
+class _MaskState:
+    """The masks carried from one frame to the next (full-image bool), empty outside ``where``."""
+
+    obj_full: np.ndarray
+    """Object including the parts hidden under tools: what is warped to the next frame."""
+    tools: list[np.ndarray]
+    """One mask per tool, prompt order."""
+    where: tuple[int, int, int, int]
+    """(u0, v0, u1, v1): every mask is empty outside this box."""
 
 
 @register_stage
@@ -293,8 +311,8 @@ class MasksClassical(FrameStage):
         cfg = self.config
         dis = cv2.DISOpticalFlow_create(_DIS_PRESETS[cfg.dis_preset]) if cfg.flow == "dis" else None
         prev_gray = None
-        obj_full = None  # object incl. parts hidden under tools; what is warped to the next frame
-        tool_masks: list[np.ndarray] = []
+        # The previous frame's masks; empty outside state.where, so the next window needs no full scan.
+        state: _MaskState | None = None
         models: list[_ToolModel] = []
         self._color: _ColorModel | None = None
         for t, item in enumerate(frames):
@@ -309,22 +327,37 @@ class MasksClassical(FrameStage):
                 for m in tool_masks:
                     tools_any |= m
                 obj = self._object_frame0(ctx, prompts, rgb, lab, tools_any)
-                obj_full = obj.copy()
                 if cfg.refine == "color":
                     self._color = _ColorModel.from_frame(rgb, obj, tools_any, cfg.color_band_px)
+                state = _MaskState(obj.copy(), tool_masks, (0, 0, w, h))
+                win, obj_w, tools_w = (0, 0, w, h), obj, tool_masks
             else:
-                obj, obj_full, tool_masks, tools_any = self._propagate(
-                    rgb, gray, prev_gray, obj_full, tool_masks, models, dis
-                )
-                if not obj.any() and self._empty_from is None:
+                assert state is not None
+                state, win, obj_w, tools_w = self._propagate(rgb, gray, prev_gray, state, models, dis)
+                if not obj_w.any() and self._empty_from is None:
                     self._empty_from = t
             prev_gray = gray
+            # Outputs: everything is empty outside the window, so bits and box are computed inside it.
+            u0, v0, u1, v1 = win
+            sl = np.s_[v0:v1, u0:u1]
+            bits_w = np.zeros(obj_w.shape, dtype=np.uint8)
+            any_w = obj_w.copy()
+            for i, m in enumerate(tools_w):
+                bits_w |= m.view(np.uint8) << np.uint8(i)
+                any_w |= m
             tool_bits = np.zeros((h, w), dtype=np.uint8)
-            for i, m in enumerate(tool_masks):
-                tool_bits[m] |= np.uint8(1 << i)
-            box = _bbox(obj | tools_any, cfg.roi_margin_px, (h, w)) or (0, 0, w, h)
+            tool_bits[sl] = bits_w
+            object_mask = np.zeros((h, w), dtype=np.uint8)
+            object_mask[sl] = obj_w
+            box = _bbox(any_w, 0, any_w.shape)
+            if box is None:
+                box = (0, 0, w, h)
+            else:
+                m = cfg.roi_margin_px
+                box = (max(box[0] + u0 - m, 0), max(box[1] + v0 - m, 0), min(box[2] + u0 + m, w),
+                       min(box[3] + v0 + m, h))
             yield {
-                "object_mask": obj.astype(np.uint8),
+                "object_mask": object_mask,
                 "tool_mask": tool_bits,
                 "roi": np.asarray(box, dtype=np.int32),
             }
@@ -334,37 +367,46 @@ class MasksClassical(FrameStage):
         rgb: np.ndarray,
         gray: np.ndarray,
         prev_gray: np.ndarray,
-        obj_full: np.ndarray,
-        tool_masks: list[np.ndarray],
+        state: _MaskState,
         models: list[_ToolModel],
         dis: Any,
-    ) -> tuple[np.ndarray, np.ndarray, list[np.ndarray], np.ndarray]:
-        """Warp the previous frame's masks into this one and refine them; returns full-image masks.
+    ) -> tuple[_MaskState, tuple[int, int, int, int], np.ndarray, list[np.ndarray]]:
+        """Warp the previous frame's masks into this one and refine them.
 
         Everything runs on a window: the previous object and tool boxes plus ``window_margin_px`` (a mask
         cannot move out of it in one frame), so the cost follows the masks' size, not the image's.
+        Returns the new state, the window ``(u0, v0, u1, v1)``, and the visible object and each tool
+        inside the window (all empty outside it).
         """
         cfg = self.config
         h, w = gray.shape
-        prev_any = obj_full.copy()
-        for m in tool_masks:
-            prev_any |= m
         win = (0, 0, w, h)
         if cfg.window_margin_px >= 0:
-            win = _bbox(prev_any, cfg.window_margin_px, (h, w)) or (0, 0, w, h)
+            # The masks are empty outside state.where: their box is found inside it.
+            p0, q0, p1, q1 = state.where
+            prev_any = state.obj_full[q0:q1, p0:p1].copy()
+            for m in state.tools:
+                prev_any |= m[q0:q1, p0:p1]
+            box = _bbox(prev_any, 0, prev_any.shape)
+            if box is not None:
+                m = cfg.window_margin_px
+                win = (max(box[0] + p0 - m, 0), max(box[1] + q0 - m, 0), min(box[2] + p0 + m, w),
+                       min(box[3] + q0 + m, h))
         u0, v0, u1, v1 = win
         sl = np.s_[v0:v1, u0:u1]
         flow = self._flow(gray[sl], prev_gray[sl], dis)
         rgb_w = np.ascontiguousarray(rgb[sl])
-        maps = _flow_maps(flow)
-        tools_w = [self._refine_tool(_warp(m[sl], maps), model, rgb_w) for m, model in zip(tool_masks, models)]
+        # Every mask is warped by one remap of a multi-channel image (same maps, same per-channel
+        # arithmetic as one remap per mask).
+        prev_obj = state.obj_full[sl]
+        warped_all = _warp_many([prev_obj] + [m[sl] for m in state.tools], flow)
+        warped = warped_all[0]
+        tools_w = [self._refine_tool(wm, model, rgb_w) for wm, model in zip(warped_all[1:], models)]
         tools_any_w = np.zeros(flow.shape[:2], dtype=bool)
         for m in tools_w:
             tools_any_w |= m
         # Visible object pixels follow the dense flow; the part hidden under a tool follows the object's
         # median motion, since the flow there is the tool's.
-        prev_obj = obj_full[sl]
-        warped = _warp(prev_obj, maps)
         seen = warped & ~tools_any_w
         if tools_any_w.any() and seen.any():
             samples = flow[seen]
@@ -375,18 +417,14 @@ class MasksClassical(FrameStage):
             obj_w = self._refine_object_color(rgb_w, warped, tools_any_w)
         else:
             obj_w = self._refine_object(rgb_w, warped, tools_any_w)
-        obj = np.zeros((h, w), dtype=bool)
-        obj[sl] = obj_w
         new_full = np.zeros((h, w), dtype=bool)
         new_full[sl] = obj_w | (warped & tools_any_w)
-        tools_any = np.zeros((h, w), dtype=bool)
-        tools_any[sl] = tools_any_w
         out_tools = []
         for m in tools_w:
             full = np.zeros((h, w), dtype=bool)
             full[sl] = m
             out_tools.append(full)
-        return obj, new_full, out_tools, tools_any
+        return _MaskState(new_full, out_tools, win), win, obj_w, tools_w
 
     def _flow(self, gray: np.ndarray, prev_gray: np.ndarray, dis: Any = None) -> np.ndarray:
         """(H, W, 2) flow from the current frame to the previous one: ``prev(x + flow(x)) ~ cur(x)``."""
@@ -511,8 +549,11 @@ class MasksClassical(FrameStage):
         idx = _ColorModel.index(rgb)
         inner = _erode(warped, cfg.color_band_px)
         outer = _dilate(warped, cfg.color_band_px)
-        score = self._color.llr(idx) + np.where(warped, cfg.color_prior, -cfg.color_prior)
-        mask = inner | (outer & (score > 0))
+        # Only the band between inner and outer is relabelled: score just its pixels.
+        band = outer & ~inner
+        score = self._color.llr(idx[band]) + np.where(warped[band], cfg.color_prior, -cfg.color_prior)
+        mask = inner.copy()
+        mask[band] = score > 0
         mask &= ~tools_any
         mask = cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_CLOSE, _disk(1)).astype(bool) & outer & ~tools_any
         mask = _components_touching(mask, warped & mask) if mask.any() else mask
@@ -550,6 +591,10 @@ class MasksClassical(FrameStage):
         if bg.any() and fg.sum() >= 2 and bg.sum() >= 2:
             bgd = np.zeros((1, 65), np.float64)
             fgd = np.zeros((1, 65), np.float64)
+            # GrabCut seeds its colour models with k-means++, which draws from OpenCV's per-thread RNG:
+            # without a reset, an episode's masks would depend on the episodes the process ran before it
+            # (and so on --workers). Seed 0 restores a fresh thread's state (OpenCV maps 0 to its default).
+            cv2.setRNGSeed(0)
             try:
                 cv2.grabCut(img, sub, None, bgd, fgd, self.config.grabcut_iters, cv2.GC_INIT_WITH_MASK)
             except cv2.error:
@@ -581,6 +626,24 @@ def _warp(mask: np.ndarray, flow: np.ndarray | tuple[np.ndarray, np.ndarray]) ->
     mx, my = _flow_maps(flow) if isinstance(flow, np.ndarray) else flow
     out = cv2.remap(mask.astype(np.float32), mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
     return out > 0.5
+
+
+def _warp_many(masks: list[np.ndarray], flow: np.ndarray) -> list[np.ndarray]:
+    """:func:`_warp` of several same-sized masks, four per ``cv2.remap`` call (channels of one image).
+
+    The maps are converted to OpenCV's fixed-point form once; ``remap`` does the same conversion
+    internally for float maps and interpolates each channel alike, so the result equals :func:`_warp`
+    of each mask.
+    """
+    mx, my = _flow_maps(flow)
+    m1, m2 = cv2.convertMaps(mx, my, cv2.CV_16SC2)
+    out: list[np.ndarray] = []
+    for i in range(0, len(masks), 4):
+        group = masks[i:i + 4]
+        img = np.stack(group, axis=-1).astype(np.float32) if len(group) > 1 else group[0].astype(np.float32)
+        res = cv2.remap(img, m1, m2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0) > 0.5
+        out.extend([res] if res.ndim == 2 else [res[..., k] for k in range(res.shape[-1])])
+    return out
 
 
 # ---------------------------------------------------------------------------------------------- SAM2

@@ -37,7 +37,7 @@ from flowkit.etl.registry import register_stage
 from flowkit.etl.stage import Arrays, FrameStage, StageConfig, StageOutput
 from flowkit.etl.stages.masks import frame_array
 from flowkit.geometry.fps import farthest_point_sampling
-from flowkit.geometry.frames import backproject, world_to_object
+from flowkit.geometry.frames import world_to_object
 
 
 def resample_exact(points: np.ndarray, n: int, *, fast: bool = False) -> tuple[np.ndarray, int]:
@@ -56,12 +56,21 @@ def resample_exact(points: np.ndarray, n: int, *, fast: bool = False) -> tuple[n
     return points[np.arange(n) % m], m
 
 
-def _rect_to_object(p: np.ndarray, T: np.ndarray) -> np.ndarray:
-    """``T`` (4, 4) applied to (M, 3) points, as :func:`flowkit.geometry.frames.transform_points` does,
-    but column by column: a (M, 3) x (3, 3) BLAS call costs more than the arithmetic for M ~ 10^5."""
-    out = np.empty_like(p)
+def _pixels_to_object(us: np.ndarray, vs: np.ndarray, z: np.ndarray, K: np.ndarray, T: np.ndarray) -> np.ndarray:
+    """:func:`flowkit.geometry.frames.backproject` of pixels ``(us, vs)`` at depths ``z`` with ``K``, then
+    ``T`` (4, 4) applied column by column: the same float64 arithmetic, without building the (M, 2) pixel
+    and (M, 3) camera-frame arrays in between (a (M, 3) x (3, 3) BLAS call would cost more than the
+    arithmetic for M ~ 10^5). (M, 3) float64."""
+    K = np.asarray(K, dtype=np.float64)
+    fx, s, cx = K[0]
+    fy, cy = K[1, 1], K[1, 2]
+    y = (vs.astype(np.float64) - cy) / fy
+    x = (us.astype(np.float64) - cx - s * y) / fx
+    x *= z
+    y *= z
+    out = np.empty((z.shape[0], 3), dtype=np.float64)
     for i in range(3):
-        out[:, i] = p[:, 0] * T[i, 0] + p[:, 1] * T[i, 1] + p[:, 2] * T[i, 2] + T[i, 3]
+        out[:, i] = x * T[i, 0] + y * T[i, 1] + z * T[i, 2] + T[i, 3]
     return out
 
 
@@ -165,8 +174,7 @@ class PointcloudsMaskedDepth(FrameStage):
             z = depth[vs, us].astype(np.float64)
             ok = np.isfinite(z) & (z > 0)
             vs, us, z = vs[ok], us[ok], z[ok]
-            p_rect = backproject(np.stack([us, vs], axis=1).astype(np.float64), z, ctx.rect.K_rect)
-            pts = _rect_to_object(p_rect, T_obj_rect)
+            pts = _pixels_to_object(us, vs, z, ctx.rect.K_rect, T_obj_rect)
             pts = self._clean(pts)
             rows, count = resample_exact(pts, cfg.num_points, fast=True)
             if count == 0:

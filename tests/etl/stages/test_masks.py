@@ -138,3 +138,35 @@ def test_grabcut_refinement_and_whole_image_window_still_track_the_blob():
 def test_bad_config_names_the_field(field, value):
     with pytest.raises(ConfigError, match=field):
         MasksClassicalConfig(**{field: value})
+
+
+def test_warping_several_masks_at_once_equals_one_by_one():
+    from flowkit.etl.stages.masks import _warp, _warp_many
+
+    rng = np.random.default_rng(0)
+    flow = rng.normal(0, 2.0, (H, W, 2)).astype(np.float32)
+    masks = [rng.random((H, W)) > 0.6 for _ in range(6)]  # 6: one remap of 4 channels, one of 2
+    for n in (1, 2, 3, 6):
+        got = _warp_many(masks[:n], flow)
+        assert len(got) == n
+        for g, m in zip(got, masks[:n]):
+            np.testing.assert_array_equal(g, _warp(m, flow))
+
+
+def test_grabcut_does_not_depend_on_opencv_rng_state():
+    """GrabCut's k-means++ draws from OpenCV's per-thread RNG: without a reset, an episode's masks would
+    depend on the episodes run before it in the same process (and so on --workers)."""
+    import cv2
+
+    yy, xx = np.mgrid[0:48, 0:64]
+    img = (np.stack([xx * 4, yy * 5, xx * yy], axis=-1) % 256).astype(np.uint8)  # k-means has local optima here
+    gc = np.full((48, 64), cv2.GC_PR_BGD, np.uint8)
+    gc[12:36, 16:48] = cv2.GC_PR_FGD
+    gc[:3] = cv2.GC_BGD
+    stage = MasksClassical()
+    results = []
+    for seed in (0, 5, 1234):
+        cv2.setRNGSeed(seed)  # an earlier episode / stage leaves the RNG anywhere
+        results.append(stage._grabcut(img, gc.copy()))
+    for r in results[1:]:
+        np.testing.assert_array_equal(r, results[0])

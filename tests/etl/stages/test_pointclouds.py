@@ -89,3 +89,23 @@ def test_max_voxels_below_num_points_is_a_config_error():
 
     with pytest.raises(ConfigError, match="max_voxels"):
         PointcloudsMaskedDepthConfig(num_points=1024, max_voxels=100)
+
+
+def test_pixels_to_object_is_backprojection_then_the_transform():
+    from flowkit.etl.stages.pointclouds import _pixels_to_object
+    from flowkit.geometry.frames import backproject, transform_points
+
+    rng = np.random.default_rng(1)
+    us, vs = rng.integers(0, W, 200), rng.integers(0, H, 200)
+    z = rng.uniform(0.05, 0.2, 200)
+    K = np.array([[80.0, 0.3, 47.5], [0, 82.0, 35.5], [0, 0, 1]])
+    T = np.eye(4)
+    T[:3, :3] = np.array([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]])
+    T[:3, 3] = [0.01, -0.02, 0.3]
+    p_cam = backproject(np.stack([us, vs], axis=1).astype(np.float64), z, K)
+    got = _pixels_to_object(us, vs, z, K, T)
+    np.testing.assert_allclose(got, transform_points(T, p_cam), rtol=0, atol=1e-15)
+    # bit for bit the arithmetic the stage used before (backproject, then T column by column)
+    want = np.stack([p_cam[:, 0] * T[i, 0] + p_cam[:, 1] * T[i, 1] + p_cam[:, 2] * T[i, 2] + T[i, 3]
+                     for i in range(3)], axis=1)
+    np.testing.assert_array_equal(got, want)
