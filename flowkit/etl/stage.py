@@ -9,7 +9,8 @@ Two shapes of stage exist:
 
 - :class:`EpisodeStage` maps whole-episode arrays to whole-episode arrays (small: tracks, contact).
 - :class:`FrameStage` maps a stream of per-frame inputs to a stream of per-frame outputs; the runner
-  writes each yielded frame into a memory-mapped ``(T, ...)`` array so a long video never sits in memory.
+  appends each yielded frame to the stage's ``(T, ...)`` ``.npy`` file, hashing it as it is written
+  (:class:`flowkit.etl.cache.FrameFile`), so a long video's outputs never sit in memory.
 """
 
 from __future__ import annotations

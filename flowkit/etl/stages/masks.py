@@ -283,7 +283,7 @@ class MasksClassical(FrameStage):
 
     name = "masks"
     impl = "classical"
-    version = "2"
+    version = "3"  # 3: GrabCut RNG reset per episode (masks no longer depend on earlier episodes)
     config_cls = MasksClassicalConfig
     inputs = ("frames", "prompts")
     outputs = ("object_mask", "tool_mask", "roi")
