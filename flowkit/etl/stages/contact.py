@@ -14,6 +14,9 @@
   ``v_t^i`` is ``lift3d.visibility`` (and, with smoothed positions, the spline coverage). When the jaw
   is closed but its midpoint is unknown (a tip lost), the evidence is undefined and the update holds,
   like an occluded query.
+- Deviation, off by default (``occluded_by_jaw: true``): while closed, a query that is not visible and
+  whose position (or, where unknown, its last known position) lies within ``d_prox`` of p^jaw is updated
+  as if visible (the closing jaw hides the region it grasps); Eq. (4) holds it otherwise.
 - Bimanual: each tool runs its own filter (its own ``g_t``, its own evidence) and the contact field is the
   per-query maximum over tools, ``c_t^i = max_n c_t^{i,n}``: one field over the object, no tool labels.
   A tool that releases decays with ``gamma`` while the other's grasp keeps its region high.
@@ -59,7 +62,8 @@ def contact_evidence(queries_m: np.ndarray, jaw_midpoint_m: np.ndarray, *, d_pro
 
 
 def contact_filter(
-    evidence: np.ndarray, closed: np.ndarray, visible: np.ndarray, *, alpha: float, gamma: float
+    evidence: np.ndarray, closed: np.ndarray, visible: np.ndarray, *, alpha: float, gamma: float,
+    update_occluded: np.ndarray | None = None,
 ) -> np.ndarray:
     """The contact filter, Eq. (4), for one jaw.
 
@@ -68,13 +72,19 @@ def contact_filter(
         closed: (T,) bool ``g_t``.
         visible: (T, K) bool ``v_t^i``.
         alpha: update rate in (0, 1]. gamma: decay factor in (0, 1).
+        update_occluded: (T, K) bool or None; where True, a not-visible sample with finite evidence is
+            updated as if visible (the ``occluded_by_jaw`` deviation, see :class:`ContactFilteredConfig`).
+            None: Eq. (4) exactly.
 
     Returns:
         (T, K) float64 ``c_t^i``, ``c_0 = 0`` and the three cases of Eq. (4) for ``t >= 1``.
     """
     e = np.asarray(evidence, dtype=np.float64)
     g = np.asarray(closed, dtype=bool)
-    v = np.asarray(visible, dtype=bool) & np.isfinite(e)
+    v = np.asarray(visible, dtype=bool)
+    if update_occluded is not None:
+        v = v | np.asarray(update_occluded, dtype=bool)
+    v = v & np.isfinite(e)
     T, K = e.shape
     c = np.zeros((T, K))
     for t in range(1, T):
@@ -84,6 +94,15 @@ def contact_filter(
         else:
             c[t] = gamma * prev
     return c
+
+
+def _forward_fill(x: np.ndarray) -> np.ndarray:
+    """(T, K, 3) with NaN rows replaced by the last finite row before them (NaN before the first)."""
+    out = np.array(x, dtype=np.float64)
+    for t in range(1, out.shape[0]):
+        gap = ~np.all(np.isfinite(out[t]), axis=-1)
+        out[t, gap] = out[t - 1, gap]
+    return out
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -100,6 +119,11 @@ class ContactFilteredConfig(StageConfig):
     """gamma in (0, 1): per-frame decay while the jaw is open."""
     positions: str = "smooth"
     """Query positions q_t: ``smooth`` (splines.queries_smooth_m) or ``raw`` (lift3d.queries_obj_m)."""
+    occluded_by_jaw: bool = False
+    """Deviation from Eq. (4), off by default: while the jaw is closed, a query that is not visible but
+    whose position (where unknown: its last known one, e.g. before the spline's coverage ended) lies
+    within ``d_prox`` of p^jaw is updated towards its evidence from that position as if visible, instead
+    of held: the region a closing jaw grasps is the region it hides. False: Eq. (4) exactly (held)."""
 
     def __post_init__(self) -> None:
         if not self.d_prox_mm >= 0:
@@ -131,9 +155,12 @@ class ContactFiltered(EpisodeStage):
         vis = np.asarray(inputs["lift3d"]["visibility"], dtype=bool)
         if cfg.positions == "smooth":
             q = np.asarray(inputs["splines"]["queries_smooth_m"], dtype=np.float64)
-            vis = vis & np.asarray(inputs["splines"]["coverage"], dtype=bool)
+            cov = np.asarray(inputs["splines"]["coverage"], dtype=bool)
+            vis = vis & cov
         else:
             q = np.asarray(inputs["lift3d"]["queries_obj_m"], dtype=np.float64)
+            cov = np.all(np.isfinite(q), axis=-1)
+        q_last = _forward_fill(np.where(cov[..., None], q, np.nan)) if cfg.occluded_by_jaw else q
         mid = np.asarray(inputs["tools"]["jaw_midpoint_obj_m"], dtype=np.float64)
         closed = np.asarray(inputs["tools"]["jaw_closed"], dtype=bool)
         T, K = vis.shape
@@ -142,7 +169,14 @@ class ContactFiltered(EpisodeStage):
         contact = np.zeros((T, K))
         for i in range(n):
             e = contact_evidence(q, mid[:, i], d_prox_m=cfg.d_prox_mm * 1e-3, lambda_m=cfg.lambda_mm * 1e-3)
-            c = contact_filter(e, closed[:, i], vis, alpha=cfg.alpha, gamma=cfg.gamma)
+            upd, e_f = None, e
+            if cfg.occluded_by_jaw:
+                # A hidden query's last known position (the spline covers little of what the jaw hides).
+                dist = np.linalg.norm(q_last - mid[:, i][:, None, :], axis=-1)
+                upd = dist <= cfg.d_prox_mm * 1e-3  # NaN distances compare False
+                e_last = contact_evidence(q_last, mid[:, i], d_prox_m=cfg.d_prox_mm * 1e-3, lambda_m=cfg.lambda_mm * 1e-3)
+                e_f = np.where(np.isfinite(e), e, e_last)
+            c = contact_filter(e_f, closed[:, i], vis, alpha=cfg.alpha, gamma=cfg.gamma, update_occluded=upd)
             evidence = np.fmax(evidence, e)  # fmax ignores NaN unless both are NaN
             contact = np.maximum(contact, c)
         warnings = [] if n else [f"episode {ctx.episode}: no tools in the prompts; contact is 0 everywhere"]

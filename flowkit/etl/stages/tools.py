@@ -19,7 +19,9 @@
   camera side, so its jaws point away from the camera (on the simulator the true tips are 8-9 mm behind
   the pivot in every frame, whereas the tips' mask depth picked the front solution in 5-40 % of the
   frames); ``mask_depth`` takes the one nearer the tips' mask depth), or, when that ray passes beyond reach, at that distance
-  towards the ray's closest point; the two tips keep their image-plane offsets around it.
+  towards the ray's closest point; the two tips keep their image-plane offsets around it. The tip pixel
+  is the silhouette's far end, ``tip_extent_mm`` beyond the branch's tip point: the bar is solved for
+  ``jaw_length_mm + tip_extent_mm`` and the tips are moved back along the base-tip line to ``jaw_length_mm``.
   ``depth_source: point`` lifts each keypoint at its own pixel, exactly like the queries
   (:func:`flowkit.geometry.lifting.lift_points`).
 - Jaw closure: ``g_t = 1`` when the 3D distance between the two tip keypoints is below
@@ -97,9 +99,11 @@ class ToolsStereoConfig(StageConfig):
     """Half-size of the square around a keypoint whose tool-mask depths are pooled, pixels."""
     min_mask_pixels: int = 3
     """Fewest valid tool-mask depths for a keypoint (else the radius doubles, then the fallbacks apply)."""
-    base_depth_offset_mm: float = 3.0
+    base_depth_offset_mm: float = 4.5
     """Added to the base's tool-mask depth, millimetres: the pivot lies on the instrument's axis, behind the
-    visible clevis surface by about the wrist radius (dVRK PSM: 2.8 mm). Used with ``depth_source: tool_mask``."""
+    visible clevis surface by about the wrist radius (dVRK PSM: 2.8 mm), and an active tool's axis points
+    along the view ray, so the pooled window also sees the wrist in front of the pivot (measured on the
+    simulator: a further 1.2-2.8 mm). Used with ``depth_source: tool_mask``."""
     jaw_length_mm: float = 10.0
     """Pivot-to-tip length of a jaw branch, millimetres (as ``tracks2d.jaw_length_mm``); with
     ``depth_source: tool_mask`` the tips' midpoint is put this far from the base in 3D (its depth from the
@@ -108,6 +112,13 @@ class ToolsStereoConfig(StageConfig):
     """Which of the two rigid-bar solutions the tips take: ``away`` (behind the base, farther from the
     camera: the instrument enters the scene from the camera side, through a port beside the endoscope, so
     its jaws point away from it) or ``mask_depth`` (the one nearer the tips' tool-mask depth)."""
+    tip_extent_mm: float = 0.8
+    """How far the silhouette's far end (where ``tracks2d`` puts a tip) lies beyond the branch's tip point,
+    along the bar, millimetres. The rigid-bar constraint then solves for ``jaw_length_mm + tip_extent_mm``
+    and moves the tips back along the base-tip line to ``jaw_length_mm``. A branch is a box ~2.4 mm wide:
+    its outline's farthest pixel from the pivot is beyond the axis end (on the simulator 4-5 px, ~0.8 mm
+    at 60 px per jaw), so solving with the bare length tilts the bar towards the image plane and pulls the
+    tips towards the camera. 0: the tip pixel is the tip point (the behaviour before version 5)."""
     midpoint: str = "grasp_center"
     """p^jaw: ``grasp_center`` (halfway between base and tips midpoint) or ``tips`` (tips midpoint)."""
 
@@ -130,6 +141,8 @@ class ToolsStereoConfig(StageConfig):
             )
         if self.midpoint not in ("grasp_center", "tips"):
             raise ConfigError(f"ToolsStereoConfig.midpoint must be 'grasp_center' or 'tips', got {self.midpoint!r}")
+        if not self.tip_extent_mm >= 0:
+            raise ConfigError(f"ToolsStereoConfig.tip_extent_mm must be >= 0 (mm), got {self.tip_extent_mm!r}")
         if not self.jaw_length_mm >= 0:
             raise ConfigError(f"ToolsStereoConfig.jaw_length_mm must be >= 0 (mm), got {self.jaw_length_mm!r}")
         if self.mask_radius_px < 1 or self.min_mask_pixels < 1:
@@ -149,7 +162,7 @@ class ToolsStereo(EpisodeStage):
 
     name = "tools"
     impl = "stereo"
-    version = "4"
+    version = "5"
     config_cls = ToolsStereoConfig
     inputs = ("tracks2d", "disparity", "depth", "lift3d", "prompts")
     optional_inputs = ("masks",)
@@ -273,8 +286,11 @@ def _lift_on_tool_mask(
         ray = np.linalg.solve(rect.K_rect, np.array([m_uv[0], m_uv[1], 1.0]))
         ray = ray / ray[2]
         L = cfg.jaw_length_mm * 1e-3
-        z_ref = p_rect[2][2] + L if cfg.jaw_direction == "away" else float(np.mean(z[tips_ok]))
-        mid = point_on_ray_at_distance(ray, p_rect[2], L, z_ref)
+        Le = L + cfg.tip_extent_mm * 1e-3
+        z_ref = p_rect[2][2] + Le if cfg.jaw_direction == "away" else float(np.mean(z[tips_ok]))
+        mid = point_on_ray_at_distance(ray, p_rect[2], Le, z_ref)
+        # The visible end is tip_extent beyond the tip point along the bar: back to the tip point.
+        mid = p_rect[2] + (mid - p_rect[2]) * (L / Le)
         if mid[2] > 0:
             for k in tips_ok:
                 p_rect[k] = backproject(uv[k][None], np.array([mid[2]]), rect.K_rect)[0]

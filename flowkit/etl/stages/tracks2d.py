@@ -24,13 +24,15 @@ closed as one elongated bar, the base is moved onto the bar's axis line (``base_
 passes through the pivot, and LK drifts across it when the tool rolls). The tips are re-detected every
 frame from the tool's silhouette around the base (:func:`flowkit.geometry.jaws.detect_jaw_tips`): the silhouette is the
 tool's mask bit plus the weakly saturated (metal) or dark (shaft) pixels connected to the base (tissue is
-strongly saturated red; other tools' pixels are excluded); the search is centred on the direction from
+strongly saturated red; other tools' pixels and, with ``jaw_object_not_metal``, the object mask's wide
+parts are excluded); the search is centred on the direction from
 the centroid of the tool's body (pixels 0.6-2 jaw lengths from the base) to the base, and bounded by the
 projected jaw length ``fx * jaw_length_mm / z_base`` (``z_base``: median depth of the tool's pixels
 around the base, when the pipeline has depth). Tips never lie on object pixels (a grasped needle is metal
 too), on protrusions that touch the body, and at most ``jaw_max_reach`` jaw lengths from the base. A
 motion gate (:func:`gate_tips`) keeps the previous tip offsets when a detection jumps by more than
-``jaw_gate_frac`` jaw lengths, for at most ``jaw_gate_frames`` frames in a row. When no branch sticks
+``jaw_gate_frac`` jaw lengths, for at most ``jaw_gate_frames`` frames in a row, except an opening
+(``jaw_gate_accept_opening``: two branches, one of them where a previous tip was). When no branch sticks
 out of the body (closed jaws seen end-on, or buried in the grasped object), the tip is the farthest
 silhouette pixel within 60 degrees of the jaw direction. Fusion: a detection replaces the LK tips (matched to the previous
 tips so that tip 1 stays tip 1); without one, the LK tips stand while within reach of the base.
@@ -59,7 +61,7 @@ from flowkit.errors import ConfigError, PluginUnavailableError, StageError
 from flowkit.etl.registry import register_stage
 from flowkit.etl.stage import Arrays, FrameStage, StageConfig, StageOutput
 from flowkit.etl.stages.masks import frame_array, rectified_prompts
-from flowkit.geometry.jaws import assign_tips, detect_jaw_tips, project_onto_line
+from flowkit.geometry.jaws import JawDetectorParams, assign_tips, detect_jaw_tips, project_onto_line
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -117,6 +119,25 @@ class TracksLkConfig(StageConfig):
     base_on_tool_px: int = 2
     """A tracked jaw base with no pixel of its tool (mask bit, or metal/dark and not another tool) within
     this many pixels is lost (then carried by the tool mask's motion); negative disables the check."""
+    jaw_object_not_metal: bool = True
+    """The object mask's wide parts (those a disk of radius 0.13 jaw lengths fits in; not a thin needle)
+    never join the jaw silhouette. A pale object (a tissue flap) has the low saturation of metal, so
+    without this the silhouette floods over it: the body's centroid lands on the object, the distal
+    direction flips onto the shaft and the tips follow it (bimanual_reveal). When no tip is left, the
+    detection is retried with the object (jaws inside a flap they hold). False: only the tips avoid the
+    object (the behaviour before this option)."""
+    jaw_gate_accept_opening: bool = True
+    """The motion gate (``jaw_gate_frac``) lets an opening through: a detection of two branches at least
+    ``jaw_gate_open_frac`` jaw lengths apart that keeps one previous tip within the gate is accepted (the
+    other branch swung out). False: the gate holds an opening jaw's tips closed for ``jaw_gate_frames``."""
+    jaw_gate_open_frac: float = 0.3
+    """Smallest tip separation, in projected jaw lengths, of a detection that ``jaw_gate_accept_opening``
+    treats as an opening."""
+    jaw_body_radius_frac: float = 0.13
+    """Radius of the disk whose morphological opening removes the tool's body (clevis, shaft) and keeps the
+    jaw branches, in projected jaw lengths (:class:`flowkit.geometry.jaws.JawDetectorParams`)."""
+    jaw_half_angle_deg: float = 100.0
+    """Largest angle of a tip from the distal direction, degrees (``JawDetectorParams.half_angle_deg``)."""
 
     def __post_init__(self) -> None:
         for n in ("win_size_px", "jaw_win_size_px"):
@@ -139,6 +160,12 @@ class TracksLkConfig(StageConfig):
             )
         if self.patch_radius_px < 1:
             raise ConfigError(f"TracksLkConfig.patch_radius_px must be >= 1, got {self.patch_radius_px!r}")
+        if not 0 < self.jaw_body_radius_frac < 1:
+            raise ConfigError(f"TracksLkConfig.jaw_body_radius_frac must be in (0, 1), got {self.jaw_body_radius_frac!r}")
+        if not 0 < self.jaw_half_angle_deg <= 180:
+            raise ConfigError(f"TracksLkConfig.jaw_half_angle_deg must be in (0, 180], got {self.jaw_half_angle_deg!r}")
+        if not self.jaw_gate_open_frac >= 0:
+            raise ConfigError(f"TracksLkConfig.jaw_gate_open_frac must be >= 0, got {self.jaw_gate_open_frac!r}")
         if not self.jaw_max_reach > 0:
             raise ConfigError(f"TracksLkConfig.jaw_max_reach must be > 0, got {self.jaw_max_reach!r}")
         if not self.jaw_length_mm > 0:
@@ -458,35 +485,42 @@ class TracksLk(FrameStage):
             u0, v0 = max(int(base[0]) - R, 0), max(int(base[1]) - R, 0)
             crop = np.s_[v0:min(int(base[1]) + R + 1, h), u0:min(int(base[0]) + R + 1, w)]
             off = np.array([u0, v0], dtype=np.float64)
-            hsv = cv2.cvtColor(np.ascontiguousarray(rgb[crop]), cv2.COLOR_RGB2HSV)
-            # The tool's own silhouette: everything not tissue-coloured (metal grey/white, or the dark shaft).
-            metal = (hsv[..., 1] <= cfg.jaw_grey_max_saturation) | (hsv[..., 2] < cfg.jaw_grey_min_value)
             # A grasped needle is metal too: object pixels (and their outline) are never jaw tips.
             near_obj = cv2.dilate(obj[crop].astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
             mine_c = mine[crop]
             others = (tool_bits[crop] & ~np.uint8(1 << i)) > 0
-            sil = _jaw_mask(mine_c, metal & ~others, base - off, 2.0 * L)
-            # The jaws point away from the tool's body (clevis, shaft): the search half-space is centred on
-            # the direction from the body's centroid to the base, which needs no history.
-            away = _away_from_body(sil, base - off, L)
-            ref = away if away is not None else jaws.distal_dir[i]
-            det = detect_jaw_tips(sil, base - off, ref, length_px=L, exclude=near_obj & ~mine_c)
             pred = base + jaws.tips_rel[i]
             cand = None
-            if det is not None:
-                cand = assign_tips(det.tips_uv + off, pred)
-                if cfg.base_on_bar and det.bar_axis is not None:
-                    # Closed jaws are one bar along the jaw axis, which passes through the pivot: move the
-                    # base onto the bar's line (LK drifts across it when the tool rolls).
-                    base = kp.uv[b] = project_onto_line(
-                        base, det.bar_axis[0] + off, det.bar_axis[1], max_shift=0.5 * L
-                    )
-            else:
-                # No branch sticks out of the body (closed jaws pointing at the camera, or buried in a
-                # grasped object): the tip is the tool's farthest pixel in a narrow cone along the jaw.
-                tip = _farthest_in_cone(_connected_to(sil & ~near_obj, base - off, L), base - off, ref, L)
-                if tip is not None:
-                    cand = np.stack([tip, tip]) + off
+            # Without the object's wide parts first; when that finds no tip at all (the jaws inside a
+            # grasped flap that the object mask covers), once more with them, as before that option.
+            for drop_object in (True, False) if cfg.jaw_object_not_metal else (False,):
+                sil = _jaw_silhouette(rgb[crop], mine_c, others, obj[crop], base - off, L, cfg, drop_object=drop_object)
+                # The jaws point away from the tool's body (clevis, shaft): the search half-space is centred
+                # on the direction from the body's centroid to the base, which needs no history.
+                away = _away_from_body(sil, base - off, L)
+                ref = away if away is not None else jaws.distal_dir[i]
+                det = detect_jaw_tips(
+                    sil, base - off, ref, length_px=L, exclude=near_obj & ~mine_c,
+                    params=JawDetectorParams(
+                        body_radius_frac=cfg.jaw_body_radius_frac, half_angle_deg=cfg.jaw_half_angle_deg
+                    ),
+                )
+                if det is not None:
+                    cand = assign_tips(det.tips_uv + off, pred)
+                    if cfg.base_on_bar and det.bar_axis is not None:
+                        # Closed jaws are one bar along the jaw axis, which passes through the pivot: move
+                        # the base onto the bar's line (LK drifts across it when the tool rolls).
+                        base = kp.uv[b] = project_onto_line(
+                            base, det.bar_axis[0] + off, det.bar_axis[1], max_shift=0.5 * L
+                        )
+                else:
+                    # No branch sticks out of the body (closed jaws pointing at the camera, or buried in a
+                    # grasped object): the tip is the tool's farthest pixel in a narrow cone along the jaw.
+                    tip = _farthest_in_cone(_connected_to(sil & ~near_obj, base - off, L), base - off, ref, L)
+                    if tip is not None:
+                        cand = np.stack([tip, tip]) + off
+                if cand is not None:
+                    break
             if cand is None:
                 # Fusion: without a detection the LK tips stand while they stay within reach of the base.
                 for k in tips:
@@ -503,7 +537,8 @@ class TracksLk(FrameStage):
             # corner) is held at its previous offset, for at most jaw_gate_frames frames in a row.
             rel, jaws.held[i] = gate_tips(
                 cand - base, jaws.tips_rel[i], int(jaws.held[i]), gate_px=cfg.jaw_gate_frac * L,
-                max_held=cfg.jaw_gate_frames,
+                max_held=cfg.jaw_gate_frames, accept_opening=cfg.jaw_gate_accept_opening and det is not None
+                and det.open, open_min_px=cfg.jaw_gate_open_frac * L,
             )
             cand = base + rel
             kp.uv[tips] = cand
@@ -517,17 +552,26 @@ class TracksLk(FrameStage):
 
 
 def gate_tips(
-    rel: np.ndarray, prev_rel: np.ndarray, held: int, *, gate_px: float, max_held: int
+    rel: np.ndarray, prev_rel: np.ndarray, held: int, *, gate_px: float, max_held: int, accept_opening: bool = False,
+    open_min_px: float = 0.0,
 ) -> tuple[np.ndarray, int]:
     """Motion gate on one tool's detected tips, offsets from the base (2, 2) pixels.
 
     A detection whose tip moved more than ``gate_px`` from ``prev_rel`` is rejected and ``prev_rel`` kept,
     unless the gate already held ``max_held`` consecutive frames (``held``). ``gate_px <= 0`` or a NaN
-    ``prev_rel`` accepts. Returns (offsets (2, 2), new ``held`` count).
+    ``prev_rel`` accepts. With ``accept_opening``, an open detection (tips at least ``open_min_px`` apart)
+    that keeps one of the previous tips within ``gate_px`` is accepted too: a jaw that opens swings one
+    branch away by up to its whole length in one or two frames, which the gate would otherwise hold for
+    ``max_held`` frames. Returns (offsets (2, 2), new ``held`` count).
     """
     if gate_px <= 0 or not np.all(np.isfinite(prev_rel)):
         return rel, 0
     jump = float(np.max(np.linalg.norm(rel - prev_rel, axis=1)))
+    if jump > gate_px and accept_opening and float(np.linalg.norm(rel[0] - rel[1])) >= open_min_px:
+        # Each detected tip against the nearest previous tip: one of them must have stayed.
+        stay = np.linalg.norm(rel[:, None, :] - prev_rel[None, :, :], axis=-1).min(axis=1)
+        if float(stay.min()) <= gate_px:
+            return rel, 0
     if jump > gate_px and held < max_held:
         return prev_rel.copy(), held + 1
     return rel, 0
@@ -550,6 +594,26 @@ def _on_tool(rgb: np.ndarray, mine: np.ndarray, others: np.ndarray, uv: np.ndarr
     hsv = cv2.cvtColor(patch, cv2.COLOR_RGB2HSV)
     metal = (hsv[..., 1] <= cfg.jaw_grey_max_saturation) | (hsv[..., 2] < cfg.jaw_grey_min_value)
     return bool((metal & ~others[sl]).any())
+
+
+def _jaw_silhouette(
+    rgb: np.ndarray, mine: np.ndarray, others: np.ndarray, obj: np.ndarray, base: np.ndarray, length_px: float,
+    cfg: TracksLkConfig, *, drop_object: bool = True,
+) -> np.ndarray:
+    """One tool's silhouette around its ``base`` (module docstring): its mask bit plus the pixels that are
+    not tissue-coloured (metal grey/white, or the dark shaft), not another tool's and, with
+    ``cfg.jaw_object_not_metal`` and ``drop_object``, not in the object's wide parts, connected to the
+    base. All (H, W) arrays of one crop."""
+    hsv = cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2HSV)
+    grey = (hsv[..., 1] <= cfg.jaw_grey_max_saturation) | (hsv[..., 2] < cfg.jaw_grey_min_value)
+    grey &= ~others
+    if cfg.jaw_object_not_metal and drop_object and obj.any():
+        # Only the object's wide parts: a thin grasped needle cannot pass for the tool's body, and its
+        # pixels next to the jaws help the body's outline; a pale flap can.
+        r = max(1, int(round(0.13 * length_px)))
+        disk = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1,) * 2)
+        grey &= ~(cv2.morphologyEx(obj.astype(np.uint8), cv2.MORPH_OPEN, disk) > 0)
+    return _jaw_mask(mine, grey, base, 2.0 * length_px)
 
 
 def _connected_to(mask: np.ndarray, base: np.ndarray, length_px: float) -> np.ndarray:

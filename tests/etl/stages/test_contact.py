@@ -91,3 +91,43 @@ def test_config_validation_names_field():
         ContactFilteredConfig(lambda_mm=0.0)
     with pytest.raises(ConfigError, match="alpha.*1.5"):
         ContactFilteredConfig.from_dict({"alpha": 1.5})
+
+
+def test_occluded_by_jaw_variant_by_hand():
+    """Eq. (4) holds an occluded query; ``occluded_by_jaw`` updates it while it is within d_prox of p^jaw.
+
+    alpha = gamma = 0.5, jaw closed from t = 1 to 4 at the origin. Query 0 (at the origin, inside d_prox)
+    and query 1 (at 4 mm, beyond d_prox = 3 mm: evidence exp(-0.5)) are both visible at t = 1 and hidden
+    by the jaw from t = 2 on, still covered by the spline."""
+    T = 6
+    q = np.zeros((T, 2, 3))
+    q[:, 1, 0] = 4 * MM
+    closed = np.zeros((T, 1), bool)
+    closed[1:5, 0] = True
+    vis = np.zeros((T, 2), bool)
+    vis[:2] = True
+    inputs = {
+        "lift3d": {"queries_obj_m": q.astype(np.float32), "visibility": vis},
+        "splines": {"queries_smooth_m": q.astype(np.float32), "coverage": np.ones((T, 2), bool)},
+        "tools": {"jaw_midpoint_obj_m": np.zeros((T, 1, 3), np.float32), "jaw_closed": closed},
+    }
+    base = {"d_prox_mm": 3.0, "lambda_mm": 2.0, "alpha": 0.5, "gamma": 0.5}
+    paper = ContactFiltered(ContactFilteredConfig(**base)).process(make_ctx(T), inputs)[0]["contact"]
+    variant = ContactFiltered(ContactFilteredConfig(**base, occluded_by_jaw=True)).process(make_ctx(T), inputs)[0]["contact"]
+    e1 = np.exp(-0.5)
+    # Eq. (4): one update at t = 1, held while hidden and closed, halved once the jaw opens at t = 5
+    np.testing.assert_allclose(paper[:, 0], [0, 0.5, 0.5, 0.5, 0.5, 0.25], rtol=1e-6)
+    np.testing.assert_allclose(paper[:, 1], [0, e1 / 2, e1 / 2, e1 / 2, e1 / 2, e1 / 4], rtol=1e-6)
+    # variant: query 0 keeps rising while hidden (.75, .875, .9375); query 1 is beyond d_prox: held as Eq. (4)
+    np.testing.assert_allclose(variant[:, 0], [0, 0.5, 0.75, 0.875, 0.9375, 0.46875], rtol=1e-6)
+    np.testing.assert_allclose(variant[:, 1], paper[:, 1], rtol=1e-6)
+    # The spline stops covering query 0 at t = 3 (position unknown): its last known position still counts.
+    q[3:, 0] = np.nan
+    cov = np.ones((T, 2), bool)
+    cov[3:, 0] = False
+    inputs["splines"] = {"queries_smooth_m": q.astype(np.float32), "coverage": cov}
+    gap = ContactFiltered(ContactFilteredConfig(**base, occluded_by_jaw=True)).process(make_ctx(T), inputs)[0]
+    np.testing.assert_allclose(gap["contact"][:, 0], variant[:, 0], rtol=1e-6)
+    assert np.isnan(gap["evidence"][3:, 0]).all()  # the evidence output stays Eq. (3) on known positions
+    paper_gap = ContactFiltered(ContactFilteredConfig(**base)).process(make_ctx(T), inputs)[0]["contact"]
+    np.testing.assert_allclose(paper_gap[:, 0], paper[:, 0], rtol=1e-6)

@@ -201,3 +201,78 @@ def test_closed_bar_axis_and_projection_onto_it():
     np.testing.assert_array_equal(project_onto_line(drifted, p0, u, max_shift=3.0), drifted)  # too far: kept
     mask_open, _ = _tool(25.0)
     assert detect_jaw_tips(mask_open, BASE, np.array([-1.0, 0.0]), length_px=L).bar_axis is None
+
+
+def test_motion_gate_lets_an_opening_through_but_not_a_double_jump():
+    from flowkit.etl.stages.tracks2d import gate_tips
+
+    prev = np.array([[-20.0, 0.0], [-20.0, 0.0]])  # closed: both tips on one bar
+    opening = np.array([[-19.0, 2.0], [-10.0, 17.0]])  # one tip stays, the other swings 20 px out
+    rel, held = gate_tips(opening, prev, 0, gate_px=12.0, max_held=5)
+    np.testing.assert_array_equal(rel, prev)  # the plain gate holds an opening jaw closed
+    assert held == 1
+    rel, held = gate_tips(opening, prev, 0, gate_px=12.0, max_held=5, accept_opening=True, open_min_px=6.0)
+    np.testing.assert_array_equal(rel, opening)
+    assert held == 0
+    both_jump = np.array([[0.0, -20.0], [-10.0, 17.0]])  # neither tip stayed: a wrong lock, still gated
+    rel, held = gate_tips(both_jump, prev, 0, gate_px=12.0, max_held=5, accept_opening=True, open_min_px=6.0)
+    np.testing.assert_array_equal(rel, prev)
+    assert held == 1
+    narrow = np.array([[-20.0, 0.0], [-20.0, 13.0]])  # tips only 13 px apart < open_min_px: not an opening
+    rel, _ = gate_tips(narrow, prev, 0, gate_px=12.0, max_held=5, accept_opening=True, open_min_px=14.0)
+    np.testing.assert_array_equal(rel, prev)
+
+
+def test_jaw_silhouette_does_not_flood_a_pale_object():
+    """A pale (low-saturation) object touching the jaws joins the silhouette unless it is excluded."""
+    from flowkit.etl.stages.tracks2d import _jaw_silhouette
+
+    mask, _ = _tool(25.0)
+    rgb = np.empty((H, W, 3), np.uint8)
+    rgb[...] = (190, 60, 60)  # saturated tissue
+    rgb[mask] = (140, 140, 140)  # grey metal
+    obj = np.zeros((H, W), bool)
+    obj[20:52, 10:40] = True  # a pale flap under the jaws' ends
+    rgb[obj & ~mask] = (200, 180, 170)  # saturation ~38: "metal" to the colour test
+    mine = np.zeros((H, W), bool)
+    none = np.zeros((H, W), bool)
+    flooded = _jaw_silhouette(rgb, mine, none, obj, BASE, L, TracksLkConfig(jaw_object_not_metal=False))
+    clean = _jaw_silhouette(rgb, mine, none, obj, BASE, L, TracksLkConfig())
+    assert (flooded & obj & ~mask).sum() > 100
+    assert not (clean & obj & ~mask).any()
+    assert (clean & mask).sum() >= 0.9 * (flooded & mask).sum()  # the tool itself is still there
+    det = detect_jaw_tips(clean, BASE, np.array([-1.0, 0.0]), length_px=L)
+    assert det is not None and det.open
+
+
+def test_jaws_behind_a_wide_pale_object_fall_back_to_the_full_silhouette():
+    """A pale object (a flap the jaws hold) lies between the clevis and the jaw ends. Without the object's
+    wide parts the ends are cut off from the base and no tip is found; tracks2d then retries with them
+    (the flap acting as body, the ends sticking out of it) and finds both tips."""
+    from flowkit.etl.stages.tracks2d import _jaw_silhouette
+
+    frames, truths = [], []
+    for _ in range(3):
+        f, truth, _ = _jaw_frame(25.0, 0.0)
+        obj = np.zeros((H, W), np.uint8)
+        obj[20:53, 46:58] = 1  # wide, across both branches' proximal halves; the tips (x ~ 38) stay outside
+        img = f["left"]
+        img[(obj > 0) & (img[..., 0] == 190)] = (200, 185, 180)  # pale, low saturation: "metal" by colour
+        f["masks.object_mask"] = obj
+        frames.append(f)
+        truths.append(truth)
+    tip_far = BASE + 30.0 * np.array([-1.0, 0.0])  # prompt length 30 px: L = 30, so the clevis rim (r = 5) is no tip
+    sil = _jaw_silhouette(frames[1]["left"], frames[1]["masks.tool_mask"] > 0, np.zeros((H, W), bool),
+                          frames[1]["masks.object_mask"] > 0, BASE, 30.0, TracksLkConfig())
+    assert not sil[:, :44].any()  # the jaw ends are not connected to the base without the flap
+    prompts = Prompts(
+        object=ObjectPrompt(points=((10.0, 10.0),)),
+        tools=(ToolPrompt(name="psm1", jaw_tips=(tuple(tip_far), tuple(tip_far)), jaw_base=tuple(BASE)),),
+    )
+    queries = {"queries": {"queries_uv": np.array([[10.0, 10.0], [20.0, 60.0]])}}
+    out = list(TracksLk(TracksLkConfig()).process_frames(make_ctx(3, prompts=prompts), queries, iter(frames)))
+    for t in (1, 2):
+        assert out[t]["tool_kp_visible"][0, :2].all()
+        tips = out[t]["tool_kp_uv"][0, :2].astype(np.float64)
+        err = np.linalg.norm(assign_tips(tips, truths[t]) - truths[t], axis=1)
+        assert err.max() < 2.5, (t, err)

@@ -132,7 +132,7 @@ def test_rigid_bar_constraint_puts_the_tips_one_jaw_length_from_the_base():
     """The tips' mask depth is off (0.11 m); the jaw-length constraint recovers the true 0.105 m."""
     ctx, inputs, _, _, L = _rigid_bar_scene(0.11)  # base at 100 mm, the tips' pixels read 110 mm
     K = ctx.rect.K_rect
-    cfg = ToolsStereoConfig(base_depth_offset_mm=0.0, jaw_length_mm=1000 * L)
+    cfg = ToolsStereoConfig(base_depth_offset_mm=0.0, jaw_length_mm=1000 * L, tip_extent_mm=0.0)
     arrays, _ = ToolsStereo(cfg).process(ctx, inputs)
     p = arrays["jaw_points_obj_m"][0, 0].astype(np.float64) + np.array([0.0, 0.0, Z])
     np.testing.assert_allclose(p[:, 2], [0.105, 0.105, Z], atol=1e-6)
@@ -149,10 +149,26 @@ def test_jaw_direction_away_takes_the_solution_behind_the_base():
     assert z_front < Z - 1e-3
     tip_z = {}
     for direction in ("away", "mask_depth"):
-        cfg = ToolsStereoConfig(base_depth_offset_mm=0.0, jaw_length_mm=1000 * L, jaw_direction=direction)
+        cfg = ToolsStereoConfig(base_depth_offset_mm=0.0, jaw_length_mm=1000 * L, tip_extent_mm=0.0, jaw_direction=direction)
         arrays, _ = ToolsStereo(cfg).process(ctx, inputs)
         tip_z[direction] = float(arrays["jaw_points_obj_m"][0, 0, 0, 2]) + Z
     assert tip_z["away"] == pytest.approx(0.105, abs=1e-6)
     assert tip_z["mask_depth"] == pytest.approx(z_front, abs=1e-6)
     with pytest.raises(ConfigError, match="jaw_direction"):
         ToolsStereoConfig(jaw_direction="towards")
+
+
+def test_tip_extent_moves_the_tips_back_along_the_bar():
+    """The tip pixel is the silhouette's end, ``e`` beyond the tip point: the rigid bar is solved for
+    ``L + e`` (the pixel's ray at 0.105 m) and the tips put back to ``L`` on the base-tip line."""
+    ctx, inputs, ray, base, L_pix = _rigid_bar_scene(0.11)  # base-to-pixel-point distance L_pix
+    e = 0.002
+    cfg = ToolsStereoConfig(base_depth_offset_mm=0.0, jaw_length_mm=1000 * (L_pix - e), tip_extent_mm=1000 * e)
+    arrays, _ = ToolsStereo(cfg).process(ctx, inputs)
+    p = arrays["jaw_points_obj_m"][0, 0].astype(np.float64) + np.array([0.0, 0.0, Z])
+    end = 0.105 * ray(44, 30)
+    expect = base + (end - base) * (L_pix - e) / L_pix
+    np.testing.assert_allclose(p[:2].mean(axis=0), expect, atol=1e-6)
+    np.testing.assert_allclose(np.linalg.norm(p[:2].mean(axis=0) - p[2]), L_pix - e, rtol=1e-5)
+    with pytest.raises(ConfigError, match="tip_extent_mm"):
+        ToolsStereoConfig(tip_extent_mm=-1.0)
