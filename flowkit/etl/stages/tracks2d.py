@@ -2,16 +2,22 @@
 
 ``tracks2d: lk`` (default, CPU): frame-to-frame pyramidal Lucas-Kanade (``cv2.calcOpticalFlowPyrLK``)
 with a forward-backward check. A query is *lost* when LK fails, the forward-backward error exceeds
-``fb_threshold_px``, it leaves the image, or the current frame's tool mask (dilated by ``tool_margin_px``)
-covers its new or its previous position: a tool over the object occludes it, and LK would otherwise
-follow the tool.
+``fb_threshold_px``, it leaves the image, the current frame's tool mask (dilated by ``tool_margin_px``,
+default 0: only the mask itself) covers its new or its previous position (a tool over the object occludes
+it, and LK would otherwise follow the tool), the NCC of its patch to the last one drops below
+``track_ncc_min``, or its motion differs by more than ``motion_tol_px`` from the median motion of its
+``neighbors`` nearest tracked queries (a tool passing beside it dragged its window; the tool mask misses
+much of the tool). The stage's meta counts the losses by the first check failed (``lost_by_reason``).
 
 Re-acquisition (``reacquire: true``): for a lost query, the queries that are visible both now and at the
-frame the lost one was last seen define a local affine motion (least squares over its ``neighbors``
-nearest such neighbours, at least ``min_neighbors``; below 3 their mean translation); the lost query's last position mapped by that
-motion is the prediction. It is accepted only when the prediction is off the tools and the normalised
-cross-correlation (NCC) of the patch saved when it was last seen, searched within ``search_radius_px`` of
-the prediction, peaks at ``>= ncc_min``; the peak (sub-pixel by a parabola fit) is the new position.
+frame the lost one was last seen define a local motion (over its ``neighbors`` nearest such neighbours, at
+least ``min_neighbors``: least-squares affine when they spread in 2D, a similarity when they lie nearly on
+a line, as along a needle, see ``affine_min_spread``; one neighbour: its translation); the lost query's
+last position mapped by that motion is the prediction. With too few neighbours (every query near it lost)
+and ``reacquire_static``, the prediction is its last position (no motion). It is accepted only when the
+prediction is off the tools and the normalised cross-correlation (NCC) of the patch saved when it was last
+seen, searched within ``search_radius_px`` of the prediction, peaks at ``>= ncc_min``; the peak (sub-pixel
+by a parabola fit) is the new position. ``masked_ncc`` (off) leaves the tool-mask pixels out of every NCC.
 Jaw keypoints are re-acquired the same way, predicted by the mean motion of the tool's other visible
 keypoints, or by the motion of the tool mask's centroid when all three are lost.
 
@@ -66,14 +72,29 @@ from flowkit.geometry.jaws import assign_tips, detect_jaw_tips, project_onto_lin
 class TracksLkConfig(StageConfig):
     """Pyramidal Lucas-Kanade with forward-backward check and NCC-verified re-acquisition."""
 
-    win_size_px: int = 15
-    """LK window side, pixels (odd)."""
+    win_size_px: int = 11
+    """LK window side, pixels (odd). 11, not 15: a needle is 2-4 px wide, so a wider window is mostly the
+    tissue behind it and the tool passing beside it (docs/extraction.md has the measurements)."""
     max_level: int = 3
     """LK pyramid levels above the full-resolution image."""
     fb_threshold_px: float = 1.0
     """Largest forward-backward error of a kept track, pixels."""
-    tool_margin_px: int = 2
-    """A query within this many pixels of a tool mask counts as occluded, pixels."""
+    tool_margin_px: int = 0
+    """A query within this many pixels of a tool mask counts as occluded, pixels. 0: only a query under
+    the mask is; the queries right next to the jaw are the ones whose contact Eq. (4) must see."""
+    masked_ncc: bool = False
+    """Leave the pixels of the tool mask (dilated by ``ncc_tool_margin_px``) out of every NCC, in the template
+    (when it was taken) and in the current frame: a query next to the jaw keeps its patch comparable
+    although part of the patch is covered. A comparison needs ``ncc_min_valid`` of the patch."""
+    ncc_tool_margin_px: int = 1
+    """Dilation of the tool mask for ``masked_ncc``, pixels (the anti-aliased edge; 2 leaves too little of
+    the patch of a query 2 px from the jaw)."""
+    ncc_min_valid: float = 0.5
+    """Fewest fraction of the patch left for a masked NCC; below it the NCC fails, in (0, 1]."""
+    motion_tol_px: float = 3.0
+    """A tracked query whose frame-to-frame motion differs by more than this from the median motion of
+    its ``neighbors`` nearest tracked queries (at least 3) is lost: a tool passing next to it dragged its
+    LK window (the tool mask often misses part of the tool), pixels; 0 disables the check."""
     track_ncc_min: float = 0.7
     """A tracked point is lost when the NCC between its patch in the previous frame and its patch at the
     new position drops below this (catches LK being dragged by a tool edge), in [-1, 1]."""
@@ -82,7 +103,14 @@ class TracksLkConfig(StageConfig):
     neighbors: int = 8
     """Neighbours used for the local affine prediction of a lost query."""
     min_neighbors: int = 2
-    """Fewest neighbours for a prediction (3 or more: affine map; fewer: their mean translation)."""
+    """Fewest neighbours for a prediction (3 or more: affine map; 2: similarity; 1: their mean translation)."""
+    affine_min_spread: float = 0.2
+    """The neighbours' second principal spread must reach this fraction of the first for an affine
+    prediction; nearly collinear neighbours (a thin needle) get a similarity instead, in [0, 1]."""
+    reacquire_static: bool = True
+    """A lost query with fewer than ``min_neighbors`` visible neighbours (every query near it lost, e.g.
+    all of a needle under the tool) is searched for around its last-seen position (no-motion prediction),
+    with the same NCC verification; false keeps such queries lost."""
     patch_radius_px: int = 5
     """Half-size of the NCC template, pixels (template side 2r+1)."""
     search_radius_px: int = 4
@@ -127,7 +155,7 @@ class TracksLkConfig(StageConfig):
                 f"TracksLkConfig needs jaw_gate_frac >= 0 and jaw_gate_frames >= 0, got {self.jaw_gate_frac!r}, "
                 f"{self.jaw_gate_frames!r}"
             )
-        for n in ("max_level", "tool_margin_px", "search_radius_px"):
+        for n in ("max_level", "tool_margin_px", "search_radius_px", "motion_tol_px", "ncc_tool_margin_px"):
             if getattr(self, n) < 0:
                 raise ConfigError(f"TracksLkConfig.{n} must be >= 0, got {getattr(self, n)!r}")
         if not self.fb_threshold_px > 0:
@@ -137,6 +165,10 @@ class TracksLkConfig(StageConfig):
                 f"TracksLkConfig needs 1 <= min_neighbors <= neighbors, got min_neighbors={self.min_neighbors!r}, "
                 f"neighbors={self.neighbors!r}"
             )
+        if not 0.0 < self.ncc_min_valid <= 1.0:
+            raise ConfigError(f"TracksLkConfig.ncc_min_valid must be in (0, 1], got {self.ncc_min_valid!r}")
+        if not 0.0 <= self.affine_min_spread <= 1.0:
+            raise ConfigError(f"TracksLkConfig.affine_min_spread must be in [0, 1], got {self.affine_min_spread!r}")
         if self.patch_radius_px < 1:
             raise ConfigError(f"TracksLkConfig.patch_radius_px must be >= 1, got {self.patch_radius_px!r}")
         if not self.jaw_max_reach > 0:
@@ -162,11 +194,15 @@ class _PointSet:
         self.last_seen = np.where(visible0, 0, -1)
         self.last_uv = self.uv.copy()
         self.templates: list[np.ndarray | None] = [None] * len(uv0)
+        # Per template, the pixels not covered by a tool when it was taken (None: all of them).
+        self.template_valid: list[np.ndarray | None] = [None] * len(uv0)
         for k in np.flatnonzero(visible0):
             self.templates[k] = _patch(gray0, self.uv[k], patch)
 
-    def commit(self, gray: np.ndarray, t: int) -> None:
-        """Record frame ``t``; refresh last-seen positions and templates of the visible points."""
+    def commit(self, gray: np.ndarray, t: int, occluder: np.ndarray | None = None) -> None:
+        """Record frame ``t``; refresh last-seen positions and templates of the visible points.
+
+        ``occluder``: (H, W) float32, 1 on tool pixels (masked NCC), or None."""
         self.uv[~self.visible] = np.nan
         self.history_uv.append(self.uv.copy())
         vis = np.flatnonzero(self.visible)
@@ -174,6 +210,11 @@ class _PointSet:
         self.last_uv[vis] = self.uv[vis]
         for k in vis:
             self.templates[k] = _patch(gray, self.uv[k], self.patch)
+            self.template_valid[k] = None if occluder is None else _patch(occluder, self.uv[k], self.patch) < 0.5
+
+
+#: Checks of :meth:`TracksLk._step`, in order; a lost query counts under the first it fails.
+_LOSS_REASONS = ("lk_status", "forward_backward", "left_image", "tool_mask", "track_ncc", "neighbour_motion")
 
 
 def _patch(gray: np.ndarray, uv: np.ndarray, r: int) -> np.ndarray:
@@ -212,6 +253,51 @@ def _ncc(a: np.ndarray, b: np.ndarray) -> float:
     return float((a * b).sum() / den)
 
 
+def _ncc_masked(a: np.ndarray, b: np.ndarray, valid: np.ndarray, min_valid: float) -> float:
+    """:func:`_ncc` over the ``valid`` pixels only; -1 when fewer than ``min_valid`` of them are valid."""
+    if valid.mean() < min_valid:
+        return -1.0
+    return _ncc(a[valid], b[valid])
+
+
+def _ncc_search_masked(
+    gray: np.ndarray, template: np.ndarray, valid: np.ndarray | None, occluder: np.ndarray, center: np.ndarray,
+    s: int, min_valid: float,
+) -> tuple[np.ndarray, float]:
+    """:func:`_ncc_search` over one set of template pixels: those ``valid`` (not covered when it was taken)
+    and not on ``occluder`` (H, W) float32 (1 on tools) in the patch at ``center`` now. The same pixels at
+    every offset, so that the count of usable pixels cannot pull the peak away from the tool; with fewer
+    than ``min_valid`` of the template usable, the score is -1. Falls back to the unmasked search when
+    nothing is covered."""
+    r = template.shape[0] // 2
+    side = 2 * (r + s) + 1
+    cx, cy = float(center[0]), float(center[1])
+    use = cv2.getRectSubPix(occluder, template.shape[::-1], (cx, cy)) < 0.5
+    if valid is not None:
+        use &= valid
+    if use.all():
+        return _ncc_search(gray, template, center, s)
+    if use.mean() < min_valid or float(template[use].std()) < 1e-3:
+        return center, -1.0
+    window = cv2.getRectSubPix(gray, (side, side), (cx, cy)).astype(np.float32)
+    n = 2 * s + 1
+    win = np.lib.stride_tricks.sliding_window_view(window, template.shape)[..., use]  # (n, n, P)
+    t = template[use] - template[use].mean()
+    wa = win - win.mean(axis=-1, keepdims=True)
+    den = np.sqrt(float((t * t).sum()) * (wa * wa).sum(axis=-1))
+    scores = np.where(den > 1e-6, (wa @ t) / np.maximum(den, 1e-12), -1.0)
+    iy, ix = np.unravel_index(int(np.argmax(scores)), scores.shape)
+    best = float(scores[iy, ix])
+
+    def parabola(a: float, b: float, c: float) -> float:
+        den = a - 2 * b + c
+        return 0.0 if abs(den) < 1e-9 else float(np.clip(0.5 * (a - c) / den, -0.5, 0.5))
+
+    dx = parabola(scores[iy, ix - 1], best, scores[iy, ix + 1]) if 0 < ix < n - 1 else 0.0
+    dy = parabola(scores[iy - 1, ix], best, scores[iy + 1, ix]) if 0 < iy < n - 1 else 0.0
+    return center + np.array([ix - s + dx, iy - s + dy]), best
+
+
 def _ncc_search(gray: np.ndarray, template: np.ndarray, center: np.ndarray, s: int) -> tuple[np.ndarray, float]:
     """Best NCC match of ``template`` within ``s`` px of ``center``; (uv, score), sub-pixel."""
     r = template.shape[0] // 2
@@ -238,7 +324,7 @@ class TracksLk(FrameStage):
 
     name = "tracks2d"
     impl = "lk"
-    version = "4"
+    version = "5"
     config_cls = TracksLkConfig
     inputs = ("frames", "masks", "queries", "prompts")
     optional_inputs = ("depth",)
@@ -254,6 +340,7 @@ class TracksLk(FrameStage):
         self._all_lost: list[int] = []
         self._reacquired = 0
         self._lost_events = 0
+        self._lost_by = dict.fromkeys(_LOSS_REASONS, 0)
         self._num_frames = 0
         self._kp_never: list[str] = []
         self._jaw_detected = 0
@@ -268,8 +355,8 @@ class TracksLk(FrameStage):
                 f"episode {ctx.episode}: every query is lost at frames {runs} (tool occlusion or tracking "
                 "failure); those frames have no flow or contact evidence"
             )
-        meta = {"lost_events": self._lost_events, "reacquired": self._reacquired, "frames": self._num_frames,
-                "jaw_detections": self._jaw_detected}
+        meta = {"lost_events": self._lost_events, "lost_by_reason": dict(self._lost_by), "reacquired": self._reacquired,
+                "frames": self._num_frames, "jaw_detections": self._jaw_detected}
         return {}, StageOutput(meta=meta, warnings=warnings)
 
     def _run(
@@ -302,6 +389,11 @@ class TracksLk(FrameStage):
             tools_any = tool_bits > 0
             tools_near = cv2.dilate(tools_any.astype(np.uint8), kernel) > 0 if cfg.tool_margin_px else tools_any
             centroids.append(_centroids(tool_bits, n_tools))
+            tools_ncc = None
+            if cfg.masked_ncc:
+                r = cfg.ncc_tool_margin_px
+                k_ncc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+                tools_ncc = (cv2.dilate(tools_any.astype(np.uint8), k_ncc) if r else tools_any.astype(np.uint8)).astype(np.float32)
             if t == 0:
                 vis0 = _inside(queries, w, h, -0.5) & ~_in_mask(tools_near, queries)
                 if not vis0.any():
@@ -312,21 +404,24 @@ class TracksLk(FrameStage):
                         stage=self.name,
                     )
                 q = _PointSet(queries, vis0, gray, cfg.patch_radius_px)
+                if tools_ncc is not None:
+                    for k in np.flatnonzero(vis0):
+                        q.template_valid[k] = _patch(tools_ncc, q.uv[k], cfg.patch_radius_px) < 0.5
                 kp_flat = tool_kp0.reshape(-1, 2)
                 kp = _PointSet(kp_flat, _inside(kp_flat, w, h, -0.5), gray, cfg.patch_radius_px)
                 jaws = _JawState(tool_kp0, centroids[0])
             else:
-                self._step(prev, gray, q, lk, occluder=tools_near)
+                self._step(prev, gray, q, lk, occluder=tools_near, ncc_occluder=tools_ncc)
                 self._step(prev, gray, kp, lk_kp, occluder=None)
                 if cfg.reacquire:
-                    self._reacquire_queries(gray, q, tools_near)
+                    self._reacquire_queries(gray, q, tools_near, tools_ncc)
                     self._reacquire_keypoints(gray, kp, n_tools, centroids)
                 if cfg.jaw_detect and n_tools:
                     obj = _optional_frame(item, inputs, "masks", "object_mask", t)
                     obj = obj > 0 if obj is not None else np.zeros((h, w), dtype=bool)
                     depth = _optional_frame(item, inputs, "depth", "depth_m", t)
                     self._detect_jaws(ctx, np.asarray(item["left"]), tool_bits, obj, depth, kp, jaws, centroids)
-                q.commit(gray, t)
+                q.commit(gray, t, tools_ncc)
                 kp.commit(gray, t)
             if not q.visible.any():
                 self._all_lost.append(t)
@@ -339,7 +434,10 @@ class TracksLk(FrameStage):
                 "tool_kp_visible": kp.visible.reshape(n_tools, 3).copy(),
             }
 
-    def _step(self, prev: np.ndarray, gray: np.ndarray, ps: _PointSet, lk: dict, *, occluder: np.ndarray | None) -> None:
+    def _step(
+        self, prev: np.ndarray, gray: np.ndarray, ps: _PointSet, lk: dict, *, occluder: np.ndarray | None,
+        ncc_occluder: np.ndarray | None = None,
+    ) -> None:
         """LK prev -> gray for the visible points of ``ps`` with the forward-backward check."""
         idx = np.flatnonzero(ps.visible)
         if idx.size == 0:
@@ -350,21 +448,52 @@ class TracksLk(FrameStage):
         p0b, st2, _ = cv2.calcOpticalFlowPyrLK(gray, prev, p1, None, **lk)
         p1 = p1.reshape(-1, 2).astype(np.float64)
         fb = np.linalg.norm(p0b.reshape(-1, 2) - p0.reshape(-1, 2), axis=1)
-        ok = (st1.ravel() == 1) & (st2.ravel() == 1) & (fb <= self.config.fb_threshold_px) & _inside(p1, w, h)
+        # Each check in order; a lost point is counted under the first one it fails (meta lost_by_reason).
+        checks = {
+            "lk_status": (st1.ravel() == 1) & (st2.ravel() == 1),
+            "forward_backward": fb <= self.config.fb_threshold_px,
+            "left_image": _inside(p1, w, h),
+        }
         if occluder is not None:
             # Occluded when the tool now covers the new position, or the old one: a tool sliding over a
             # point drags LK along with it, so the new position alone is not enough.
-            ok &= ~_in_mask(occluder, p1) & ~_in_mask(occluder, ps.uv[idx])
+            checks["tool_mask"] = ~_in_mask(occluder, p1) & ~_in_mask(occluder, ps.uv[idx])
+        ok = np.logical_and.reduce(list(checks.values()))
+        ncc_ok = np.ones_like(ok)
         for j in np.flatnonzero(ok):
             tmpl = ps.templates[idx[j]]
-            if tmpl is not None and _ncc(tmpl, _patch(gray, p1[j], ps.patch)) < self.config.track_ncc_min:
-                ok[j] = False
+            if tmpl is None:
+                continue
+            if ncc_occluder is not None:
+                valid = _patch(ncc_occluder, p1[j], ps.patch) < 0.5
+                tv = ps.template_valid[idx[j]]
+                score = _ncc_masked(tmpl, _patch(gray, p1[j], ps.patch), valid if tv is None else valid & tv,
+                                    self.config.ncc_min_valid)
+            else:
+                score = _ncc(tmpl, _patch(gray, p1[j], ps.patch))
+            if score < self.config.track_ncc_min:
+                ncc_ok[j] = False
+        checks["track_ncc"] = ncc_ok
+        ok &= ncc_ok
+        if occluder is not None and self.config.motion_tol_px > 0:
+            checks["neighbour_motion"] = _motion_consistent(
+                ps.uv[idx], p1, ok, self.config.neighbors, self.config.motion_tol_px
+            )
+            ok &= checks["neighbour_motion"]
         ps.uv[idx] = np.where(ok[:, None], p1, np.nan)
         lost = idx[~ok]
         ps.visible[lost] = False
-        self._lost_events += int(lost.size) if occluder is not None else 0
+        if occluder is not None:
+            self._lost_events += int(lost.size)
+            failed = ~ok
+            for reason, passed in checks.items():
+                self._lost_by[reason] += int((failed & ~passed).sum())
+                failed &= passed
 
-    def _verify(self, gray: np.ndarray, ps: _PointSet, k: int, pred: np.ndarray, occluder: np.ndarray | None) -> None:
+    def _verify(
+        self, gray: np.ndarray, ps: _PointSet, k: int, pred: np.ndarray, occluder: np.ndarray | None,
+        ncc_occluder: np.ndarray | None = None,
+    ) -> None:
         cfg = self.config
         h, w = gray.shape
         tmpl = ps.templates[k]
@@ -373,7 +502,13 @@ class TracksLk(FrameStage):
             return
         if occluder is not None and _in_mask(occluder, pred[None])[0]:
             return
-        uv, score = _ncc_search(gray, tmpl, pred, cfg.search_radius_px)
+        if ncc_occluder is not None:
+            if float(tmpl.std()) < 1e-3:
+                return  # textureless: never re-acquire from it
+            uv, score = _ncc_search_masked(gray, tmpl, ps.template_valid[k], ncc_occluder, pred, cfg.search_radius_px,
+                                           cfg.ncc_min_valid)
+        else:
+            uv, score = _ncc_search(gray, tmpl, pred, cfg.search_radius_px)
         if score < cfg.ncc_min or not _inside(uv[None], w, h)[0]:
             return
         if occluder is not None and _in_mask(occluder, uv[None])[0]:
@@ -382,19 +517,24 @@ class TracksLk(FrameStage):
         ps.visible[k] = True
         self._reacquired += int(occluder is not None)
 
-    def _reacquire_queries(self, gray: np.ndarray, q: _PointSet, tools_near: np.ndarray) -> None:
+    def _reacquire_queries(
+        self, gray: np.ndarray, q: _PointSet, tools_near: np.ndarray, tools_ncc: np.ndarray | None = None
+    ) -> None:
         cfg = self.config
         lost = np.flatnonzero(~q.visible & (q.last_seen >= 0))
         for k in lost:
             then = q.history_uv[q.last_seen[k]]
             both = np.flatnonzero(q.visible & np.all(np.isfinite(then), axis=1))
             both = both[both != k]
-            if both.size < cfg.min_neighbors:
+            if both.size >= cfg.min_neighbors:
+                d = np.linalg.norm(then[both] - q.last_uv[k], axis=1)
+                nb = both[np.argsort(d, kind="stable")[: cfg.neighbors]]
+                pred = _predict_affine(then[nb], q.uv[nb], q.last_uv[k], cfg.affine_min_spread)
+            elif cfg.reacquire_static:
+                pred = q.last_uv[k]  # nothing visible to predict from: assume it has not moved
+            else:
                 continue
-            d = np.linalg.norm(then[both] - q.last_uv[k], axis=1)
-            nb = both[np.argsort(d, kind="stable")[: cfg.neighbors]]
-            pred = _predict_affine(then[nb], q.uv[nb], q.last_uv[k])
-            self._verify(gray, q, k, pred, tools_near)
+            self._verify(gray, q, k, pred, tools_near, tools_ncc)
 
     def _reacquire_keypoints(self, gray: np.ndarray, kp: _PointSet, n_tools: int, centroids: list[np.ndarray]) -> None:
         for i in range(n_tools):
@@ -659,13 +799,48 @@ def _jaw_mask(mine: np.ndarray, grey: np.ndarray, base: np.ndarray, length_px: f
     return out
 
 
-def _predict_affine(src: np.ndarray, dst: np.ndarray, p: np.ndarray) -> np.ndarray:
-    """Map ``p`` by the least-squares affine (>= 3 points) or mean translation (< 3) taking src to dst."""
-    if src.shape[0] >= 3:
-        A = np.hstack([src, np.ones((src.shape[0], 1))])
-        M, _, rank, _ = np.linalg.lstsq(A, dst, rcond=None)
-        if rank == 3:
-            return np.array([p[0], p[1], 1.0]) @ M
+def _motion_consistent(p0: np.ndarray, p1: np.ndarray, ok: np.ndarray, n: int, tol_px: float) -> np.ndarray:
+    """(M,) bool: False where a tracked point (``ok``) moved from ``p0`` to ``p1`` (M, 2) by more than
+    ``tol_px`` pixels away from the median motion of its ``n`` nearest other tracked points (>= 3 needed;
+    with fewer the point passes). The median ignores a minority of dragged neighbours."""
+    out = np.ones(p0.shape[0], dtype=bool)
+    idx = np.flatnonzero(ok)
+    if idx.size < 4:
+        return out
+    d = p1[idx] - p0[idx]
+    dist = np.linalg.norm(p0[idx, None] - p0[None, idx], axis=-1)
+    np.fill_diagonal(dist, np.inf)
+    nb = np.argsort(dist, axis=1, kind="stable")[:, : min(n, idx.size - 1)]
+    med = np.median(d[nb], axis=1)  # (m, 2)
+    out[idx] = np.linalg.norm(d - med, axis=1) <= tol_px
+    return out
+
+
+def _predict_affine(src: np.ndarray, dst: np.ndarray, p: np.ndarray, min_spread: float = 0.0) -> np.ndarray:
+    """Map ``p`` by the motion taking ``src`` (N, 2) to ``dst`` (N, 2), pixels.
+
+    Least-squares affine with >= 3 points spread in 2D; when the points lie nearly on a line (their
+    second principal spread below ``min_spread`` times the first: queries along a thin needle), the
+    affine is unconstrained across the line and extrapolates wildly, so a similarity (rotation, scale,
+    translation) is fitted instead; with fewer than 2 points, their mean translation.
+    """
+    n = src.shape[0]
+    if n >= 3:
+        sv = np.linalg.svd(src - src.mean(axis=0), compute_uv=False)
+        if sv[0] > 1e-9 and sv[1] >= min_spread * sv[0]:
+            A = np.hstack([src, np.ones((n, 1))])
+            M, _, rank, _ = np.linalg.lstsq(A, dst, rcond=None)
+            if rank == 3:
+                return np.array([p[0], p[1], 1.0]) @ M
+    if n >= 2:
+        # Similarity as complex numbers: dst - mean(dst) = z * (src - mean(src)), least squares in z.
+        a = (src[:, 0] - src[:, 0].mean()) + 1j * (src[:, 1] - src[:, 1].mean())
+        b = (dst[:, 0] - dst[:, 0].mean()) + 1j * (dst[:, 1] - dst[:, 1].mean())
+        den = float(np.vdot(a, a).real)
+        if den > 1e-9:
+            z = np.vdot(a, b) / den
+            q = z * ((p[0] - src[:, 0].mean()) + 1j * (p[1] - src[:, 1].mean()))
+            return np.array([q.real + dst[:, 0].mean(), q.imag + dst[:, 1].mean()])
     return p + np.mean(dst - src, axis=0)
 
 

@@ -82,11 +82,24 @@ def test_no_reacquisition_when_disabled():
 
 def test_every_query_lost_warns_naming_the_episode():
     q = np.array([[44.0, 30.0], [45.0, 40.0]])
-    _, vis, _, meta = _track([None, 40, 40, None], queries=q, episode="epL")
+    _, vis, _, meta = _track([None, 40, 40, None], queries=q, episode="epL", cfg=TracksLkConfig(reacquire_static=False))
     assert not vis[1:3].any()
     # frame 3: the bar is gone but no visible neighbour is left to predict from, so they stay lost
     assert not vis[3].any()
     assert any("epL" in w and "every query is lost at frames 1-3" in w for w in meta.warnings)
+    by = meta.meta["lost_by_reason"]
+    assert sum(by.values()) == meta.meta["lost_events"] == 2  # each loss counted once, under its first failed check
+
+
+def test_all_lost_queries_are_reacquired_around_their_last_position():
+    # every query under the bar at frames 1-2: no neighbour is visible, so the no-motion prediction
+    # (search around the last-seen position) re-acquires them once the bar has gone, where they truly are
+    q = np.array([[44.0, 30.0], [45.0, 40.0]])
+    tracks, vis, _, meta = _track([None, 40, 40, None, None], queries=q, episode="epL")
+    assert not vis[1:3].any() and vis[3:].all()
+    truth = q[None] + VEL[None, None] * np.arange(5)[:, None, None]
+    assert np.linalg.norm(tracks[3:] - truth[3:], axis=-1).max() < 0.3
+    assert any("every query is lost at frames 1-2" in w for w in meta.warnings)
 
 
 def test_every_query_under_a_tool_at_frame_0_is_an_error():
@@ -101,3 +114,91 @@ def test_plugins_refuse_clearly():
         TracksCotracker().process_frames(ctx, inputs, iter([]))
     with pytest.raises(PluginUnavailableError, match="tracks2d: litetracker.*tracks2d: lk"):
         TracksLitetracker().process_frames(ctx, inputs, iter([]))
+
+
+def test_prediction_from_collinear_neighbours_uses_a_similarity():
+    # neighbours along a thin needle (a line with 0.1 px jitter across it), rotated by 0.2 rad, scaled and
+    # shifted: an affine fit is unconstrained across the line and throws a point 10 px off it far off, the
+    # similarity fitted instead recovers it
+    from flowkit.etl.stages.tracks2d import _predict_affine
+
+    rng = np.random.default_rng(0)
+    src = np.stack([np.linspace(0.0, 20.0, 6), 0.1 * rng.standard_normal(6)], axis=1)
+    th = 0.2
+    R = np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])
+    dst = src @ R.T * 1.05 + np.array([3.0, -2.0]) + 0.05 * rng.standard_normal((6, 2))
+    p = np.array([10.0, 10.0])
+    truth = R @ p * 1.05 + np.array([3.0, -2.0])
+    assert np.linalg.norm(_predict_affine(src, dst, p, min_spread=0.2) - truth) < 0.5
+    assert np.linalg.norm(_predict_affine(src, dst, p, min_spread=0.0) - truth) > 2.0  # the plain affine
+    # well spread neighbours keep the affine map (exact here)
+    grid = np.array([[0.0, 0.0], [10.0, 0.0], [0.0, 10.0], [10.0, 10.0]])
+    A = np.array([[1.1, 0.2], [-0.1, 0.9]])
+    assert np.allclose(_predict_affine(grid, grid @ A.T + 1.0, p, min_spread=0.2), A @ p + 1.0)
+
+
+NEAR_Q = np.array([[40.0, 20.0], [40.0, 35.0], [40.0, 50.0], [60.0, 35.0], [25.0, 35.0], [70.0, 20.0]])
+# frames 2-7: a flat bar appears with its left column 2 px right of the u = 40 queries and moves with them
+NEAR_X = [None, None] + [40.0 + VEL[0] * t + 2.0 for t in range(2, 8)] + [None, None]
+
+
+def test_query_next_to_a_tool_stays_visible_with_masked_ncc():
+    cfg = TracksLkConfig(tool_margin_px=0, masked_ncc=True)
+    tracks, vis, _, meta = _track(NEAR_X, cfg, queries=NEAR_Q)
+    truth = NEAR_Q[None] + VEL[None, None] * np.arange(len(NEAR_X))[:, None, None]
+    # the bar's appearance breaks LK (forward-backward) but the patch minus the bar's pixels still
+    # matches: re-acquired in the same frame, where the point truly is
+    assert vis.all()
+    assert np.linalg.norm(tracks - truth, axis=-1).max() < 0.6
+    assert meta.meta["lost_by_reason"]["forward_backward"] >= 3 and meta.meta["reacquired"] >= 3
+
+
+def test_query_next_to_a_tool_is_lost_without_masked_ncc():
+    # the plain NCC compares the whole patch, a third of which the bar now covers
+    _, vis, _, _ = _track(NEAR_X, TracksLkConfig(tool_margin_px=0), queries=NEAR_Q)
+    assert not vis[2:8, :3].any() and vis[:, 3:].all()
+
+
+def test_masked_ncc_search_ignores_covered_pixels_without_bias():
+    from flowkit.etl.stages.tracks2d import _ncc_search, _ncc_search_masked, _patch
+
+    gray = (128 + 100 * texture(60, 60, 3)).astype(np.float32)
+    tmpl = _patch(gray, np.array([30.0, 30.0]), 5)
+    covered = gray.copy()
+    covered[:, 32:] = 150.0  # a flat tool from 2 px right of the point
+    occ = np.zeros_like(gray)
+    occ[:, 31:] = 1.0  # its mask, dilated by 1 px
+    pred = np.array([29.0, 31.0])  # prediction 1 px off in each axis
+    uv, score = _ncc_search_masked(covered, tmpl, None, occ, pred, 4, 0.5)
+    # integer peak exact; the parabola refinement is pulled up to ~0.3 px by the flat tool beside the peak
+    assert score > 0.99 and np.linalg.norm(uv - [30.0, 30.0]) < 0.4
+    _, plain = _ncc_search(covered, tmpl, pred, 4)
+    assert plain < 0.85  # what the unmasked search sees
+    # too little left of the patch: no match at all
+    occ[:, 27:] = 1.0
+    assert _ncc_search_masked(covered, tmpl, None, occ, pred, 4, 0.5)[1] == -1.0
+
+
+def test_tool_margin_sets_which_queries_next_to_a_tool_count_as_occluded():
+    # bar over u in [40, 50) at frame 0: u = 38 is 2 px left of it, u = 41 is under it
+    q = np.array([[38.0, 30.0], [41.0, 30.0], [20.0, 30.0]])
+    _, vis, _, _ = _track([40, 40], queries=q)  # default tool_margin_px = 0
+    assert vis[0].tolist() == [True, False, True]
+    _, vis, _, _ = _track([40, 40], queries=q, cfg=TracksLkConfig(tool_margin_px=2))
+    assert vis[0].tolist() == [False, False, True]
+
+
+def test_motion_consistency_flags_a_point_dragged_away_from_its_neighbours():
+    from flowkit.etl.stages.tracks2d import _motion_consistent
+
+    p0 = np.array([[u, v] for u in (10.0, 20.0, 30.0) for v in (10.0, 20.0, 30.0)])
+    p1 = p0 + np.array([1.0, 0.5])
+    p1[4] += np.array([3.5, 0.0])  # the centre point dragged 3.5 px by a tool edge
+    ok = np.ones(9, dtype=bool)
+    out = _motion_consistent(p0, p1, ok, 8, 3.0)
+    assert not out[4] and out[np.arange(9) != 4].all()
+    assert _motion_consistent(p0, p1, ok, 8, 4.0).all()
+    # too few tracked neighbours to judge: everything passes
+    few = np.zeros(9, dtype=bool)
+    few[[3, 4, 5]] = True
+    assert _motion_consistent(p0, p1, few, 8, 3.0).all()
