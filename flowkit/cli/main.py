@@ -49,7 +49,7 @@ def extract(
     until: Optional[str] = typer.Option(None, help="Stop after this stage."),
     from_stage: Optional[str] = typer.Option(None, "--from", help="Recompute from this stage on."),
     force: bool = typer.Option(False, help="Recompute every stage."),
-    workers: int = typer.Option(1, help="Episodes processed in parallel processes."),
+    workers: Optional[int] = typer.Option(None, help="Episodes processed in parallel processes [default: one per core, at most 8]."),
     threads: Optional[int] = typer.Option(None, help="OpenCV/OpenMP threads per process [default: cores / workers]."),
     frame_memory_mb: int = typer.Option(1024, "--frame-memory-mb",
                                         help="Keep decoded frames in memory up to this many MiB (0: re-decode per stage)."),
@@ -67,10 +67,11 @@ def extract(
 ) -> None:
     """Extract contact flow from stereo recordings into a LeRobot dataset (every stage cached, resumable)."""
     from flowkit.cli.progress import RichExtractProgress, stage_table, summary_table
-    from flowkit.etl.runner import ExtractOptions, extract as run_extract, resume_command
+    from flowkit.etl.runner import ExtractOptions, default_workers, extract as run_extract, resume_command
 
     opts = ExtractOptions(input=input, out=out, cache=cache, pipeline=pipeline, overrides=tuple(set_),
-                          until=until, from_stage=from_stage, force=force, workers=workers,
+                          until=until, from_stage=from_stage, force=force,
+                          workers=workers if workers is not None else default_workers(),
                           threads=threads, frame_memory_mb=frame_memory_mb,
                           calibration=calibration, left_topic=left_topic, right_topic=right_topic,
                           stamp_tolerance_s=stamp_tolerance, rerun_save=save, rerun_spawn=rerun,

@@ -102,6 +102,16 @@ class ExtractOptions:
         return Path(self.cache) if self.cache is not None else default_cache_dir(self.out)
 
 
+def default_workers() -> int:
+    """``flowkit extract``'s default ``--workers``: one episode process per core, at most 8.
+
+    Most stages run on one core (Python loops, single-threaded OpenCV calls), so episodes in parallel
+    use a 2-core machine much better than threads: 9.5-9.9 -> 14.3-15.0 stereo frames/s on 4 episodes
+    at 640x480 here (docs/benchmarks.md). A single episode always runs in this process.
+    """
+    return max(1, min(os.cpu_count() or 1, 8))
+
+
 def default_cache_dir(out: Path) -> Path:
     """The default stage cache of an output folder: ``<out>.flowkit-cache`` next to it."""
     out = Path(out).absolute()
