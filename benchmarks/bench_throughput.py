@@ -94,9 +94,10 @@ def profile_stage(opts, stage: str, top: int = 25) -> None:
     print(s.getvalue())
 
 
-def stage_cpu(recording: Path, stage_name: str, cache_dir: Path, repeat: int) -> tuple[float, bool]:
-    """Min over ``repeat`` runs of ``stage_name``'s CPU ms per frame on in-memory frames and cached inputs,
-    and whether its output equals the cache entry."""
+def stage_cpu(recording: Path, stage_name: str, cache_dir: Path, repeat: int,
+              overrides: tuple[str, ...] = ()) -> tuple[float, bool]:
+    """Min over ``repeat`` runs of ``stage_name``'s CPU ms per frame on in-memory frames and cached inputs
+    (the pipeline with ``overrides``, as the extraction used), and whether its output equals the cache entry."""
     from flowkit.calib.rectify import compute_rectification
     from flowkit.etl.cache import StageCache
     from flowkit.etl.context import EpisodeContext
@@ -105,7 +106,7 @@ def stage_cpu(recording: Path, stage_name: str, cache_dir: Path, repeat: int) ->
     from flowkit.etl.stage import FrameStage
     from flowkit.io import discover_episodes, open_source
 
-    pipe = load_pipeline("default", ())
+    pipe = load_pipeline("default", overrides)
     spec = discover_episodes(recording)[0]
     source = open_source(spec)
     calib = _calibration_for(source, ExtractOptions(input=recording, out=cache_dir / "unused"))
@@ -219,7 +220,7 @@ def main() -> None:
         for r in args.recordings:
             cells = []
             for name in names:
-                ms, same = stage_cpu(r.absolute(), name, cache, args.repeat)
+                ms, same = stage_cpu(r.absolute(), name, cache, args.repeat, tuple(args.overrides))
                 cells.append(f"{ms:.2f}" + ("" if same else " (output differs from the extraction's!)"))
             print(f"| {r.name} | " + " | ".join(cells) + " |")
     if args.profile:

@@ -113,6 +113,10 @@ class TracksLkConfig(StageConfig):
     """A lost query with fewer than ``min_neighbors`` visible neighbours (every query near it lost, e.g.
     all of a needle under the tool) is searched for around its last-seen position (no-motion prediction),
     with the same NCC verification; false keeps such queries lost."""
+    reacquire_backoff_frames: int = 4
+    """After n failed re-acquisition attempts in a row, a lost query is tried again only n frames later,
+    at most this many (1: every frame). Most attempts fail while the tool covers a query, and each costs an
+    NCC search (~0.6 ms); a query that reappears is then found at most this many frames late."""
     patch_radius_px: int = 5
     """Half-size of the NCC template, pixels (template side 2r+1)."""
     search_radius_px: int = 4
@@ -192,6 +196,9 @@ class TracksLkConfig(StageConfig):
             raise ConfigError(f"TracksLkConfig.affine_min_spread must be in [0, 1], got {self.affine_min_spread!r}")
         if self.patch_radius_px < 1:
             raise ConfigError(f"TracksLkConfig.patch_radius_px must be >= 1, got {self.patch_radius_px!r}")
+        if self.reacquire_backoff_frames < 1:
+            raise ConfigError("TracksLkConfig.reacquire_backoff_frames must be >= 1 (1 retries every frame), "
+                              f"got {self.reacquire_backoff_frames!r}")
         if not 0 < self.jaw_body_radius_frac < 1:
             raise ConfigError(f"TracksLkConfig.jaw_body_radius_frac must be in (0, 1), got {self.jaw_body_radius_frac!r}")
         if not 0 < self.jaw_half_angle_deg <= 180:
@@ -221,6 +228,8 @@ class _PointSet:
         self.last_seen = np.where(visible0, 0, -1)
         self.last_uv = self.uv.copy()
         self.templates: list[np.ndarray | None] = [None] * len(uv0)
+        self.fails = np.zeros(len(uv0), dtype=np.int64)  # failed re-acquisition attempts in a row
+        self.next_try = np.zeros(len(uv0), dtype=np.int64)  # first frame of the next attempt
         # Per template, the pixels not covered by a tool when it was taken (None: all of them).
         self.template_valid: list[np.ndarray | None] = [None] * len(uv0)
         for k in np.flatnonzero(visible0):
@@ -351,7 +360,7 @@ class TracksLk(FrameStage):
 
     name = "tracks2d"
     impl = "lk"
-    version = "5"
+    version = "6"
     config_cls = TracksLkConfig
     inputs = ("frames", "masks", "queries", "prompts")
     optional_inputs = ("depth",)
@@ -548,7 +557,9 @@ class TracksLk(FrameStage):
         self, gray: np.ndarray, q: _PointSet, tools_near: np.ndarray, tools_ncc: np.ndarray | None = None
     ) -> None:
         cfg = self.config
-        lost = np.flatnonzero(~q.visible & (q.last_seen >= 0))
+        t = len(q.history_uv)  # the frame being tracked (its positions are committed after this)
+        q.fails[q.visible] = 0
+        lost = np.flatnonzero(~q.visible & (q.last_seen >= 0) & (q.next_try <= t))
         for k in lost:
             then = q.history_uv[q.last_seen[k]]
             both = np.flatnonzero(q.visible & np.all(np.isfinite(then), axis=1))
@@ -562,6 +573,9 @@ class TracksLk(FrameStage):
             else:
                 continue
             self._verify(gray, q, k, pred, tools_near, tools_ncc)
+            if not q.visible[k]:
+                q.fails[k] += 1
+                q.next_try[k] = t + min(int(q.fails[k]), cfg.reacquire_backoff_frames)
 
     def _reacquire_keypoints(self, gray: np.ndarray, kp: _PointSet, n_tools: int, centroids: list[np.ndarray]) -> None:
         for i in range(n_tools):

@@ -56,7 +56,7 @@ def test_translating_texture_subpixel_accuracy():
 def test_tool_covers_points_then_leaves_and_they_are_reacquired():
     # the bar sits over column u in [40, 50) at frames 3..6 and is gone afterwards
     xs = [None, None, None, 40, 40, 40, 40, None, None, None]
-    tracks, vis, _, meta = _track(xs)
+    tracks, vis, _, meta = _track(xs, cfg=TracksLkConfig(reacquire_backoff_frames=1))  # retried every frame
     truth = QUERIES[None] + VEL[None, None] * np.arange(10)[:, None, None]
     covered = QUERIES[:, 0] == 40.0  # the u = 40 column (it drifts to u ~ 42-44 under the bar)
     under = np.flatnonzero(covered)
@@ -95,11 +95,29 @@ def test_all_lost_queries_are_reacquired_around_their_last_position():
     # every query under the bar at frames 1-2: no neighbour is visible, so the no-motion prediction
     # (search around the last-seen position) re-acquires them once the bar has gone, where they truly are
     q = np.array([[44.0, 30.0], [45.0, 40.0]])
-    tracks, vis, _, meta = _track([None, 40, 40, None, None], queries=q, episode="epL")
+    tracks, vis, _, meta = _track([None, 40, 40, None, None], queries=q, episode="epL",
+                                  cfg=TracksLkConfig(reacquire_backoff_frames=1))
     assert not vis[1:3].any() and vis[3:].all()
     truth = q[None] + VEL[None, None] * np.arange(5)[:, None, None]
     assert np.linalg.norm(tracks[3:] - truth[3:], axis=-1).max() < 0.3
     assert any("every query is lost at frames 1-2" in w for w in meta.warnings)
+
+
+def test_reacquisition_backs_off_while_the_tool_stays_and_finds_the_query_when_it_leaves():
+    # the bar covers both queries at frames 1-4; retried every frame they come back at frame 5, the first
+    # free one; with the default back-off (n frames after n failed attempts, at most 4) the attempts at
+    # frames 1, 2 and 4 fail and the next is at frame 7: found late, but found, and where they truly are
+    q = np.array([[44.0, 30.0], [45.0, 40.0]])
+    xs = [None, 40, 40, 40, 40, None, None, None, None, None]
+    truth = q[None] + VEL[None, None] * np.arange(len(xs))[:, None, None]
+    _, vis1, _, _ = _track(xs, queries=q, cfg=TracksLkConfig(reacquire_backoff_frames=1))
+    assert not vis1[1:5].any() and vis1[5:].all()
+    tracks, vis, _, _ = _track(xs, queries=q)
+    first = int(np.flatnonzero(vis[5:].all(axis=1))[0]) + 5
+    assert 5 < first <= 5 + TracksLkConfig().reacquire_backoff_frames - 1 and vis[first:].all()
+    assert np.linalg.norm(tracks[first:] - truth[first:], axis=-1).max() < 0.3
+    with pytest.raises(Exception, match="reacquire_backoff_frames"):
+        TracksLkConfig(reacquire_backoff_frames=0)
 
 
 def test_every_query_under_a_tool_at_frame_0_is_an_error():
