@@ -313,21 +313,20 @@ class _FrameItem(dict):
     Disparity matches only boxes around the masks and asks for just those with :meth:`right_region`.
     """
 
-    def __init__(self, right_eye: _RightEye | Callable[[], np.ndarray] | None):
+    def __init__(self, right_eye: _RightEye | None):
         super().__init__()
         self._right_eye = right_eye
 
     def right_region(self, x0: int, y0: int, x1: int, y1: int) -> np.ndarray:
         """Rows ``y0:y1``, columns ``x0:x1`` of the rectified right image, remapping only that box
         when the whole image has not been rectified yet."""
-        if not super().__contains__("right") and isinstance(self._right_eye, _RightEye):
+        if not super().__contains__("right") and self._right_eye is not None:
             return self._right_eye.region(x0, y0, x1, y1)
         return self["right"][y0:y1, x0:x1]
 
     def __missing__(self, key: str) -> np.ndarray:
         if key == "right" and self._right_eye is not None:
-            eye = self._right_eye
-            value = eye.full() if isinstance(eye, _RightEye) else eye()
+            value = self._right_eye.full()
             self._right_eye = None
             self["right"] = value
             return value
@@ -651,14 +650,14 @@ class _OverlappedWriter:
 
     def finish(self) -> Any:
         """Wait for the writer; its :class:`~flowkit.dataset.WriteResult` (None: nothing to write)."""
-        self._queue.put(None)
-        self._thread.join()
+        self.abandon()
         if self._error is not None:
             raise self._error
         return self._result
 
     def abandon(self) -> None:
-        """The extraction failed: stop the writer after what it has (its commits stay loadable)."""
+        """No more episodes: let the writer commit what it has and wait for it (also when the extraction
+        failed; its commits stay loadable)."""
         self._queue.put(None)
         self._thread.join()
 

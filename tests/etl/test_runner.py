@@ -174,7 +174,13 @@ def test_frame_item_rectifies_the_right_image_only_when_asked():
     from flowkit.etl.runner import _FrameItem
 
     calls = []
-    item = _FrameItem(lambda: calls.append(1) or np.ones((2, 2)))
+
+    class Eye:  # stands in for _RightEye: counts the full remaps
+        def full(self):
+            calls.append(1)
+            return np.ones((2, 2))
+
+    item = _FrameItem(Eye())
     item["left"] = np.zeros((2, 2))
     assert "right" in item and "left" in item and "other" not in item
     assert calls == []  # masks and tracking read only the left image: no right remap

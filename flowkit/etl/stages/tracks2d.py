@@ -779,15 +779,21 @@ def _connected_to(mask: np.ndarray, base: np.ndarray, length_px: float) -> np.nd
     return np.isin(labels, ids[ids > 0])
 
 
-def _away_from_body(mine: np.ndarray, base: np.ndarray, length_px: float) -> np.ndarray | None:
-    """Unit vector to ``base`` from the centroid of the tool's pixels 0.6 to 2 jaw lengths from it."""
-    h, w = mine.shape
-    R = int(np.ceil(2.0 * length_px))
+def _pixels_around(mask: np.ndarray, base: np.ndarray, R: int) -> tuple[np.ndarray, np.ndarray]:
+    """Offsets (n, 2) from ``base`` of the ``mask`` pixels in the square of half-size ``R`` around it, and
+    their distances (n,), pixels."""
+    h, w = mask.shape
     u, v = int(round(base[0])), int(round(base[1]))
     u0, v0 = max(u - R, 0), max(v - R, 0)
-    vs, us = np.nonzero(mine[v0:min(v + R + 1, h), u0:min(u + R + 1, w)])
+    vs, us = np.nonzero(mask[v0:min(v + R + 1, h), u0:min(u + R + 1, w)])
     rel = np.stack([us + u0 - base[0], vs + v0 - base[1]], axis=1).astype(np.float64)
-    r = np.hypot(rel[:, 0], rel[:, 1])
+    return rel, np.hypot(rel[:, 0], rel[:, 1])
+
+
+def _away_from_body(mine: np.ndarray, base: np.ndarray, length_px: float) -> np.ndarray | None:
+    """Unit vector to ``base`` from the centroid of the tool's pixels 0.6 to 2 jaw lengths from it."""
+    R = int(np.ceil(2.0 * length_px))
+    rel, r = _pixels_around(mine, base, R)
     rel = rel[(r >= 0.6 * length_px) & (r <= R)]  # the clevis around the base is symmetric: skip it
     if rel.shape[0] < 10:
         return None
@@ -798,13 +804,7 @@ def _away_from_body(mine: np.ndarray, base: np.ndarray, length_px: float) -> np.
 
 def _farthest_in_cone(mask: np.ndarray, base: np.ndarray, d: np.ndarray, length_px: float) -> np.ndarray | None:
     """Mean of the farthest few ``mask`` pixels from ``base`` within 60 degrees of ``d`` and 1.2 lengths."""
-    h, w = mask.shape
-    R = int(np.ceil(1.2 * length_px))
-    u, v = int(round(base[0])), int(round(base[1]))
-    u0, v0 = max(u - R, 0), max(v - R, 0)
-    vs, us = np.nonzero(mask[v0:min(v + R + 1, h), u0:min(u + R + 1, w)])
-    rel = np.stack([us + u0 - base[0], vs + v0 - base[1]], axis=1).astype(np.float64)
-    r = np.hypot(rel[:, 0], rel[:, 1])
+    rel, r = _pixels_around(mask, base, int(np.ceil(1.2 * length_px)))
     ok = (r <= 1.2 * length_px) & (rel @ d >= np.cos(np.radians(60.0)) * r) & (r >= 0.2 * length_px)
     if int(ok.sum()) < 3:
         return None
