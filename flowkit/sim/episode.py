@@ -113,11 +113,15 @@ def _park_pose(arm) -> np.ndarray:
     return T
 
 
-def run_episode(cfg: EpisodeConfig) -> EpisodeData:
+def run_episode(cfg: EpisodeConfig, driver=None) -> EpisodeData:
     """Simulate one episode and return images and ground truth in memory.
 
     Failures of the expert (unreachable targets, an unstable soft body) end the episode early and are
     reported in ``outcome`` rather than raised, so failed demonstrations are kept.
+
+    ``driver``: ``None`` plays the task's scripted expert. Otherwise a callable ``driver(ctx) -> Iterator[Segment]``
+    that replaces it (a closed-loop policy, :mod:`flowkit.deploy.rollout`); it is lazy like the expert, reads
+    the recorded frames and ground truth from ``ctx`` between segments, and is scored by the same success check.
     """
     from flowkit.robots import UnreachableTargetError, get_robot
 
@@ -152,7 +156,8 @@ def run_episode(cfg: EpisodeConfig) -> EpisodeData:
                 arms[n].move_to(_park_pose(arms[n]))
         graspers = {n: Grasper(world, arms[n], cfg.grasp) for n in arm_names}
         ctx = EpisodeContext(world=world, scene=scene, rig=rig, arms=arms, graspers=graspers, rng=rng,
-                             mode=cfg.expert_mode, active_arms=active, render_seg_left=render_seg_left, fps=cfg.fps)
+                             mode=cfg.expert_mode, active_arms=active, render_seg_left=render_seg_left, fps=cfg.fps,
+                             task=task)
         dt = cfg.physics.dt_s
         ctrl_every = max(round(robot.control_dt_s / dt), 1)
         frame_every = max(round(1.0 / (cfg.fps * dt)), 1)
@@ -169,6 +174,7 @@ def run_episode(cfg: EpisodeConfig) -> EpisodeData:
                 world.check_stability(frame_every * dt)
 
         rec = _Recorder(cfg, rig, lighting, world, scene, arms, graspers, tool_ids)
+        ctx.rgb_left_frames, ctx.rgb_right_frames = rec.buf["rgb_left"], rec.buf["rgb_right"]
         outcome: Outcome | None = None
         step = 0
         try:
@@ -176,7 +182,7 @@ def run_episode(cfg: EpisodeConfig) -> EpisodeData:
             ctx.object_history_world_m.append(rec.last_points)
             if cfg.max_frames is not None and rec.count >= cfg.max_frames:
                 raise _StopRecording
-            for seg in task.expert(ctx):
+            for seg in (task.expert(ctx) if driver is None else driver(ctx)):
                 for n, cmd in seg.jaw.items():
                     arms[n].open() if cmd == "open" else arms[n].close()
                 starts = {n: np.array(arms[n].tip_pose()) for n in seg.targets}

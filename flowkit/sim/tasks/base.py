@@ -71,6 +71,13 @@ class EpisodeContext:
     """Recording frame rate (frames per second), for hold-duration checks."""
     object_history_world_m: list[np.ndarray] = field(default_factory=list)
     """Per recorded frame, (M, 3) tracked object points (appended by the episode runner)."""
+    rgb_left_frames: list[np.ndarray] = field(default_factory=list)
+    """Per recorded frame, (H, W, 3) uint8 left image (empty when frames are not rendered); a closed-loop
+    driver reads the live endoscope from here."""
+    rgb_right_frames: list[np.ndarray] = field(default_factory=list)
+    """Per recorded frame, (H, W, 3) uint8 right image."""
+    task: Task | None = None
+    """The task being run (its success check, for a closed-loop driver that stops on success)."""
 
 
 @dataclass(frozen=True, kw_only=True)

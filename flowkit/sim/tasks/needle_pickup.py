@@ -31,6 +31,9 @@ TARGET_TOLERANCE_M = 0.006
 HOLD_S = 0.4
 HOLD_MAX_DRIFT_M = 0.0015
 TARGET_HEIGHT_M = 0.025
+#: Goal of the needle centroid relative to its initial centroid (world axes; z is replaced by TARGET_HEIGHT_M above
+#: the bed), metres. The same in every episode, so the goal is observable in the canonical object frame.
+TARGET_OFFSET_M = (0.017, 0.0, 0.0)
 
 
 def held_stably(ctx: EpisodeContext, arm_name: str, fps: float) -> tuple[bool, str]:
@@ -66,9 +69,14 @@ class NeedlePickup(Task):
         pos = c + np.array([rng.uniform(-0.012, 0.012) - 0.008, rng.uniform(-0.01, 0.01), 0.0])
         pos[2] = c[2] + 0.0008
         needle = add_needle(world, rng, pos, yaw)
-        target_xy = c[:2] + np.array([rng.uniform(0.012, 0.022), rng.uniform(-0.015, 0.015)])
-        marker = add_target_marker(world, (target_xy[0], target_xy[1], c[2] + 0.0002))
-        target = np.array([target_xy[0], target_xy[1], c[2] + TARGET_HEIGHT_M])
+        # The goal is fixed relative to where the needle lies (TARGET_OFFSET_M from its initial centroid): in the
+        # canonical object frame (world orientation, origin at the initial object centroid) it is the same point
+        # in every episode, so an object-centric policy can observe it (docs/sim.md, "Goals a policy can see").
+        # The two draws the earlier random target used are kept so the rest of each seed's stream is unchanged.
+        rng.uniform(0.012, 0.022), rng.uniform(-0.015, 0.015)
+        target = needle_centroid(world, needle) + np.asarray(TARGET_OFFSET_M)
+        target[2] = c[2] + TARGET_HEIGHT_M
+        marker = add_target_marker(world, (target[0], target[1], c[2] + 0.0002))
         return TaskScene(object=needle, center_world_m=c.copy(),
                          extra={"bed": bed, "marker": marker, "target_world_m": target})
 

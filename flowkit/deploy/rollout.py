@@ -1,0 +1,326 @@
+"""One closed-loop rollout: perceive -> predict contact flow -> controller -> robot, in the pybullet simulator.
+
+:func:`run_rollout` is a plain function of (config, seed) returning a :class:`RolloutResult` (robomimic/LIBERO
+style). The loop is a *driver* of :func:`flowkit.sim.episode.run_episode`: it replaces the scripted expert, so the
+scene, the robot, the grasping, the recorded frames and the task's success rule are exactly those of
+``flowkit sim record``. At each replanning it
+
+1. perceives: ``online`` runs the extraction's own stages frame by frame on every rendered stereo frame since the
+   last replanning (:class:`flowkit.etl.online.OnlinePerception`); ``true`` reads the simulator's points;
+2. predicts Y_t with the policy (the generator, or the oracle's true future contact flow);
+3. asks :class:`flowkit.control.ContactFlowController` for a chunk (gating, Eqs. 10-11);
+4. maps the chunk's object-frame tip poses to the world (``T_world_obj = (I, origin)``) and executes them through
+   each arm's IK (dVRK remote-centre IK, LapSurgie's port-constrained IK and imprecise controller), one segment
+   per waypoint; then replans.
+
+It stops on the task's success, at the time limit, or on a failure (an unreachable target, a prediction holding
+NaN), which is recorded with its reason; nothing is raised for a failed rollout.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from flowkit.control.controller import ArmObservation, ContactFlowController
+from flowkit.deploy.config import DeployConfig
+from flowkit.deploy.policy import Observation, RolloutState, build_policy
+from flowkit.geometry.fps import farthest_point_sampling
+
+#: Failure reasons of a rollout, in the order they are tested.
+FAILURE_REASONS = ("unreachable", "prediction", "grasp missed", "slip", "early release", "timeout")
+
+
+@dataclass
+class RolloutEvent:
+    """One thing that happened in a rollout, for the log and the recording."""
+
+    t_s: float
+    arm: str
+    kind: str  # "close", "open", "grasped", "missed", "slipped", "released"
+    detail: str = ""
+
+
+@dataclass
+class StepLog:
+    """One replanning: what the policy predicted and what the controller commanded (object frame)."""
+
+    frame: int
+    origin_world_m: np.ndarray
+    queries_obj_m: np.ndarray
+    flow_obj_m: np.ndarray
+    contact: np.ndarray
+    decisions: dict
+    commanded_world: dict  # arm -> (n, 4, 4) T_world_tip targets
+    reached_world: dict = field(default_factory=dict)  # arm -> (4, 4) tip pose when the chunk ended
+    latency_ms: dict = field(default_factory=dict)
+
+
+@dataclass
+class RolloutResult:
+    """One rollout's outcome (a JSON-lines record, less the logs)."""
+
+    task: str
+    robot: str
+    policy: str
+    seed: int
+    viewpoint: str
+    perception: str
+    success: bool
+    reason: str
+    """'' on success, else one of FAILURE_REASONS."""
+    detail: str
+    num_frames: int
+    sim_time_s: float
+    wall_s: float
+    replans: int
+    events: list[RolloutEvent] = field(default_factory=list)
+    latency_ms: dict = field(default_factory=dict)
+    """Mean milliseconds per replanning of 'perception' (per frame), 'predict', 'control'."""
+    steps: list[StepLog] = field(default_factory=list)
+
+    def record(self) -> dict:
+        """The JSON-lines record (without the per-step logs)."""
+        d = asdict(self)
+        d.pop("steps")
+        return d
+
+
+class _TruePerception:
+    """The simulator's points as perception (the top rung of the ladder): K fixed queries by FPS at frame 0."""
+
+    def __init__(self, num_queries: int, num_points: int, seed: int):
+        self.k, self.n, self.seed = num_queries, num_points, seed
+        self.origin = None
+        self.q_idx = self.p_idx = None
+        self.prev = None
+
+    def observe(self, ctx) -> Observation:
+        pts = np.asarray(ctx.object_history_world_m[-1], dtype=np.float64)
+        if self.origin is None:
+            self.origin = pts.mean(axis=0)
+            self.q_idx = farthest_point_sampling(pts, min(self.k, len(pts)), start_index=0)
+            rng = np.random.default_rng(self.seed)
+            self.p_idx = rng.choice(len(pts), self.n, replace=len(pts) < self.n)
+        cloud = (pts[self.p_idx] - self.origin).astype(np.float32)
+        prev = cloud if len(ctx.object_history_world_m) < 2 else (
+            np.asarray(ctx.object_history_world_m[-2])[self.p_idx] - self.origin).astype(np.float32)
+        q = (pts[self.q_idx] - self.origin).astype(np.float32)
+        return Observation(cloud_prev_obj_m=prev, cloud_obj_m=cloud, queries_obj_m=q,
+                           query_valid=np.ones(len(q), bool), origin_world_m=self.origin)
+
+
+class _OnlinePerception:
+    """The extraction's stages frame by frame on the rendered stereo frames (issue: one pipeline, two drivers)."""
+
+    def __init__(self, cfg: DeployConfig, ctx):
+        from flowkit.etl.online import OnlinePerception
+        from flowkit.sim.record import annotate_prompts_from_context
+
+        self.driver = OnlinePerception.from_simulation(ctx.rig.calibration(), annotate_prompts_from_context(ctx),
+                                                       pipeline=cfg.pipeline, overrides=cfg.pipeline_overrides)
+        self.fed = 0
+        self.last = None
+        self.frame_ms: list[float] = []
+
+    def observe(self, ctx) -> Observation:
+        frames = len(ctx.rgb_left_frames)
+        while self.fed < frames:
+            t0 = time.perf_counter()
+            self.last = self.driver.step(ctx.rgb_left_frames[self.fed], ctx.rgb_right_frames[self.fed])
+            self.frame_ms.append(1000 * (time.perf_counter() - t0))
+            self.fed += 1
+        o = self.last
+        return Observation(cloud_prev_obj_m=o.cloud_prev_obj_m, cloud_obj_m=o.cloud_obj_m,
+                           queries_obj_m=o.queries_obj_m, query_valid=o.query_valid, origin_world_m=o.origin_world_m)
+
+
+def _arm_observation(arm, origin: np.ndarray) -> ArmObservation:
+    T = np.array(arm.tip_pose(), dtype=np.float64)
+    tip = T[:3, 3].copy()
+    T[:3, 3] -= origin
+    shaft = tip - np.asarray(arm.remote_center_world(), float)
+    n = np.linalg.norm(shaft)
+    return ArmObservation(name=arm.name, T_obj_tip=T, jaw_closed=bool(arm.jaw_closed),
+                          jaw_length_m=float(arm.features.jaw_length_m), shaft_dir_obj=shaft / n if n > 0 else None)
+
+
+#: Turns of an approach about its own axis tried, in order, when the arm cannot follow it (radians). The jaws are
+#: symmetric (pi is the same grasp) and a wire or a fold between them is held over a range of hinge angles; the
+#: turn keeps the jaw midpoint on the grasp point (it lies on the approach axis).
+APPROACH_TURNS_RAD = tuple(np.deg2rad(a) for a in (0, 180, 15, -15, 195, 165, 30, -30, 210, 150, 45, -45, 225, 135))
+
+
+def _turned(T: np.ndarray, angle_rad: float) -> np.ndarray:
+    """Pose ``T`` turned by ``angle_rad`` about its own z (approach) axis."""
+    c, s = np.cos(angle_rad), np.sin(angle_rad)
+    Rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    out = np.array(T, dtype=np.float64)
+    out[:3, :3] = T[:3, :3] @ Rz
+    return out
+
+
+def reachable_approach(arm, poses_world: list[np.ndarray]) -> list[np.ndarray]:
+    """The approach ``poses_world`` turned by the first of APPROACH_TURNS_RAD that the arm's IK can follow from its
+    current pose (unchanged when none can: executing it then reports the unreachable target)."""
+    from flowkit.sim.tasks.base import path_reachable
+
+    for a in APPROACH_TURNS_RAD:
+        cand = [_turned(T, a) for T in poses_world]
+        if path_reachable(arm, cand):
+            return cand
+    return poses_world
+
+
+def _segments(chunk, arms: dict, origin: np.ndarray) -> list:
+    """Merge each arm's waypoints into simulator Segments cut at the union of their time boundaries.
+
+    An arm's target at a boundary is the pose along its own path there (from its pose at the chunk start,
+    linear position, slerped rotation); an arm whose waypoints end early holds. A jaw command applies at the
+    start of its waypoint.
+    """
+    from flowkit.sim.tasks.base import Segment, interp_pose
+
+    plans = {}
+    for name, wps in chunk.waypoints.items():
+        if not wps:
+            continue
+        world = []
+        for w in wps:
+            T = np.array(w.T_obj_tip, dtype=np.float64)
+            T[:3, 3] += origin
+            world.append(T)
+        if wps[-1].jaw == "close":  # an approach: turned about its axis until the arm can follow it
+            world = reachable_approach(arms[name], world)
+        starts = np.cumsum([0.0] + [w.duration_s for w in wps])
+        plans[name] = (wps, [np.array(arms[name].tip_pose(), dtype=np.float64)] + world, starts)
+    bounds = sorted({round(float(t), 9) for _, _, st in plans.values() for t in st})
+    segs = []
+    for a, b in zip(bounds[:-1], bounds[1:]):
+        targets, jaw, label = {}, {}, ""
+        for name, (wps, poses, starts) in plans.items():
+            if a >= starts[-1] - 1e-9:
+                continue
+            i = int(np.searchsorted(starts, a + 1e-9, side="right")) - 1  # waypoint active on [a, b)
+            w = wps[i]
+            if abs(a - starts[i]) < 1e-9 and w.jaw is not None:
+                jaw[name] = w.jaw
+            frac = 1.0 if w.duration_s <= 0 else min(1.0, (b - starts[i]) / w.duration_s)
+            targets[name] = interp_pose(poses[i], poses[i + 1], frac)
+            label = label or w.label
+        segs.append(Segment(duration_s=b - a, targets=targets, jaw=jaw, label=label or "hold"))
+    return segs
+
+
+def run_rollout(cfg: DeployConfig, seed: int, *, keep_steps: bool = False) -> RolloutResult:
+    """One seeded closed-loop rollout of ``cfg.policy`` on ``cfg.task`` / ``cfg.robot`` (module docstring)."""
+    from flowkit.sim.episode import run_episode
+    from flowkit.sim.tasks.base import Segment
+
+    t_wall = time.perf_counter()
+    policy = build_policy(cfg.policy, cfg, seed)
+    policy.reset()
+    info: dict = {"events": [], "steps": [], "failure": None, "replans": 0, "lat": {"predict": [], "control": []},
+                  "perception": None}
+
+    def driver(ctx):
+        arms = ctx.arms
+        names = tuple(ctx.active_arms)
+        controller = ContactFlowController(cfg.controller, names)
+        controller.reset()
+        perception = (_TruePerception(cfg.num_queries, cfg.num_points, seed) if cfg.perception == "true"
+                      else _OnlinePerception(cfg, ctx))
+        info["perception"] = perception
+        obj_name = ctx.scene.object.name
+        dt_frame = 1.0 / ctx.fps
+        last_frames = len(ctx.object_history_world_m)
+        t_sim = 0.0
+        holding_prev = {n: False for n in names}
+        jaw_cmd = {n: None for n in names}
+        while t_sim < cfg.duration_s:
+            if t_sim > 0 and ctx.task.check_success(ctx).success:
+                return
+            frames_now = len(ctx.object_history_world_m)
+            obs = perception.observe(ctx)
+            holding = sum(ctx.graspers[n].holding == obj_name for n in names)
+            state = RolloutState(frames_elapsed=frames_now - last_frames, holding=holding,
+                                 points_world_m=np.asarray(ctx.object_history_world_m[-1], float))
+            last_frames = frames_now
+            t0 = time.perf_counter()
+            try:
+                pred = policy.predict(obs, state)
+                t1 = time.perf_counter()
+                chunk = controller.step(pred, [_arm_observation(arms[n], obs.origin_world_m) for n in names])
+            except Exception as e:  # a failed prediction or decision ends this rollout only
+                info["failure"] = ("prediction", f"{type(e).__name__}: {e}")
+                return
+            t2 = time.perf_counter()
+            info["lat"]["predict"].append(1000 * (t1 - t0))
+            info["lat"]["control"].append(1000 * (t2 - t1))
+            info["replans"] += 1
+            segs = _segments(chunk, arms, obs.origin_world_m)
+            if not segs or sum(s.duration_s for s in segs) <= 0:
+                segs = [Segment(duration_s=cfg.controller.replan_steps * dt_frame, label="hold")]
+            commanded = {}
+            for s in segs:
+                targets = dict(s.targets)
+                for n, T in targets.items():
+                    commanded.setdefault(n, []).append(T)
+                for n, c in s.jaw.items():
+                    jaw_cmd[n] = c
+                    info["events"].append(RolloutEvent(t_sim, n, c))
+                yield Segment(duration_s=s.duration_s, targets=targets, jaw=s.jaw, label=s.label)
+                t_sim += s.duration_s
+                for n in names:
+                    h = ctx.graspers[n].holding == obj_name
+                    if h and not holding_prev[n]:
+                        info["events"].append(RolloutEvent(t_sim, n, "grasped"))
+                    elif holding_prev[n] and not h:
+                        kind = "released" if jaw_cmd[n] == "open" else "slipped"
+                        info["events"].append(RolloutEvent(t_sim, n, kind))
+                    holding_prev[n] = h
+            for n in names:
+                if jaw_cmd[n] == "close" and arms[n].jaw_closed and ctx.graspers[n].holding is None:
+                    if not any(e.arm == n and e.kind == "missed" for e in info["events"][-3:]):
+                        info["events"].append(RolloutEvent(t_sim, n, "missed"))
+            if keep_steps:
+                info["steps"].append(StepLog(
+                    frame=frames_now, origin_world_m=obs.origin_world_m, queries_obj_m=pred.queries_m, flow_obj_m=pred.flow_m, contact=pred.contact,
+                    decisions={n: d for n, d in chunk.decisions.items()},
+                    commanded_world={n: np.stack(v) for n, v in commanded.items()},
+                    reached_world={n: np.array(arms[n].tip_pose()) for n in names}))
+
+    data = run_episode(cfg.episode_config(seed, render=cfg.perception == "online"), driver=driver)
+    success = bool(data.outcome.success) and info["failure"] is None
+    reason, detail = "", data.outcome.reason
+    if not success:
+        reason, detail = _classify(data.outcome.reason, info)
+    perc = info["perception"]
+    lat = {k: float(np.mean(v)) if v else float("nan") for k, v in info["lat"].items()}
+    if perc is not None and getattr(perc, "frame_ms", None):
+        lat["perception_per_frame"] = float(np.mean(perc.frame_ms))
+    return RolloutResult(
+        task=cfg.task, robot=cfg.robot, policy=cfg.policy, seed=seed, viewpoint=cfg.viewpoint,
+        perception=cfg.perception, success=success, reason=reason, detail=detail, num_frames=data.num_frames,
+        sim_time_s=data.num_frames / cfg.episode_config(seed, render=False).fps, wall_s=time.perf_counter() - t_wall,
+        replans=info["replans"], events=info["events"], latency_ms=lat, steps=info["steps"])
+
+
+def _classify(outcome_reason: str, info: dict) -> tuple[str, str]:
+    """(reason, detail) of a failed rollout: the first of FAILURE_REASONS that its events show."""
+    if outcome_reason.startswith("unreachable"):
+        return "unreachable", outcome_reason
+    if info["failure"] is not None:
+        return info["failure"]
+    kinds = [e.kind for e in info["events"]]
+    if "slipped" in kinds:
+        return "slip", outcome_reason
+    if "released" in kinds:
+        return "early release", outcome_reason
+    if "missed" in kinds and "grasped" not in kinds:
+        return "grasp missed", outcome_reason
+    if outcome_reason.startswith("unstable"):
+        return "unstable", outcome_reason
+    return "timeout", outcome_reason

@@ -1,0 +1,78 @@
+"""End to end: closed-loop rollouts in the simulator (short, true perception unless said otherwise)."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from flowkit.cli.main import app
+from flowkit.deploy.config import DeployConfig
+from flowkit.deploy.rollout import FAILURE_REASONS, run_rollout
+
+
+@pytest.mark.parametrize("robot", ["dvrk", "lapsurgie"])
+def test_oracle_rollout_picks_up_the_needle(robot):
+    r = run_rollout(DeployConfig(task="needle_pickup", robot=robot, policy="oracle", perception="true"), 900000)
+    assert r.success, r.detail
+    kinds = [e.kind for e in r.events]
+    assert kinds.index("close") < kinds.index("grasped")  # the jaws closed on arrival and held the needle
+    assert r.replans >= 2 and r.latency_ms["control"] > 0
+
+
+@pytest.fixture(scope="module")
+def tiny_checkpoint(tmp_path_factory):
+    from flowkit.model import ContactFlowGenerator, Normalization
+    from flowkit.model.checkpoint import LATEST_FILE, write_model_files
+    from flowkit.train.synthetic import tiny_model_config
+
+    torch.manual_seed(0)
+    model = ContactFlowGenerator(tiny_model_config(cloud_tokens=16),
+                                 Normalization(mean=(0, 0, 0, 0.3), std=(0.002, 0.002, 0.002, 0.3))).eval()
+    run = tmp_path_factory.mktemp("run")
+    write_model_files(run / "checkpoints" / "step_000001", model)
+    (run / "checkpoints" / LATEST_FILE).write_text("step_000001\n")
+    return run
+
+
+def test_model_rollout_runs_and_logs_through_the_cli(tiny_checkpoint, tmp_path):
+    out = tmp_path / "deploy"
+    args = ["deploy", "--robot", "dvrk", "--task", "needle_pickup", "--policy", "model", "--checkpoint",
+            str(tiny_checkpoint), "--episodes", "1", "--perception", "true", "--max-duration", "1.5",
+            "--controller", "replan_steps=2", "--out", str(out), "--save", str(tmp_path / "r.rrd")]
+    res = CliRunner().invoke(app, args)
+    assert res.exit_code == 0, res.output
+    recs = [json.loads(line) for line in (out / "rollouts.jsonl").read_text().splitlines()]
+    assert len(recs) == 1 and recs[0]["policy"] == "model" and recs[0]["replans"] >= 1
+    assert recs[0]["success"] or recs[0]["reason"] in FAILURE_REASONS + ("unstable",)
+    assert np.isfinite(recs[0]["latency_ms"]["predict"])
+    assert (tmp_path / "r.rrd").stat().st_size > 0
+    assert "success 0/1" in res.output or "success 1/1" in res.output
+    # A rerun of the same command skips the finished rollout.
+    res2 = CliRunner().invoke(app, args)
+    assert res2.exit_code == 0, res2.output
+    assert len((out / "rollouts.jsonl").read_text().splitlines()) == 1
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--robot", "ur5"], "unknown robot"),
+    (["--task", "suturing"], "task"),
+    (["--viewpoint", "top"], "viewpoint"),
+    (["--policy", "dp3"], "unknown policy"),
+    (["--controller", "tau_onn=0.3"], "did you mean 'tau_on'"),
+])
+def test_bad_input_exits_2_with_a_message(extra, message, tmp_path):
+    args = ["deploy", "--task", "needle_pickup", "--policy", "oracle", "--out", str(tmp_path / "o")] + extra
+    res = CliRunner().invoke(app, args)
+    assert res.exit_code == 2, res.output
+    assert message in res.output
+
+
+def test_a_dataset_passed_as_checkpoint_exits_2(tmp_path):
+    ds = tmp_path / "ds"
+    (ds / "meta").mkdir(parents=True)
+    (ds / "meta" / "info.json").write_text("{}")
+    res = CliRunner().invoke(app, ["deploy", "--task", "needle_pickup", "--checkpoint", str(ds), "--out",
+                                   str(tmp_path / "o")])
+    assert res.exit_code == 2 and "dataset, not a checkpoint" in res.output
