@@ -17,7 +17,8 @@ Degenerate supports (explicit fallbacks, never NaN):
   ``collinear_ratio``): the rotation about the line is unobservable. ``R`` is the *minimal* rotation
   taking the weighted principal direction ``d`` of ``q_t`` onto that of ``q_{t+h}``, ``d'``, with the
   sign of ``d'`` chosen so ``d . d' >= 0`` (the line's direction has no sign, so a reversed point order
-  never flips the tool); no rotation about the tangent. ``rank_deficient`` is True.
+  never flips the tool; a swing of the line beyond 90 degrees in one step is read as the shorter swing
+  the other way); no rotation about the tangent. ``rank_deficient`` is True.
 - **A single point, or all points equal**: pure translation ``R = I``, ``u = c' - c``; ``rank_deficient``.
 - **Zero total weight**: ``ValueError``; the caller holds still.
 """

@@ -143,3 +143,20 @@ def test_minimal_rotation_known_answer():
     R = minimal_rotation(np.array([1.0, 0, 0]), np.array([0.0, 1.0, 0]))
     np.testing.assert_allclose(R, _rz(90.0), atol=1e-12)
     np.testing.assert_array_equal(minimal_rotation(np.array([0, 0, 1.0]), np.array([0, 0, 1.0])), np.eye(3))
+
+
+@pytest.mark.parametrize("axis", ["y", "z"])
+def test_collinear_fallback_is_the_shorter_swing_of_the_unsigned_line(axis):
+    # Swings up to 85 deg are recovered exactly. Beyond 90 deg the line (which has no sign) is closer to
+    # the opposite swing: the fallback takes that one (deg - 180), never the 180-degree-flipped answer.
+    s = np.linspace(-3.0, 3.0, 7) * MM
+    q_t = s[:, None] * np.array([1.0, 0.0, 0.0])
+    for deg in np.arange(-85.0, 86.0, 17.0):
+        R_true = Rotation.from_euler(axis, deg, degrees=True).as_matrix()
+        fit = weighted_rigid_fit(q_t, q_t @ R_true.T, np.ones(7), np.zeros(3))
+        np.testing.assert_allclose(fit.dR, R_true, atol=1e-9, err_msg=f"{axis} {deg} deg")
+    for deg in (100.0, 135.0, 170.0):
+        R_true = Rotation.from_euler(axis, deg, degrees=True).as_matrix()
+        fit = weighted_rigid_fit(q_t, q_t @ R_true.T, np.ones(7), np.zeros(3))
+        shorter = Rotation.from_euler(axis, deg - 180.0, degrees=True).as_matrix()
+        np.testing.assert_allclose(fit.dR, shorter, atol=1e-9, err_msg=f"{axis} {deg} deg")
