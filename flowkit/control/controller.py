@@ -87,7 +87,8 @@ def _finite_array(name: str, value, shape_desc: str, ndim: int, last: int | None
     return arr
 
 
-@dataclass(frozen=True, kw_only=True)
+# eq=False on the records below: they hold arrays, whose == is element-wise and has no truth value.
+@dataclass(frozen=True, kw_only=True, eq=False)
 class ContactFlowPrediction:
     """One contact-flow prediction, all in the canonical object frame, metres. Validated on construction."""
 
@@ -130,7 +131,7 @@ class ContactFlowPrediction:
         return int(self.flow_m.shape[1])
 
 
-@dataclass(frozen=True, kw_only=True)
+@dataclass(frozen=True, kw_only=True, eq=False)
 class ArmObservation:
     """What the controller needs to know about one arm at time t (object frame)."""
 
@@ -168,7 +169,7 @@ class ArmObservation:
         return self.T_obj_tip[:3, 3] + 0.5 * self.jaw_length_m * self.T_obj_tip[:3, 2]
 
 
-@dataclass(frozen=True, kw_only=True)
+@dataclass(frozen=True, kw_only=True, eq=False)
 class Waypoint:
     """One commanded tip pose, reached at the end of ``duration_s`` (the driver interpolates)."""
 
@@ -180,7 +181,7 @@ class Waypoint:
     label: str = ""
 
 
-@dataclass(frozen=True, kw_only=True)
+@dataclass(frozen=True, kw_only=True, eq=False)
 class ArmDecision:
     """Why an arm got its waypoints, for logging and visualisation."""
 
@@ -204,7 +205,7 @@ class ArmDecision:
     jaw_closed_observed: bool = False
 
 
-@dataclass(frozen=True, kw_only=True)
+@dataclass(frozen=True, kw_only=True, eq=False)
 class ControlChunk:
     """One chunk: per arm name, the waypoints to execute in order, and the decision that produced them."""
 
@@ -269,7 +270,6 @@ class ContactFlowController:
                 f"ContactFlowController.step: got observations for {[a.name for a in arms]}, "
                 f"expected one for each of {list(self.arm_names)}"
             )
-        cfg = self.cfg
         K = pred.queries_m.shape[0]
         claimed = np.zeros(K, dtype=bool)
         waypoints: dict[str, list[Waypoint]] = {}

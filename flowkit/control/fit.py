@@ -34,7 +34,7 @@ from scipy.spatial.transform import Rotation
 POINT_SPREAD_M = 1e-9
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class RigidDelta:
     """The solution of Eq. (10) for one future step, object frame."""
 

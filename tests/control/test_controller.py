@@ -307,7 +307,7 @@ def test_collinear_needle_support_is_flagged_and_finite():
 @pytest.mark.parametrize("field", ["queries_m", "flow_m", "contact", "cloud_m"])
 def test_nan_in_the_prediction_raises_input_error_naming_the_field(field):
     q = _grid()
-    kw = dict(queries_m=q.copy(), flow_m=np.zeros((25, H, 3)), contact=np.zeros((25, H)), cloud_m=q.copy())
+    kw = {"queries_m": q.copy(), "flow_m": np.zeros((25, H, 3)), "contact": np.zeros((25, H)), "cloud_m": q.copy()}
     kw[field].reshape(-1)[3] = np.nan
     with pytest.raises(InputError, match=f"ContactFlowPrediction.{field}"):
         ContactFlowPrediction(valid=np.ones(25, bool), object_kind="tissue", **kw)
@@ -336,3 +336,27 @@ def test_reset_returns_every_arm_to_free():
     assert ctl.mode("psm1") == "holding"
     ctl.reset()
     assert ctl.mode("psm1") == "free"
+
+
+def test_approach_tilts_toward_the_arms_shaft():
+    from flowkit.control.orientation import approach_axis
+
+    cfg = ControllerConfig(approach_tilt=0.35)
+    ctl = ContactFlowController(cfg, ("psm1",))
+    contact = np.zeros((25, H))
+    contact[12] = 0.9
+    shaft = np.array([0.6, 0.0, -0.8])
+    arm = ArmObservation(name="psm1", T_obj_tip=_pose([0.0, 0.0, 0.03]), jaw_closed=False, jaw_length_m=JAW,
+                         shaft_dir_obj=2.0 * shaft)  # normalised on construction
+    grasp = ctl.step(_pred(_grid(), contact), [arm]).waypoints["psm1"][1].T_obj_tip
+    np.testing.assert_allclose(grasp[:3, 2], approach_axis(np.array([0, 0, 1.0]), shaft, 0.35), atol=1e-12)
+    np.testing.assert_allclose(grasp[:3, 3] + JAW / 2 * grasp[:3, 2], [0, 0, 0], atol=1e-12)
+
+
+def test_bad_arm_observation_raises_input_error():
+    with pytest.raises(InputError, match="T_obj_tip"):
+        ArmObservation(name="psm1", T_obj_tip=np.eye(3), jaw_closed=False, jaw_length_m=JAW)
+    with pytest.raises(InputError, match="jaw_length_m"):
+        ArmObservation(name="psm1", T_obj_tip=np.eye(4), jaw_closed=False, jaw_length_m=0.0)
+    with pytest.raises(InputError, match="shaft_dir_obj"):
+        ArmObservation(name="psm1", T_obj_tip=np.eye(4), jaw_closed=False, jaw_length_m=JAW, shaft_dir_obj=np.zeros(3))
