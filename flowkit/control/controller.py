@@ -25,11 +25,11 @@ Per-arm state machine
     Each replanning, the valid queries whose next-step contact is at least ``tau_off`` are split among the
     HOLDING arms by nearest jaw midpoint, clustered with ``r_c``, and each arm's support set is its cluster
     nearest its jaw midpoint (within ``support_radius_m``). Queries in another arm's support are never in
-    this one's. For ``h = 1..replan_steps`` the weights are the predicted contact ``c_{t+h}`` over the
-    support (Eq. 11) and Eq. (10) is solved about ``p_t``
-    (:func:`~flowkit.control.fit.weighted_rigid_fit`); the waypoint is ``p_cmd = p_t + du``,
-    ``R_cmd = dR R_t``, each relative to the pose at ``t`` (not chained). Weights that are all zero at a
-    step: that waypoint repeats the previous one (hold).
+    this one's; a support may be a single query (``min_cluster_size`` only gates new grasps). For
+    ``h = 1..replan_steps`` the weights are the predicted contact ``c_{t+h}`` over the support (Eq. 11)
+    and Eq. (10) is solved about ``p_t`` (:func:`~flowkit.control.fit.weighted_rigid_fit`); the waypoint
+    is ``p_cmd = p_t + du``, ``R_cmd = dR R_t``, each relative to the pose at ``t`` (not chained).
+    Weights that are all zero at a step: that waypoint repeats the previous one (hold).
 ``RELEASE``:
     When the arm has no support set (the max next-step contact near its jaw fell below ``tau_off``), the
     chunk is ``[dwell, jaw "open"] -> [retreat by release_retreat_m along the tip's -z]`` and the arm is
@@ -387,12 +387,18 @@ class ContactFlowController:
             return out
         eligible = pred.valid & ~claimed
         j = first_onset_step(pred.contact, eligible, cfg.tau_on)
+        clusters: list[np.ndarray] = []
+        while j is not None:
+            q_on = pred.queries_m + pred.flow_m[:, j]
+            c_on = pred.contact[:, j]
+            cand = np.flatnonzero(eligible & (c_on > cfg.tau_on))
+            clusters = clusters_of(cand, q_on, cfg.cluster_radius_m, cfg.min_cluster_size)
+            if clusters:
+                break
+            # Only clusters smaller than min_cluster_size at this step: the onset is the next step that has one.
+            later = first_onset_step(pred.contact[:, j + 1 :], eligible, cfg.tau_on)
+            j = None if later is None else j + 1 + later
         if j is None:
-            return out
-        q_on = pred.queries_m + pred.flow_m[:, j]
-        c_on = pred.contact[:, j]
-        clusters = clusters_of(np.flatnonzero(eligible & (c_on > cfg.tau_on)), q_on, cfg.cluster_radius_m, cfg.min_cluster_size)
-        if not clusters:
             return out
         g_idx = [grasp_point(cl, c_on) for cl in clusters]
         assignment = assign_clusters_to_arms(

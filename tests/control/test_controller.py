@@ -360,3 +360,18 @@ def test_bad_arm_observation_raises_input_error():
         ArmObservation(name="psm1", T_obj_tip=np.eye(4), jaw_closed=False, jaw_length_m=0.0)
     with pytest.raises(InputError, match="shaft_dir_obj"):
         ArmObservation(name="psm1", T_obj_tip=np.eye(4), jaw_closed=False, jaw_length_m=JAW, shaft_dir_obj=np.zeros(3))
+
+
+def test_min_cluster_size_skips_to_the_first_step_with_a_big_enough_cluster():
+    ctl = ContactFlowController(ControllerConfig(min_cluster_size=3, cluster_radius_m=0.003), ("psm1",))
+    q = _grid()
+    contact = np.zeros((25, H))
+    contact[0, 0:] = 0.9  # a lone corner query from index 0: too small a cluster
+    contact[[11, 12, 13], 3:] = 0.8  # three neighbours from index 3
+    contact[12, 3:] = 0.85
+    d = ctl.step(_pred(q, contact), [_arm("psm1", [0.0, 0.0, 0.03])]).decisions["psm1"]
+    assert (d.action, d.onset_step, d.grasp_index) == ("approach", 3, 12)
+    assert sorted(d.support.tolist()) == [11, 12, 13]
+    ctl.reset()
+    contact[[11, 13]] = 0.0
+    assert ctl.step(_pred(q, contact), [_arm("psm1", [0.0, 0.0, 0.03])]).decisions["psm1"].action == "idle"
