@@ -8,16 +8,21 @@ footers are never written).
 
 from __future__ import annotations
 
+import atexit
 import inspect
 import logging
+import shutil
 import tempfile
+import threading
+from collections.abc import Iterator
+from contextlib import contextmanager
 from functools import cache
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from flowkit.errors import ConfigError
+from flowkit.errors import ConfigError, InputError
 
 log = logging.getLogger(__name__)
 
@@ -106,11 +111,83 @@ def resolve_video_backend(requested: str | None) -> str:
     return requested
 
 
+# Files without which LeRobotDataset(...) falls back to creating ``root`` and downloading from the hub.
+_REQUIRED_LOCAL = ("meta/info.json", "meta/tasks.parquet")
+
+_hf_lock = threading.Lock()
+_hf_depth = 0
+_hf_saved: tuple[Any, Any] | None = None
+
+
+@cache
+def hf_datasets_cache_dir() -> Path:
+    """The HuggingFace ``datasets`` cache of flowkit's own LeRobot loads: one temporary folder per
+    process (``$TMPDIR/flowkit-hf-datasets-*``), removed when the process exits.
+
+    LeRobot loads a dataset's parquet files with ``datasets.Dataset.from_parquet``, which converts them
+    into Arrow files in ``~/.cache/huggingface/datasets`` and never removes them (about 90 MB per test
+    run; one user's grew to 4 GB). The Arrow files are memory-mapped by the loaded dataset, so they must
+    live as long as the process does; a killed process leaves its folder to the OS's temp cleaning.
+    """
+    path = Path(tempfile.mkdtemp(prefix="flowkit-hf-datasets-"))
+    atexit.register(shutil.rmtree, path, ignore_errors=True)
+    return path
+
+
+@contextmanager
+def local_lerobot() -> Iterator[None]:
+    """Around flowkit's own LeRobot calls: the ``datasets`` cache in :func:`hf_datasets_cache_dir`
+    instead of the user's home, and the HuggingFace hub offline (flowkit datasets are local; a
+    missing file must be an error, not a download). Re-entrant and thread-safe; the previous values
+    are restored when the outermost block ends."""
+    global _hf_depth, _hf_saved
+    import datasets.config
+    import huggingface_hub.constants as hub
+
+    with _hf_lock:
+        if _hf_depth == 0:
+            _hf_saved = (datasets.config.HF_DATASETS_CACHE, hub.HF_HUB_OFFLINE)
+            datasets.config.HF_DATASETS_CACHE = str(hf_datasets_cache_dir())
+            hub.HF_HUB_OFFLINE = True
+        _hf_depth += 1
+    try:
+        yield
+    finally:
+        with _hf_lock:
+            _hf_depth -= 1
+            if _hf_depth == 0 and _hf_saved is not None:
+                datasets.config.HF_DATASETS_CACHE, hub.HF_HUB_OFFLINE = _hf_saved
+                _hf_saved = None
+
+
+def check_local_dataset(root: str | Path) -> Path:
+    """``root`` as a Path if it holds a local LeRobot dataset (``meta/info.json``, ``meta/tasks.parquet``
+    and at least one ``data/*/*.parquet``), else :class:`InputError` naming what is missing. Never
+    creates anything: LeRobot itself would create ``root`` and try the network hub."""
+    root = Path(root)
+    if not root.is_dir():
+        raise InputError(f"{root}: no such dataset folder; pass the --out folder of flowkit extract")
+    missing = [name for name in _REQUIRED_LOCAL if not (root / name).is_file()]
+    if not any((root / "data").glob("*/*.parquet")):
+        missing.append("data/*/*.parquet")
+    if missing:
+        raise InputError(
+            f"{root}: not a complete LeRobot dataset ({', '.join(missing)} missing); pass the --out folder of "
+            "flowkit extract, or rerun flowkit extract to finish writing it"
+        )
+    return root
+
+
 def open_dataset(
     root: str | Path, *, repo_id: str | None = None, video_backend: str | None = None, **kwargs: Any
 ):
-    """Load the LeRobot dataset at ``root`` (``repo_id`` defaults to the folder name) for reading."""
+    """Load the local LeRobot dataset at ``root`` (``repo_id`` defaults to the folder name) for reading.
+
+    Reading never creates folders or fetches: a missing or incomplete ``root`` is an :class:`InputError`
+    (:func:`check_local_dataset`), and the load runs under :func:`local_lerobot`.
+    """
+    root = check_local_dataset(root)
     cls = lerobot_dataset_class()
-    root = Path(root)
     kwargs = supported_kwargs("init", {"video_backend": resolve_video_backend(video_backend), **kwargs})
-    return cls(repo_id or f"local/{root.name}", root=root, **kwargs)
+    with local_lerobot():
+        return cls(repo_id or f"local/{root.name}", root=root, **kwargs)

@@ -71,7 +71,8 @@ def cached_episode_arrays(cache_dir: Path, episode: str, *, spec, task: str, hor
     frames = (rect.rectify(f.left, f.right) for f in source.frames())
     actions = load_gt_actions(spec.path if Path(spec.path).is_dir() else Path(spec.path).parent) if include_actions else None
     vis = np.asarray(lift["visibility"], bool)
-    quality = {"queries_lost_at_end": float(1.0 - vis[-1].mean()) if vis.size else 1.0,
+    quality = {"num_queries": int(vis.shape[1]),  # before padding: summaries count real queries only
+               "queries_lost_at_end": float(1.0 - vis[-1].mean()) if vis.size else 1.0,
                "mean_visibility": float(vis.mean()) if vis.size else 0.0}
     arrays = EpisodeArrays(
         name=episode, task=task, fps=float(info["fps"]), horizon=horizon, frames=frames,

@@ -14,13 +14,15 @@ from flowkit.dataset.targets import episode_quality
 
 @dataclass(frozen=True)
 class EpisodeSummary:
-    """One episode: LeRobot ``index``, ``source`` recording name, ``task``, ``frames`` and the quality
-    figures recomputed from the stored arrays (see :func:`flowkit.dataset.targets.episode_quality`)."""
+    """One episode: LeRobot ``index``, ``source`` recording name, ``task``, ``frames``, its real
+    ``queries`` (the dataset's K less padding) and the quality figures recomputed from the stored arrays
+    of those queries only (see :func:`flowkit.dataset.targets.episode_quality`)."""
 
     index: int
     source: str
     task: str
     frames: int
+    queries: int
     queries_lost: float
     mean_visibility: float
     contact_events: int
@@ -51,14 +53,19 @@ def summarize(root: str | Path, *, video_backend: str | None = None) -> Summary:
     episodes = []
     for index in range(dataset.meta.total_episodes):
         arr = episode_arrays(dataset, index, [keys.QUERY_VISIBILITY, keys.CONTACT, keys.CONTACT_FLOW_VALID])
-        q = episode_quality(arr[keys.QUERY_VISIBILITY], arr[keys.CONTACT], arr[keys.CONTACT_FLOW_VALID])
         meta = metas.get(index, {})
+        K = int(arr[keys.QUERY_VISIBILITY].shape[1])
+        # padded queries (never covered, appended to reach the dataset's K) are no queries to lose
+        real = _real_queries(meta, arr[keys.QUERY_VISIBILITY], K)
+        q = episode_quality(arr[keys.QUERY_VISIBILITY][:, :real], arr[keys.CONTACT][:, :real],
+                            arr[keys.CONTACT_FLOW_VALID][:, :real])
         episodes.append(
             EpisodeSummary(
                 index=index,
                 source=str(meta.get("source", "?")),
                 task=str(meta.get("task", "?")),
                 frames=q["frames"],
+                queries=real,
                 queries_lost=q["queries_lost"],
                 mean_visibility=q["mean_visibility"],
                 contact_events=q["contact_events"],
@@ -82,6 +89,18 @@ def summarize(root: str | Path, *, video_backend: str | None = None) -> Summary:
     )
 
 
+def _real_queries(meta: dict[str, Any], visibility, K: int) -> int:
+    """Real queries of an episode: ``num_queries`` of its meta/flowkit file (written since issue 12);
+    for older datasets, K less the trailing queries visible at no frame."""
+    import numpy as np
+
+    recorded = meta.get("num_queries")
+    if isinstance(recorded, int) and 0 <= recorded <= K:
+        return recorded
+    seen = np.flatnonzero(np.asarray(visibility).reshape(-1, K).any(axis=0))
+    return int(seen[-1]) + 1 if seen.size else K
+
+
 def render_summary(summary: Summary) -> Any:
     """A ``rich`` renderable (header, episode table, feature table) for ``Console().print``."""
     from rich.console import Group
@@ -99,6 +118,7 @@ def render_summary(summary: Summary) -> Any:
         "source",
         "task",
         "frames",
+        "queries",
         "queries lost",
         "mean visibility",
         "contact events",
@@ -111,6 +131,7 @@ def render_summary(summary: Summary) -> Any:
             ep.source,
             ep.task,
             str(ep.frames),
+            str(ep.queries),
             f"{ep.queries_lost:.1%}",
             f"{ep.mean_visibility:.3f}",
             str(ep.contact_events),

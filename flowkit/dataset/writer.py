@@ -18,7 +18,7 @@ import shutil
 import time
 from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -69,6 +69,9 @@ class WriteResult:
     num_episodes: int
     frames_written: int = 0
     seconds: float = 0.0
+    reencoded: tuple[str, ...] = ()
+    """Recordings whose first encoding lost frames (LeRobot's streaming encoder drops frames when its
+    queue is full) and that were written again without streaming encoding; they are in ``written``."""
 
     @property
     def frames_per_s(self) -> float:
@@ -89,7 +92,13 @@ def previous_path(root: Path) -> Path:
 def recover(root: str | Path) -> None:
     """Bring ``root`` back to a consistent state after a crash during :func:`write_dataset`.
 
-    - ``<root>.previous`` and ``<root>`` both present: the swap finished; drop the previous copy.
+    Never deletes the only complete copy of a dataset:
+
+    - ``<root>.previous`` beside an empty ``<root>`` (no files: e.g. made by a LeRobot load after a kill
+      between the swap's two renames): the empty folder is removed and the case below applies.
+    - ``<root>.previous`` and a complete ``<root>`` holding every episode of the previous copy: the swap
+      finished; drop the previous copy. Any other ``<root>`` beside ``<root>.previous`` is an
+      :class:`InputError` naming both folders; neither is touched.
     - ``<root>.previous`` without ``<root>``: the swap was interrupted between its two renames; move the
       staging folder in if it is complete, else put the previous dataset back.
     - a leftover ``<root>.staging``: an unfinished commit; remove it (its episodes are rewritten).
@@ -97,7 +106,16 @@ def recover(root: str | Path) -> None:
     root = Path(root)
     staging, previous = staging_path(root), previous_path(root)
     if previous.exists():
+        if root.is_dir() and not _has_files(root):
+            log.warning("removing empty %s beside %s (the previous dataset is put back)", root, previous)
+            shutil.rmtree(root)
         if root.exists():
+            if not _is_dataset(root) or not _episode_sources(previous) <= _episode_sources(root):
+                raise InputError(
+                    f"{root} and {previous} both exist and {root} is not a complete copy of {previous}; "
+                    f"flowkit deletes neither: keep the dataset you want as {root} (e.g. mv {root} "
+                    f"{root.name}.other && mv {previous} {root}) and rerun"
+                )
             shutil.rmtree(previous)
         elif (staging / COMPLETE_MARKER).is_file():
             os.rename(staging, root)
@@ -109,6 +127,41 @@ def recover(root: str | Path) -> None:
         log.warning("removing unfinished commit %s; its episodes will be written again", staging)
         shutil.rmtree(staging)
     (root / COMPLETE_MARKER).unlink(missing_ok=True)
+
+
+def check_output_root(root: str | Path) -> None:
+    """Refuse, before any work, an output folder :func:`write_dataset` cannot write: a file, or a
+    folder with files that is not a LeRobot dataset. A missing or empty folder is fine (the dataset
+    is created there), and so is one an interrupted write left for :func:`recover`."""
+    root = Path(root).absolute()
+    if root.exists() and not root.is_dir():
+        raise InputError(f"--out {root} is a file; pass a folder for the dataset")
+    if previous_path(root).exists() or staging_path(root).exists():
+        return  # recover() decides
+    if root.is_dir() and _has_files(root) and not (root / "meta" / "info.json").is_file():
+        raise InputError(
+            f"--out {root} holds files but no LeRobot dataset (no meta/info.json); pass a new or empty "
+            "folder, or the folder of an existing flowkit dataset to add episodes to it"
+        )
+
+
+def _has_files(path: Path) -> bool:
+    """True when anything but (nested) empty folders is under ``path``."""
+    return any(not p.is_dir() or p.is_symlink() for p in path.rglob("*"))
+
+
+def _is_dataset(path: Path) -> bool:
+    """A dataset a commit finished: LeRobot's ``meta/info.json`` and flowkit's ``dataset.json``."""
+    return (path / "meta" / "info.json").is_file() and dataset_meta_path(path).is_file()
+
+
+def _episode_sources(path: Path) -> set[str]:
+    """Source names recorded under ``path`` (empty when its meta files are gone or unreadable, as in a
+    previous copy whose removal was interrupted)."""
+    try:
+        return {str(m.get("source")) for m in read_episode_metas(path).values()}
+    except (InputError, OSError):
+        return set()
 
 
 def written_sources(root: str | Path) -> dict[str, int]:
@@ -140,10 +193,13 @@ def write_dataset(
     frames_written = 0
     written: list[str] = []
     skipped: list[str] = []
+    reencoded: list[str] = []
     with _exclusive_lock(root):
         recover(root)
+        check_output_root(root)
         known = set(written_sources(root)) if root.exists() else set()
         session: _StagedSession | None = None
+        pending: list[EpisodeSource] = []  # the sources of the open commit, to re-encode them
         try:
             for source in episodes:
                 name = source.name
@@ -152,8 +208,9 @@ def write_dataset(
                     log.info("episode %r already in %s; skipped", name, root)
                     continue
                 if session is None:
-                    session = _StagedSession(root, repo_id, cfg)
+                    session, pending = _StagedSession(root, repo_id, cfg), []
                 arrays = source.load()
+                pending.append(source)
                 session.add(arrays)
                 frames_written += arrays.num_frames
                 known.add(name)
@@ -161,17 +218,59 @@ def write_dataset(
                 if session.num_added >= cfg.commit_every or (
                     cfg.commit_interval_s is not None and session.age_s >= cfg.commit_interval_s
                 ):
-                    session.commit()
-                    session = None
+                    done, session = session, None
+                    reencoded += _commit_checked(done, pending, root, repo_id, cfg)
         except BaseException:
             if session is not None:
                 session.salvage()
             raise
         if session is not None:
-            session.commit()
+            reencoded += _commit_checked(session, pending, root, repo_id, cfg)
     total = len(read_episode_metas(root)) if root.exists() else 0
     return WriteResult(root=root, written=tuple(written), skipped=tuple(skipped), num_episodes=total,
-                       frames_written=frames_written, seconds=time.perf_counter() - t0)
+                       frames_written=frames_written, seconds=time.perf_counter() - t0,
+                       reencoded=tuple(reencoded))
+
+
+class FrameCountError(InputError):
+    """A staged commit whose videos or parquet rows do not hold exactly each episode's frames."""
+
+    def __init__(self, problems: list[str], episodes: list[str]):
+        super().__init__("; ".join(problems))
+        self.problems, self.episodes = problems, episodes
+
+
+def _commit_checked(session: _StagedSession, pending: list[EpisodeSource], root: Path, repo_id: str,
+                    cfg: DatasetWriterConfig) -> list[str]:
+    """Commit ``session``; when its check finds lost frames (:meth:`_StagedSession.verify`), discard it and
+    write the same episodes again once, without streaming encoding (which encodes from the frames saved
+    to disk and never drops one). Returns the re-encoded names; a second mismatch, or sources that cannot
+    be loaded twice (plain :class:`EpisodeArrays`, whose frame stream is consumed), fail with the reason."""
+    try:
+        session.commit()
+        return []
+    except FrameCountError as exc:
+        session.discard()
+        names = [s.name for s in pending]
+        if any(isinstance(s, EpisodeArrays) for s in pending):
+            raise InputError(
+                f"{root}: episode(s) {names} were not written: {exc}; their frame streams are consumed, so "
+                "they cannot be encoded again here: write them again (LazyEpisode sources are re-encoded "
+                "automatically)"
+            ) from exc
+        log.warning("%s: %s; writing episode(s) %s again without streaming encoding", root, exc, names)
+    retry = _StagedSession(root, repo_id, replace(cfg, streaming_encoding=False))
+    try:
+        for source in pending:
+            retry.add(source.load())
+        retry.commit()
+    except FrameCountError as exc:
+        retry.discard()
+        raise InputError(f"{root}: episode(s) {names} were not written: encoding lost frames twice: {exc}") from exc
+    except BaseException:
+        retry.discard()
+        raise
+    return names
 
 
 def _quiet_libav() -> None:
@@ -240,6 +339,17 @@ def episode_frame_arrays(arrays: EpisodeArrays, *, include_actions: bool = False
     return out
 
 
+def real_query_count(arrays: EpisodeArrays) -> int:
+    """Queries of ``arrays`` that the extraction sampled, not padding (:func:`pad_queries` appends never
+    covered ones so that every episode has the dataset's K): ``quality["num_queries"]`` when the caller
+    recorded it before padding, else K less the trailing queries covered at no frame."""
+    recorded = arrays.quality.get("num_queries") if isinstance(arrays.quality, dict) else None
+    if isinstance(recorded, (int, np.integer)) and 0 <= int(recorded) <= arrays.num_queries:
+        return int(recorded)
+    covered = np.flatnonzero(np.asarray(arrays.coverage, dtype=bool).any(axis=0))
+    return int(covered[-1]) + 1 if covered.size else 0
+
+
 def action_state(
     ee_pose_world: np.ndarray, jaw_angle_rad: np.ndarray, origin_world_m: np.ndarray
 ) -> np.ndarray:
@@ -300,8 +410,9 @@ class _StagedSession:
         self.layout: DatasetLayout | None = None
         self.fps: int | None = None
         self.next_index = 0
+        self.added: list[tuple[int, str, int]] = []  # (episode index, source name, frames) this commit
         self.video_backend = backend.resolve_video_backend(cfg.video_backend)
-        if root.exists():
+        if root.is_dir() and _has_files(root):  # an empty --out folder is a new dataset
             _clone(root, self.staging)
             self.layout = read_layout(self.staging)
             meta = read_dataset_meta(self.staging)
@@ -310,11 +421,12 @@ class _StagedSession:
                 log.warning(
                     "%s was encoded with %s; new episodes use %s", root, meta.get("vcodec"), cfg.vcodec
                 )
-            self.dataset = backend.lerobot_dataset_class()(
-                repo_id,
-                root=self.staging,
-                **backend.supported_kwargs("init", self._encoder_kwargs(), required=self._required()),
-            )
+            with backend.local_lerobot():
+                self.dataset = backend.lerobot_dataset_class()(
+                    repo_id,
+                    root=self.staging,
+                    **backend.supported_kwargs("init", self._encoder_kwargs(), required=self._required()),
+                )
             self.next_index = int(self.dataset.meta.total_episodes)
 
     def _encoder_kwargs(self) -> dict[str, Any]:
@@ -412,6 +524,7 @@ class _StagedSession:
             per_frame[keys.QUERY_VISIBILITY], per_frame[keys.CONTACT], per_frame[keys.CONTACT_FLOW_VALID]
         )
         quality["coverage_mean"] = float(np.mean(np.asarray(arrays.coverage, dtype=bool)))
+        num_queries = real_query_count(arrays)
         write_json_atomic(
             episode_meta_path(self.staging, index),
             {
@@ -419,6 +532,7 @@ class _StagedSession:
                 "source": arrays.name,
                 "task": arrays.task,
                 "num_frames": T,
+                "num_queries": num_queries,
                 "source_fps": float(arrays.fps),
                 "origin_world_m": [float(v) for v in np.asarray(arrays.origin_world_m)],
                 "calibration": _jsonable(arrays.calibration, arrays.name, "calibration"),
@@ -429,6 +543,7 @@ class _StagedSession:
                 "flowkit_version": flowkit.__version__,
             },
         )
+        self.added.append((index, arrays.name, T))
         self.next_index += 1
         self.num_added += 1
         log.info("episode %d <- %r (%d frames) staged in %s", index, arrays.name, T, self.staging)
@@ -446,9 +561,14 @@ class _StagedSession:
             )
 
     def commit(self) -> None:
-        """Finalize LeRobot's writers, mark the staging folder complete and swap it in."""
+        """Finalize LeRobot's writers, check every episode's frames (:meth:`verify`), mark the staging
+        folder complete and swap it in. A failed check raises :class:`FrameCountError` before the swap,
+        so the dataset at ``root`` is untouched."""
         backend.finalize(self.dataset)
         self.dataset = None
+        problems = self.verify()
+        if problems:
+            raise FrameCountError(problems, [name for _, name, _ in self.added])
         images = self.staging / "images"
         if images.is_dir():
             shutil.rmtree(images)
@@ -464,6 +584,18 @@ class _StagedSession:
         (self.root / COMPLETE_MARKER).unlink(missing_ok=True)
         log.info("committed %d episode(s) to %s", self.num_added, self.root)
 
+    def verify(self) -> list[str]:
+        """After ``finalize``: each episode of this commit has exactly its frames in the parquet data
+        and in every video, read back from the staged files (LeRobot v3.0 layout), not from LeRobot's
+        in-memory state. Returns one message per mismatch."""
+        return verify_episode_frames(self.staging, {index: (name, T) for index, name, T in self.added})
+
+    def discard(self) -> None:
+        """Drop this commit's staging folder (``root`` is untouched)."""
+        self.dataset = None
+        if self.staging.exists():
+            shutil.rmtree(self.staging)
+
     def salvage(self) -> None:
         """After a failure: keep the episodes this session already saved, drop the partial one."""
         try:
@@ -475,9 +607,81 @@ class _StagedSession:
                 return
         except Exception:  # the original error matters more; fall back to discarding
             log.exception("could not keep the episodes written before the failure")
-        self.dataset = None
-        if self.staging.exists():
-            shutil.rmtree(self.staging)
+        self.discard()
+
+
+def verify_episode_frames(root: Path, expected: dict[int, tuple[str, int]]) -> list[str]:
+    """Check episodes of the dataset at ``root`` against their frame counts ``{index: (name, T)}``.
+
+    Per episode: ``meta/episodes`` ``length`` and ``dataset_to_index - dataset_from_index`` equal T, the
+    data parquet files hold T rows with its ``episode_index``, and each video's
+    ``to_timestamp - from_timestamp`` spans T frames at the dataset's fps. Per video file holding one of
+    these episodes: its packets (one per encoded frame) number the sum of its episodes' lengths. A
+    streaming encoder that dropped a frame fails the last two. Returns one message per mismatch.
+    """
+    import json
+
+    import av
+    import pyarrow.compute as pc
+    import pyarrow.parquet as pq
+
+    if not expected:
+        return []
+    info = json.loads((root / "meta" / "info.json").read_text())
+    fps = float(info["fps"])
+    episodes = _read_episode_rows(root)
+    by_index = {int(r["episode_index"]): r for r in episodes}
+    video_keys = [k for k, ft in info["features"].items() if ft.get("dtype") == "video"]
+    problems: list[str] = []
+    rows: dict[int, int] = {}
+    for path in sorted((root / "data").glob("*/*.parquet")):
+        col = pq.read_table(path, columns=["episode_index"]).column("episode_index")
+        counts = pc.value_counts(col).to_pylist()
+        for item in counts:
+            rows[int(item["values"])] = rows.get(int(item["values"]), 0) + int(item["counts"])
+    files: dict[tuple[str, int, int], int] = {}
+    for r in episodes:  # frames each video file should hold, over all its episodes
+        for key in video_keys:
+            f = (key, int(r[f"videos/{key}/chunk_index"]), int(r[f"videos/{key}/file_index"]))
+            files[f] = files.get(f, 0) + int(r["length"])
+    touched: set[tuple[str, int, int]] = set()
+    for index, (name, T) in sorted(expected.items()):
+        r = by_index.get(index)
+        if r is None:
+            problems.append(f"episode {name!r} (index {index}) is missing from meta/episodes")
+            continue
+        span = int(r["dataset_to_index"]) - int(r["dataset_from_index"])
+        if int(r["length"]) != T or span != T:
+            problems.append(f"episode {name!r}: meta/episodes says {r['length']} frames (index span {span}), "
+                            f"expected {T}")
+        if rows.get(index, 0) != T:
+            problems.append(f"episode {name!r}: the parquet data holds {rows.get(index, 0)} rows, expected {T}")
+        for key in video_keys:
+            n = round((float(r[f"videos/{key}/to_timestamp"]) - float(r[f"videos/{key}/from_timestamp"])) * fps)
+            if n != T:
+                problems.append(f"episode {name!r}: video {key} holds {n} frames, expected {T}")
+            touched.add((key, int(r[f"videos/{key}/chunk_index"]), int(r[f"videos/{key}/file_index"])))
+    for key, chunk, file in sorted(touched):
+        path = root / info["video_path"].format(video_key=key, chunk_index=chunk, file_index=file)
+        with av.open(str(path)) as container:
+            stream = container.streams.video[0]
+            packets = sum(1 for p in container.demux(stream) if p.size > 0)
+        if packets != files[(key, chunk, file)]:
+            problems.append(f"{path.relative_to(root)}: {packets} encoded frames, expected "
+                            f"{files[(key, chunk, file)]} (the sum of its episodes' lengths)")
+    return problems
+
+
+def _read_episode_rows(root: Path) -> list[dict[str, Any]]:
+    """The rows of ``meta/episodes/*/*.parquet`` without their stats columns."""
+    import pyarrow.parquet as pq
+
+    out: list[dict[str, Any]] = []
+    for path in sorted((root / "meta" / "episodes").glob("*/*.parquet")):
+        schema = pq.read_schema(path)
+        cols = [c for c in schema.names if not c.startswith("stats/")]
+        out.extend(pq.read_table(path, columns=cols).to_pylist())
+    return out
 
 
 def backend_save_kwargs(dataset: Any, *, parallel_encoding: bool) -> dict[str, Any]:
