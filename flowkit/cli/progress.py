@@ -5,6 +5,7 @@ from __future__ import annotations
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
+from rich.text import Text
 
 
 class RichExtractProgress:
@@ -29,9 +30,16 @@ class RichExtractProgress:
         self.progress.update(self.tasks[episode], completed=done, total=total, stage=stage)
 
     def episode_done(self, result) -> None:
+        """Fill a finished episode's bar; a failed one keeps the frames it reached and says ``failed``."""
         if result.episode in self.tasks:
-            self.progress.update(self.tasks[result.episode], stage="done" if result.ok else "[red]failed",
-                                 completed=result.num_frames or 1, total=result.num_frames or 1)
+            if result.ok:
+                self.progress.update(self.tasks[result.episode], stage="done",
+                                     completed=result.num_frames or 1, total=result.num_frames or 1)
+            else:
+                self.progress.update(self.tasks[result.episode], stage="[red]failed")
+        elif not result.ok:  # failed before its first stage reported: still one visible row
+            self.tasks[result.episode] = self.progress.add_task(result.episode, total=1, completed=0,
+                                                                episode=result.episode, stage="[red]failed")
         self.progress.advance(self.overall)
 
     def stop(self) -> None:
@@ -39,7 +47,12 @@ class RichExtractProgress:
 
 
 def summary_table(report) -> Table:
-    """Per-episode summary: frames, stages computed / cached, time, status."""
+    """Per-episode summary: frames, stages computed / cached, time, fps, status.
+
+    A failed episode shows ``failed`` with the first line of its error (cut at 120 characters: the full
+    error follows the table: ``flowkit extract`` prints it after the tables) and no fps: its stages did not process the
+    episode's frames, so frames over their seconds would be meaningless.
+    """
     table = Table(title=f"flowkit extract: {len(report.episodes)} episode(s)")
     for col in ("episode", "frames", "computed", "cached", "seconds", "fps", "status"):
         table.add_column(col, justify="right" if col in ("frames", "seconds", "fps") else "left")
@@ -47,10 +60,14 @@ def summary_table(report) -> Table:
         computed = [s.stage for s in e.stages if s.status == "computed"]
         cached = [s.stage for s in e.stages if s.status == "cached"]
         compute_s = sum(s.seconds for s in e.stages if s.status == "computed")
-        fps = f"{e.num_frames / compute_s:.1f}" if compute_s > 0 and e.num_frames else "-"
-        status = "[green]ok" if e.ok else f"[red]failed: {e.error.splitlines()[0][:120] if e.error else ''}"
-        table.add_row(e.episode, str(e.num_frames), ",".join(computed) or "-", ",".join(cached) or "-",
-                      f"{e.seconds:.2f}", fps, status)
+        fps = f"{e.num_frames / compute_s:.1f}" if e.ok and compute_s > 0 and e.num_frames else "-"
+        if e.ok:
+            status = Text("ok", style="green")
+        else:
+            first = e.error.splitlines()[0] if e.error else ""
+            status = Text(f"failed: {first[:120]}{'...' if len(first) > 120 else ''}", style="red")
+        table.add_row(Text(e.episode), str(e.num_frames) if e.num_frames else "-", ",".join(computed) or "-",
+                      ",".join(cached) or "-", f"{e.seconds:.2f}", fps, status)
     return table
 
 

@@ -520,11 +520,13 @@ class _StagedSession:
         self.dataset.save_episode(**save_kw)
 
         index = self.next_index
+        num_queries = real_query_count(arrays)  # padding is no query to lose
+        real = slice(0, num_queries)
         quality = episode_quality(
-            per_frame[keys.QUERY_VISIBILITY], per_frame[keys.CONTACT], per_frame[keys.CONTACT_FLOW_VALID]
+            per_frame[keys.QUERY_VISIBILITY][:, real], per_frame[keys.CONTACT][:, real],
+            per_frame[keys.CONTACT_FLOW_VALID][:, real],
         )
-        quality["coverage_mean"] = float(np.mean(np.asarray(arrays.coverage, dtype=bool)))
-        num_queries = real_query_count(arrays)
+        quality["coverage_mean"] = float(np.mean(np.asarray(arrays.coverage, dtype=bool)[:, real]))
         write_json_atomic(
             episode_meta_path(self.staging, index),
             {

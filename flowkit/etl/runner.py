@@ -548,6 +548,11 @@ def extract(opts: ExtractOptions, *, progress: Any = None) -> ExtractReport:
     out = Path(opts.out)
     if out.exists() and out.resolve() == cache_dir.resolve():
         raise ConfigError("--cache must differ from --out: the dataset and the stage cache live apart")
+    if opts.write_dataset and _pipeline_makes_dataset(pipeline, opts):
+        # before any stage runs: an --out the writer would refuse fails now, not after the extraction
+        from flowkit.dataset.writer import check_output_root
+
+        check_output_root(out)
     results: list[EpisodeResult] = []
     with RunLock(cache_dir / ".lock", f"stage cache {cache_dir}"):
         (cache_dir / "episodes").mkdir(parents=True, exist_ok=True)
@@ -712,18 +717,40 @@ def _atomic_write_text(path: Path, text: str) -> None:
 
 
 def resume_command(opts: ExtractOptions) -> str:
-    """The exact command that resumes this extraction (printed on failure)."""
+    """The command that resumes this extraction (printed on failure): the user's own options, shell-quoted.
+
+    Every option that changes what is computed or written is repeated as given (``--from`` and
+    ``--force`` too: a failed episode still needs them), since the stage cache makes the episodes that
+    succeeded cost nothing the second time. ``--workers`` appears only when it differs from the CLI's
+    default (:func:`default_workers`), so a user who never gave it does not see it. The viewer
+    options (``--rerun``, ``--save``) are left out: resuming writes no recording.
+    """
+    import shlex
+
     parts = ["flowkit", "extract", str(opts.input), "--out", str(opts.out)]
-    if opts.cache is not None:
-        parts += ["--cache", str(opts.cache)]
-    if str(opts.pipeline) != "default":
-        parts += ["--pipeline", str(opts.pipeline)]
+
+    def add(flag: str, value: Any, default: Any = None) -> None:
+        if value != default:
+            parts.extend([flag] if value is True else [flag, str(value)])
+
+    add("--cache", opts.cache)
+    add("--pipeline", str(opts.pipeline), "default")
     for o in opts.overrides:
         parts += ["--set", o]
-    if opts.until:
-        parts += ["--until", opts.until]
-    if opts.workers != 1:
-        parts += ["--workers", str(opts.workers)]
-    if opts.calibration:
-        parts += ["--calibration", str(opts.calibration)]
-    return " ".join(parts)
+    add("--until", opts.until)
+    add("--from", opts.from_stage)
+    add("--force", opts.force, False)
+    add("--workers", opts.workers, default_workers())
+    add("--threads", opts.threads)
+    add("--frame-memory-mb", opts.frame_memory_mb, 1024)
+    add("--calibration", opts.calibration)
+    add("--left-topic", opts.left_topic)
+    add("--right-topic", opts.right_topic)
+    add("--stamp-tolerance", opts.stamp_tolerance_s)
+    add("--task", opts.task)
+    add("--verify", opts.verify, "full")
+    if not opts.write_dataset:
+        parts.append("--no-dataset")
+    if not opts.overlap_write:
+        parts.append("--no-overlap-write")
+    return shlex.join(parts)
