@@ -232,3 +232,13 @@ def test_frames_are_decoded_once_when_the_episode_fits_in_memory(episodes):
     left, right = rect.rectify(next(frames()).left, next(frames()).right)
     np.testing.assert_array_equal(kept[2][0][0], left)
     np.testing.assert_array_equal(kept[2][0][1], right)
+
+
+def test_out_folder_that_is_no_dataset_is_refused_before_any_stage(episodes, tmp_path):
+    out = tmp_path / "notes"
+    out.mkdir()
+    (out / "todo.txt").write_text("keep me")
+    with pytest.raises(InputError, match=r"--out .*notes holds files but no LeRobot dataset"):
+        extract(ExtractOptions(input=episodes, out=out))  # the default pipeline writes a dataset
+    assert not (default_cache_dir(out) / "episodes").exists()
+    assert [p.name for p in out.iterdir()] == ["todo.txt"]
