@@ -594,6 +594,10 @@ def extract(opts: ExtractOptions, *, progress: Any = None) -> ExtractReport:
 
             report.dataset = write_dataset_from_cache(report, pipeline, opts, specs)
         report.dataset_tail_s = time.perf_counter() - t_tail if write else 0.0
+        for e in report.episodes:  # shown with the episode's warnings: the first encoding lost frames
+            if e.episode in getattr(report.dataset, "reencoded", ()):
+                e.warnings.append("dataset: the video encoder dropped frame(s); the episode was encoded "
+                                  "again without streaming encoding and checked")
     return report
 
 
