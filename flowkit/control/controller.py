@@ -144,6 +144,11 @@ class ArmObservation:
     """Jaw length, metres: the jaw midpoint is ``tip + jaw_length_m / 2 * z``."""
     shaft_dir_obj: np.ndarray | None = None
     """(3,) unit vector remote centre -> tip, object frame; None: no shaft tilt of the approach."""
+    remote_center_obj_m: np.ndarray | None = None
+    """(3,) the arm's remote centre of motion (port), object frame, or None. When given, an approach is tilted
+    toward the shaft direction *through the grasp point* (remote centre -> grasp point), the direction the shaft will
+    have on arrival, instead of the current ``shaft_dir_obj``: the wrist then stays in range as the scripted
+    expert's ``grasp_pose`` keeps it."""
 
     def __post_init__(self) -> None:
         T = np.asarray(self.T_obj_tip, dtype=np.float64)
@@ -417,14 +422,19 @@ class ContactFlowController:
         up = np.asarray(cfg.up_dir_obj, dtype=np.float64)
         R_cur = arm.T_obj_tip[:3, :3]
         at = pred.queries_m[g]  # the geometry is read from P_t at the query's current position
+        shaft = arm.shaft_dir_obj
+        if arm.remote_center_obj_m is not None:
+            d = np.asarray(point_m, dtype=np.float64) - np.asarray(arm.remote_center_obj_m, dtype=np.float64)
+            if np.linalg.norm(d) > 1e-9:
+                shaft = d / np.linalg.norm(d)
         if pred.object_kind == "needle":
             R = needle_grasp_rotation(
-                pred.cloud_m, at, up_dir=up, R_current=R_cur, shaft_dir=arm.shaft_dir_obj, tilt=cfg.approach_tilt,
+                pred.cloud_m, at, up_dir=up, R_current=R_cur, shaft_dir=shaft, tilt=cfg.approach_tilt,
                 radius_m=cfg.tangent_radius_m,
             )
         else:
             R = tissue_grasp_rotation(
-                pred.cloud_m, at, up_dir=up, R_current=R_cur, shaft_dir=arm.shaft_dir_obj, tilt=cfg.approach_tilt,
+                pred.cloud_m, at, up_dir=up, R_current=R_cur, shaft_dir=shaft, tilt=cfg.approach_tilt,
                 k=cfg.normal_neighbors,
             )
         T_pre = grasp_tip_pose(point_m, R, jaw_length_m=arm.jaw_length_m, standoff_m=cfg.approach_standoff_m)

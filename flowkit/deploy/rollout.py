@@ -144,13 +144,18 @@ def _arm_observation(arm, origin: np.ndarray) -> ArmObservation:
     shaft = tip - np.asarray(arm.remote_center_world(), float)
     n = np.linalg.norm(shaft)
     return ArmObservation(name=arm.name, T_obj_tip=T, jaw_closed=bool(arm.jaw_closed),
-                          jaw_length_m=float(arm.features.jaw_length_m), shaft_dir_obj=shaft / n if n > 0 else None)
+                          jaw_length_m=float(arm.features.jaw_length_m), shaft_dir_obj=shaft / n if n > 0 else None,
+                          remote_center_obj_m=np.asarray(arm.remote_center_world(), float) - origin)
 
 
 #: Turns of an approach about its own axis tried, in order, when the arm cannot follow it (radians). The jaws are
 #: symmetric (pi is the same grasp) and a wire or a fold between them is held over a range of hinge angles; the
 #: turn keeps the jaw midpoint on the grasp point (it lies on the approach axis).
 APPROACH_TURNS_RAD = tuple(np.deg2rad(a) for a in (0, 180, 15, -15, 195, 165, 30, -30, 210, 150, 45, -45, 225, 135))
+
+
+#: IK solves per approach leg when checking reachability: as dense as the executed servo steps near a joint limit.
+APPROACH_CHECK_SAMPLES = 24
 
 
 def _turned(T: np.ndarray, angle_rad: float) -> np.ndarray:
@@ -169,7 +174,7 @@ def reachable_approach(arm, poses_world: list[np.ndarray]) -> list[np.ndarray]:
 
     for a in APPROACH_TURNS_RAD:
         cand = [_turned(T, a) for T in poses_world]
-        if path_reachable(arm, cand):
+        if path_reachable(arm, cand, samples=APPROACH_CHECK_SAMPLES):
             return cand
     return poses_world
 
