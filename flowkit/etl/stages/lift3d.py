@@ -86,6 +86,44 @@ def initial_object_origin(ctx: Any, object_mask0: np.ndarray, tool_mask0: np.nda
     return object_origin_world(transform_points(ctx.rect.T_world_rect, p_rect))
 
 
+class Lift3dCore:
+    """The per-frame core of ``lift3d: stereo``, shared by :meth:`Lift3dStereo.process` (the offline
+    episode runner) and :class:`flowkit.etl.online.OnlinePerception` (frame by frame).
+
+    Built from frame 0 (the object frame's origin ``center(^wP_0)`` is fixed there); :meth:`step` then
+    lifts one frame at a time and keeps no state, so frame ``t``'s output needs only frame ``t``'s inputs.
+
+    Attributes:
+        arrays: the stage's whole-episode outputs known after frame 0: ``origin_world_m`` (3,) float64,
+            metres, world frame.
+    """
+
+    def __init__(self, ctx: Any, config: Lift3dStereoConfig, frame0: Mapping[str, np.ndarray]):
+        tools0 = frame0.get("masks.tool_mask")
+        self.ctx = ctx
+        self.params = config.lift_params()
+        self.origin_world_m = initial_object_origin(ctx, frame0["masks.object_mask"], tools0, frame0["depth.depth_m"])
+        self.arrays: Arrays = {"origin_world_m": self.origin_world_m}
+
+    def step(self, frame: Mapping[str, np.ndarray]) -> Arrays:
+        """One frame: ``tracks2d.tracks_uv`` (K, 2) pixels, ``tracks2d.visible`` (K,), ``disparity.disparity_px``
+        and ``depth.depth_m`` (H, W) -> ``queries_obj_m`` (K, 3) float32 metres, object frame (NaN where not
+        visible) and ``visibility`` (K,) bool, ``v_t^i``."""
+        rect = self.ctx.rect
+        p, v = lift_points(
+            np.asarray(frame["tracks2d.tracks_uv"], dtype=np.float64),
+            np.asarray(frame["tracks2d.visible"], dtype=bool),
+            np.asarray(frame["disparity.disparity_px"]),
+            np.asarray(frame["depth.depth_m"]),
+            K_rect=rect.K_rect,
+            baseline_m=rect.baseline_m,
+            T_world_rect=rect.T_world_rect,
+            origin_world_m=self.origin_world_m,
+            params=self.params,
+        )
+        return {"queries_obj_m": p.astype(np.float32), "visibility": v}
+
+
 @register_stage
 class Lift3dStereo(EpisodeStage):
     """``lift3d: stereo``: tracks2d + disparity -> object-frame 3D query trajectories and v_t^i."""
@@ -97,10 +135,14 @@ class Lift3dStereo(EpisodeStage):
     inputs = ("tracks2d", "disparity", "depth", "masks")
     outputs = ("queries_obj_m", "visibility", "origin_world_m")
 
+    def frame_core(self, ctx: Any, inputs: Mapping[str, Arrays], frame0: Mapping[str, np.ndarray]) -> Lift3dCore:
+        """The causal per-frame core (:class:`Lift3dCore`), from frame 0's ``masks.*`` and ``depth.depth_m``."""
+        return Lift3dCore(ctx, self.config, frame0)
+
     def process(self, ctx: Any, inputs: Mapping[str, Arrays]) -> tuple[Arrays, StageOutput]:
         """Lift ``tracks2d.tracks_uv`` (T, K, 2) with ``disparity.disparity_px`` and ``depth.depth_m`` (T, H, W)."""
-        tracks = np.asarray(inputs["tracks2d"]["tracks_uv"], dtype=np.float64)
-        tracked = np.asarray(inputs["tracks2d"]["visible"], dtype=bool)
+        tracks = inputs["tracks2d"]["tracks_uv"]
+        tracked = inputs["tracks2d"]["visible"]
         disp = inputs["disparity"]["disparity_px"]
         depth = inputs["depth"]["depth_m"]
         masks = inputs["masks"]
@@ -112,26 +154,18 @@ class Lift3dStereo(EpisodeStage):
                 episode=ctx.episode,
                 stage=self.name,
             )
-        origin = initial_object_origin(
-            ctx, masks["object_mask"][0], masks["tool_mask"][0] if "tool_mask" in masks else None, depth[0]
-        )
-        params = self.config.lift_params()
+        frame0 = {"masks.object_mask": masks["object_mask"][0], "depth.depth_m": depth[0]}
+        if "tool_mask" in masks:
+            frame0["masks.tool_mask"] = masks["tool_mask"][0]
+        core = self.frame_core(ctx, inputs, frame0)
+        origin = core.origin_world_m
         out = np.full((T, K, 3), np.nan, dtype=np.float32)
         vis = np.zeros((T, K), dtype=bool)
         for t in range(T):  # one frame of the (possibly memory-mapped) maps at a time
-            p, v = lift_points(
-                tracks[t],
-                tracked[t],
-                np.asarray(disp[t]),
-                np.asarray(depth[t]),
-                K_rect=ctx.rect.K_rect,
-                baseline_m=ctx.rect.baseline_m,
-                T_world_rect=ctx.rect.T_world_rect,
-                origin_world_m=origin,
-                params=params,
-            )
-            out[t] = p
-            vis[t] = v
+            step = core.step({"tracks2d.tracks_uv": tracks[t], "tracks2d.visible": tracked[t],
+                              "disparity.disparity_px": disp[t], "depth.depth_m": depth[t]})
+            out[t] = step["queries_obj_m"]
+            vis[t] = step["visibility"]
         if not vis.any():
             raise StageError(
                 "no query has a valid, consistent depth in any frame (every query lost); check the disparity "

@@ -678,6 +678,7 @@ class MasksSam2(FrameStage):
     config_cls = MasksSam2Config
     inputs = ("frames", "prompts")
     outputs = ("object_mask", "tool_mask", "roi")
+    causal = False  # needs the whole clip before its first output: offline only (flowkit.etl.online)
 
     def _check_available(self) -> None:
         cfg = self.config

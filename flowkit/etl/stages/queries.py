@@ -49,6 +49,23 @@ class QueriesFpsConfig(StageConfig):
             raise ConfigError(f"QueriesFpsConfig.space must be '3d' or 'image', got {self.space!r}")
 
 
+class FrameZeroCore:
+    """The per-frame core of a stage that reads frame 0 only (``queries``): its outputs are fixed once
+    frame 0 is in, and later frames add nothing. Used by :class:`flowkit.etl.online.OnlinePerception`.
+
+    Attributes:
+        arrays: the stage's outputs (whole-episode arrays). output: its meta and warnings.
+    """
+
+    def __init__(self, arrays: Arrays, output: StageOutput):
+        self.arrays = arrays
+        self.output = output
+
+    def step(self, frame: Mapping[str, np.ndarray]) -> Arrays:
+        """No per-frame outputs."""
+        return {}
+
+
 @register_stage
 class QueriesFps(EpisodeStage):
     """``queries: fps``: K farthest-point-sampled queries in the eroded frame-0 object mask."""
@@ -59,6 +76,11 @@ class QueriesFps(EpisodeStage):
     config_cls = QueriesFpsConfig
     inputs = ("masks", "depth")
     outputs = ("queries_uv", "queries_rect_m")
+
+    def frame_core(self, ctx: Any, inputs: Mapping[str, Arrays], frame0: Mapping[str, np.ndarray]) -> FrameZeroCore:
+        """:meth:`process` on frame 0's ``masks.*`` and ``depth.depth_m`` (all it reads), for the online driver."""
+        masks = {k.split(".", 1)[1]: np.asarray(v)[None] for k, v in frame0.items() if k.startswith("masks.")}
+        return FrameZeroCore(*self.process(ctx, {"masks": masks, "depth": {"depth_m": np.asarray(frame0["depth.depth_m"])[None]}}))
 
     def process(self, ctx: Any, inputs: Mapping[str, Arrays]) -> tuple[Arrays, StageOutput]:
         """Sample from ``masks.object_mask[0]`` (H, W) and ``depth.depth_m[0]`` (H, W) metres."""

@@ -73,10 +73,17 @@ def jaw_closure(opening_m: np.ndarray, *, d_closure_m: float, hysteresis_m: floa
     g = np.zeros(d.shape[0], dtype=bool)
     state = False
     for t, x in enumerate(d):
-        if np.isfinite(x):
-            state = x < d_closure_m if not state else not (x > d_closure_m + hysteresis_m)
+        state = closure_step(state, float(x), d_closure_m=d_closure_m, hysteresis_m=hysteresis_m)
         g[t] = state
     return g
+
+
+def closure_step(closed: bool, opening_m: float, *, d_closure_m: float, hysteresis_m: float = 0.0) -> bool:
+    """One frame of :func:`jaw_closure`: ``g_t`` from ``g_{t-1}`` (``closed``) and this frame's opening (metres,
+    NaN when unmeasured: the state holds)."""
+    if np.isfinite(opening_m):
+        return bool(opening_m < d_closure_m) if not closed else not (opening_m > d_closure_m + hysteresis_m)
+    return closed
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -168,14 +175,18 @@ class ToolsStereo(EpisodeStage):
     optional_inputs = ("masks",)
     outputs = ("jaw_points_obj_m", "jaw_midpoint_obj_m", "jaw_opening_m", "jaw_closed", "tool_visible")
 
+    def frame_core(self, ctx: Any, inputs: Mapping[str, Arrays], frame0: Mapping[str, np.ndarray]) -> ToolsCore:
+        """The causal per-frame core (:class:`ToolsCore`) in the object frame of ``lift3d.origin_world_m``."""
+        n = np.asarray(frame0["tracks2d.tool_kp_uv"]).shape[0]
+        return ToolsCore(ctx, self.config, np.asarray(inputs["lift3d"]["origin_world_m"], dtype=np.float64), n)
+
     def process(self, ctx: Any, inputs: Mapping[str, Arrays]) -> tuple[Arrays, StageOutput]:
         """Lift ``tracks2d.tool_kp_uv`` (T, n, 3, 2) into the object frame of ``lift3d.origin_world_m``."""
         cfg = self.config
-        kp_uv = np.asarray(inputs["tracks2d"]["tool_kp_uv"], dtype=np.float64)
-        kp_vis = np.asarray(inputs["tracks2d"]["tool_kp_visible"], dtype=bool)
+        kp_uv = inputs["tracks2d"]["tool_kp_uv"]
+        kp_vis = inputs["tracks2d"]["tool_kp_visible"]
         disp = inputs["disparity"]["disparity_px"]
         depth = inputs["depth"]["depth_m"]
-        origin = np.asarray(inputs["lift3d"]["origin_world_m"], dtype=np.float64)
         T, n = kp_uv.shape[:2]
         if disp.shape[0] != T:
             raise StageError(
@@ -184,49 +195,24 @@ class ToolsStereo(EpisodeStage):
                 stage=self.name,
             )
         names = _tool_names(ctx, n)
-        params = LiftParams(
-            window_radius_px=cfg.window_radius_px,
-            depth_tol_m=cfg.depth_tol_mm * 1e-3,
-            min_valid_fraction=cfg.min_valid_fraction,
-        )
+        tool_mask = inputs.get("masks", {}).get("tool_mask") if cfg.depth_source == "tool_mask" else None
+
+        def frame(t: int) -> dict[str, np.ndarray]:
+            item = {"tracks2d.tool_kp_uv": kp_uv[t], "tracks2d.tool_kp_visible": kp_vis[t],
+                    "disparity.disparity_px": disp[t], "depth.depth_m": depth[t]}
+            if tool_mask is not None:
+                item["masks.tool_mask"] = tool_mask[t]
+            return item
+
+        core = self.frame_core(ctx, inputs, frame(0)) if T else ToolsCore(ctx, cfg, np.zeros(3), n)
         pts = np.full((T, n, 3, 3), np.nan)
         ok = np.zeros((T, n, 3), dtype=bool)
-        tool_mask = inputs.get("masks", {}).get("tool_mask") if cfg.depth_source == "tool_mask" else None
         for t in range(T):
-            if tool_mask is not None:
-                for i in range(n):
-                    pts[t, i], ok[t, i] = _lift_on_tool_mask(
-                        kp_uv[t, i], kp_vis[t, i], np.asarray(depth[t]), (np.asarray(tool_mask[t]) >> i) & 1 > 0,
-                        ctx.rect, origin, cfg,
-                    )
-                continue
-            p, v = lift_points(
-                kp_uv[t].reshape(-1, 2),
-                kp_vis[t].reshape(-1),
-                np.asarray(disp[t]),
-                np.asarray(depth[t]),
-                K_rect=ctx.rect.K_rect,
-                baseline_m=ctx.rect.baseline_m,
-                T_world_rect=ctx.rect.T_world_rect,
-                origin_world_m=origin,
-                params=params,
-            )
-            pts[t] = p.reshape(n, 3, 3)
-            ok[t] = v.reshape(n, 3)
-        tips_ok = ok[:, :, 0] & ok[:, :, 1]
-        tips_mid = 0.5 * (pts[:, :, 0] + pts[:, :, 1])
-        if cfg.midpoint == "grasp_center":
-            mid_ok = tips_ok & ok[:, :, 2]
-            mid = np.where(mid_ok[..., None], 0.5 * (pts[:, :, 2] + tips_mid), np.nan)
-        else:
-            mid_ok = tips_ok
-            mid = np.where(tips_ok[..., None], tips_mid, np.nan)
-        opening = np.where(tips_ok, np.linalg.norm(pts[:, :, 0] - pts[:, :, 1], axis=-1), np.nan)
+            pts[t], ok[t] = core.lift(frame(t))
+        tips_ok, mid, mid_ok, opening = jaw_geometry(pts, ok, cfg.midpoint)
         closed = np.zeros((T, n), dtype=bool)
-        for i in range(n):
-            closed[:, i] = jaw_closure(
-                opening[:, i], d_closure_m=cfg.d_closure_mm * 1e-3, hysteresis_m=cfg.hysteresis_mm * 1e-3
-            )
+        for t in range(T):
+            closed[t] = core.close(opening[t])
         warnings = []
         for i in range(n):
             if not tips_ok[:, i].any():
@@ -248,6 +234,103 @@ class ToolsStereo(EpisodeStage):
             "closed_fraction": [float(closed[:, i].mean()) for i in range(n)],
         }
         return arrays, StageOutput(meta=meta, warnings=warnings)
+
+
+def jaw_geometry(pts: np.ndarray, ok: np.ndarray, midpoint: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Tips validity, jaw midpoint ``p^jaw``, its validity and the tip-to-tip opening from lifted keypoints.
+
+    ``pts``: (..., n, 3, 3) float64 keypoints (tip 1, tip 2, base), metres, object frame; ``ok``: (..., n, 3)
+    bool. Returns ``tips_ok`` (..., n), ``mid`` (..., n, 3) (NaN where invalid), ``mid_ok`` (..., n) and
+    ``opening`` (..., n) metres (NaN where a tip is invalid). Element-wise over the leading axes, so one
+    frame and a whole episode give the same numbers.
+    """
+    tips_ok = ok[..., 0] & ok[..., 1]
+    tips_mid = 0.5 * (pts[..., 0, :] + pts[..., 1, :])
+    if midpoint == "grasp_center":
+        mid_ok = tips_ok & ok[..., 2]
+        mid = np.where(mid_ok[..., None], 0.5 * (pts[..., 2, :] + tips_mid), np.nan)
+    else:
+        mid_ok = tips_ok
+        mid = np.where(tips_ok[..., None], tips_mid, np.nan)
+    opening = np.where(tips_ok, np.linalg.norm(pts[..., 0, :] - pts[..., 1, :], axis=-1), np.nan)
+    return tips_ok, mid, mid_ok, opening
+
+
+class ToolsCore:
+    """The per-frame core of ``tools: stereo``, shared by :meth:`ToolsStereo.process` (the offline episode
+    runner) and :class:`flowkit.etl.online.OnlinePerception` (frame by frame).
+
+    :meth:`lift` is stateless; the jaw closure ``g_t`` is causal (hysteresis, hold when unmeasured), so its
+    state (``closed``, (n,) bool, open at the start) lives here and :meth:`close` advances it one frame.
+
+    Attributes:
+        arrays: whole-episode outputs known after frame 0 (none for this stage).
+    """
+
+    def __init__(self, ctx: Any, config: ToolsStereoConfig, origin_world_m: np.ndarray, n_tools: int):
+        self.ctx = ctx
+        self.config = config
+        self.origin_world_m = np.asarray(origin_world_m, dtype=np.float64)
+        self.n_tools = int(n_tools)
+        self.params = LiftParams(
+            window_radius_px=config.window_radius_px,
+            depth_tol_m=config.depth_tol_mm * 1e-3,
+            min_valid_fraction=config.min_valid_fraction,
+        )
+        self.closed = np.zeros(self.n_tools, dtype=bool)
+        self.arrays: Arrays = {}
+
+    def lift(self, frame: Mapping[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+        """One frame's keypoints ``tracks2d.tool_kp_uv`` (n, 3, 2) pixels -> (n, 3, 3) float64 metres, object
+        frame, and (n, 3) bool validity (module docstring: tool-mask depth or per-point lifting)."""
+        cfg, rect, n = self.config, self.ctx.rect, self.n_tools
+        kp_uv = np.asarray(frame["tracks2d.tool_kp_uv"], dtype=np.float64)
+        kp_vis = np.asarray(frame["tracks2d.tool_kp_visible"], dtype=bool)
+        depth = np.asarray(frame["depth.depth_m"])
+        pts = np.full((n, 3, 3), np.nan)
+        ok = np.zeros((n, 3), dtype=bool)
+        if cfg.depth_source == "tool_mask" and "masks.tool_mask" in frame:
+            tool_mask = np.asarray(frame["masks.tool_mask"])
+            for i in range(n):
+                pts[i], ok[i] = _lift_on_tool_mask(
+                    kp_uv[i], kp_vis[i], depth, (tool_mask >> i) & 1 > 0, rect, self.origin_world_m, cfg,
+                )
+            return pts, ok
+        p, v = lift_points(
+            kp_uv.reshape(-1, 2),
+            kp_vis.reshape(-1),
+            np.asarray(frame["disparity.disparity_px"]),
+            depth,
+            K_rect=rect.K_rect,
+            baseline_m=rect.baseline_m,
+            T_world_rect=rect.T_world_rect,
+            origin_world_m=self.origin_world_m,
+            params=self.params,
+        )
+        return p.reshape(n, 3, 3), v.reshape(n, 3)
+
+    def close(self, opening_m: np.ndarray) -> np.ndarray:
+        """Advance ``g`` by one frame from this frame's (n,) openings, metres; returns (n,) bool ``g_t``."""
+        cfg = self.config
+        self.closed = np.array([
+            closure_step(bool(c), float(x), d_closure_m=cfg.d_closure_mm * 1e-3, hysteresis_m=cfg.hysteresis_mm * 1e-3)
+            for c, x in zip(self.closed, np.asarray(opening_m, dtype=np.float64))
+        ], dtype=bool).reshape(self.n_tools)
+        return self.closed.copy()
+
+    def step(self, frame: Mapping[str, np.ndarray]) -> Arrays:
+        """One frame of the stage's per-frame outputs (``jaw_points_obj_m`` (n, 3, 3), ``jaw_midpoint_obj_m``
+        (n, 3), ``jaw_opening_m`` (n,), ``jaw_closed`` (n,), ``tool_visible`` (n,)), dtypes as offline."""
+        pts, ok = self.lift(frame)
+        _, mid, mid_ok, opening = jaw_geometry(pts, ok, self.config.midpoint)
+        closed = self.close(opening)
+        return {
+            "jaw_points_obj_m": pts.astype(np.float32),
+            "jaw_midpoint_obj_m": mid.astype(np.float32),
+            "jaw_opening_m": opening.astype(np.float32),
+            "jaw_closed": closed,
+            "tool_visible": mid_ok,
+        }
 
 
 def _lift_on_tool_mask(

@@ -973,6 +973,7 @@ class TracksCotracker(FrameStage):
     config_cls = TracksCotrackerConfig
     inputs = ("frames", "masks", "queries", "prompts")
     outputs = ("tracks_uv", "visible", "tool_kp_uv", "tool_kp_visible")
+    causal = False  # needs the whole clip before its first output: offline only (flowkit.etl.online)
 
     def process_frames(self, ctx: Any, inputs: Mapping[str, Arrays], frames: Iterator[Arrays]) -> Iterator[Arrays]:
         """Refuses with :class:`PluginUnavailableError` unless ``cotracker`` and the checkpoint exist."""
