@@ -253,6 +253,9 @@ class OnlinePerception:
         self._prev_cloud: np.ndarray | None = None
         self._q_last: np.ndarray | None = None
         self._failed: str | None = None
+        self.frame_outputs: dict[str, np.ndarray] = {}
+        """The last step's per-frame stage outputs, ``"<slot>.<array>"`` -> array, exactly as the offline
+        cache holds frame t of ``<slot>/<array>.npy`` (for inspection and tests)."""
 
     def _check_image(self, name: str, img: Any) -> np.ndarray:
         w, h = self.ctx.image_size
@@ -297,6 +300,7 @@ class OnlinePerception:
                 frame[f"{slot}.{k}"] = v
             timings[slot] = (time.perf_counter() - ts) * 1e3
         timings["rectify"] = timings.get("rectify", 0.0) + remap_ms
+        self.frame_outputs = frame
         to = time.perf_counter()
         obs = self._observation(t, frame)
         timings["observation"] = (time.perf_counter() - to) * 1e3
