@@ -280,7 +280,7 @@ class OnlinePerception:
         right_raw = self._check_image("right_rgb", right_rgb)
         if self._failed is not None:
             raise StageError(f"OnlinePerception: {self._failed} failed at an earlier frame; call reset() to start over")
-        t, ctx, timings = self._t, self.ctx, {}
+        t, timings = self._t, {}
         t_start = time.perf_counter()
         left = cv2.remap(left_raw, *self.rect.map_left, interpolation=cv2.INTER_LINEAR)
         right_eye = _RightEye(np.ascontiguousarray(right_raw), self.rect.map_right)
