@@ -4,7 +4,10 @@ Records one simulated episode per resolution (``flowkit.sim.record``), decodes i
 live camera hands frames over decoded, so decoding is not timed), then steps the online driver through
 them with the default pipeline. Frame 0 (GrabCut segmentation from the prompts, query sampling, object
 origin) is reported apart from the steady state (frames 1..T-1). Before the timed pass one frame is
-stepped and the driver reset, so library imports (open3d, ...) are not counted.
+stepped and the driver reset, so library imports (open3d, ...) are not counted. Stage times are wall
+times (``OnlineObservation.timings_ms``); the second table is CPU time (``OnlineObservation.cpu_ms``),
+the figure to read on a shared, loaded machine (with ``--threads 1`` it is what the wall time would be on
+an idle core).
 
 Run: .venv/bin/python benchmarks/bench_online.py [--frames 45] [--resolutions 320x240,640x480]
      [--task needle_pickup] [--seed 0] [--threads 1] [--set stage.field=value ...]
@@ -46,13 +49,16 @@ def run(episode: Path, overrides: list[str]) -> tuple[list[dict[str, float]], in
                                               overrides=tuple(overrides))
     op.step(*frames[0])  # warm-up: imports, OpenCV/open3d first-call costs
     op.reset()
-    timings = []
+    wall, cpu = [], []
     for left, right in frames:
-        timings.append(op.step(left, right).timings_ms)
-    return timings, len(frames)
+        obs = op.step(left, right)
+        wall.append(obs.timings_ms)
+        cpu.append(obs.cpu_ms)
+    return wall, cpu, len(frames)
 
 
 def table(rows: dict[str, list[dict[str, float]]]) -> str:
+    """Markdown: per stage and resolution, frame 0 and the steady state's median, mean and p95 (ms)."""
     stages = [s for s in next(iter(rows.values()))[0] if s != "total"] + ["total"]
     head = "| stage | " + " | ".join(f"{r} frame 0 | {r} median | {r} mean | {r} p95" for r in rows) + " |"
     sep = "|---|" + "---|" * (4 * len(rows))
@@ -81,19 +87,24 @@ def main() -> None:
 
     cv2.setNumThreads(args.threads)
     rows: dict[str, list[dict[str, float]]] = {}
+    cpu_rows: dict[str, list[dict[str, float]]] = {}
     with tempfile.TemporaryDirectory(prefix="flowkit-bench-online-") as tmp:
         for res in args.resolutions.split(","):
             w, h = (int(x) for x in res.lower().split("x"))
             t0 = time.perf_counter()
             ep = record_episode(Path(tmp) / res, args.task, args.seed, (w, h), args.frames)
             t1 = time.perf_counter()
-            rows[res], n = run(ep, args.overrides)
+            rows[res], cpu_rows[res], n = run(ep, args.overrides)
             steady = np.array([t["total"] for t in rows[res][1:]])
             print(f"{res}: {n} frames of {ep.name} (recorded in {t1 - t0:.1f} s); steady state "
                   f"{np.median(steady):.1f} ms/frame median ({1000 / np.median(steady):.1f} frames/s)", flush=True)
-    print(f"\n### Online perception, ms per frame ({args.task} seed {args.seed}, {args.frames} frames, "
-          f"{args.threads} thread(s){', ' + ' '.join(args.overrides) if args.overrides else ''})\n")
+    what = (f"{args.task} seed {args.seed}, {args.frames} frames, {args.threads} thread(s)"
+            f"{', ' + ' '.join(args.overrides) if args.overrides else ''}")
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    print(f"\n### Online perception, wall ms per frame ({what}; load average {load:.1f} on {os.cpu_count()} cores)\n")
     print(table(rows))
+    print(f"\n### Online perception, CPU ms per frame ({what})\n")
+    print(table(cpu_rows))
 
 
 if __name__ == "__main__":

@@ -86,6 +86,9 @@ class OnlineObservation:
     timings_ms: dict[str, float] = field(default_factory=dict)
     """Wall milliseconds of this frame per stage (``rectify`` includes remapping the images), plus
     ``observation`` (assembling this record) and ``total``."""
+    cpu_ms: dict[str, float] = field(default_factory=dict)
+    """The same, as CPU milliseconds of this process (all its threads): what a stage costs, apart from
+    waiting for a core on a loaded machine."""
     cloud_count: int = 0
     """Real (not repeated) points in ``cloud_obj_m`` (``observation.pointcloud_count``)."""
     jaw_valid: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
@@ -280,15 +283,15 @@ class OnlinePerception:
         right_raw = self._check_image("right_rgb", right_rgb)
         if self._failed is not None:
             raise StageError(f"OnlinePerception: {self._failed} failed at an earlier frame; call reset() to start over")
-        t, timings = self._t, {}
-        t_start = time.perf_counter()
+        t, timings, cpu = self._t, {}, {}
+        t_start, c_start = time.perf_counter(), time.process_time()
         left = cv2.remap(left_raw, *self.rect.map_left, interpolation=cv2.INTER_LINEAR)
         right_eye = _RightEye(np.ascontiguousarray(right_raw), self.rect.map_right)
-        remap_ms = (time.perf_counter() - t_start) * 1e3
+        remap_ms, remap_cpu = (time.perf_counter() - t_start) * 1e3, (time.process_time() - c_start) * 1e3
         frame: dict[str, np.ndarray] = {}  # "<slot>.<array>" -> this frame's per-frame output
         for o in self.online_stages:
             slot = o.spec.name
-            ts = time.perf_counter()
+            ts, cs = time.perf_counter(), time.process_time()
             try:
                 out = self._run_stage(o, t, left, right_eye, frame, _FrameItem)
             except BaseException:
@@ -299,13 +302,17 @@ class OnlinePerception:
             for k, v in out.items():
                 frame[f"{slot}.{k}"] = v
             timings[slot] = (time.perf_counter() - ts) * 1e3
+            cpu[slot] = (time.process_time() - cs) * 1e3
         timings["rectify"] = timings.get("rectify", 0.0) + remap_ms
+        cpu["rectify"] = cpu.get("rectify", 0.0) + remap_cpu
         self.frame_outputs = frame
-        to = time.perf_counter()
+        to, co = time.perf_counter(), time.process_time()
         obs = self._observation(t, frame)
         timings["observation"] = (time.perf_counter() - to) * 1e3
+        cpu["observation"] = (time.process_time() - co) * 1e3
         timings["total"] = (time.perf_counter() - t_start) * 1e3
-        obs.timings_ms = timings
+        cpu["total"] = (time.process_time() - c_start) * 1e3
+        obs.timings_ms, obs.cpu_ms = timings, cpu
         self._t += 1
         return obs
 
@@ -389,6 +396,17 @@ class OnlinePerception:
     def frame_index(self) -> int:
         """The index the next :meth:`step` will have."""
         return self._t
+
+    def warnings(self) -> list[str]:
+        """The online stages' warnings so far (object mask lost, every query lost, fewer queries than K, ...),
+        gathered as the offline runner does at the end of an episode (``finalize`` / the core's output)."""
+        out: list[str] = []
+        for o in self.online_stages:
+            if o.gen is not None:
+                out += [f"{o.spec.name}: {w}" for w in o.stage.finalize(self.ctx)[1].warnings]
+            elif o.core is not None and getattr(o.core, "output", None) is not None:
+                out += [f"{o.spec.name}: {w}" for w in o.core.output.warnings]
+        return out
 
     def stage_outputs(self) -> dict[str, Arrays]:
         """Whole-episode arrays fixed at frame 0 per online stage (``queries.queries_uv``,

@@ -117,6 +117,8 @@ def test_observation_follows_the_dataset_conventions(recording, online_run):
 
 def test_whole_episode_stages_are_offline_only(online_run):
     op = online_run[0]
+    # the frame-0 warnings reach the deploy loop as they reach the offline report
+    assert any(w.startswith("queries: ") and "fewer than queries.num_queries=64" in w for w in op.warnings())
     assert op.offline_stages == ["splines", "contact"]
     assert [o.spec.name for o in op.online_stages] == ["rectify", "masks", "disparity", "depth", "queries",
                                                         "tracks2d", "lift3d", "tools", "pointclouds"]
