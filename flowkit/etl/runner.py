@@ -506,9 +506,48 @@ def _compute_stage(spec_stage, ctx, cache: StageCache, entries: dict[str, CacheE
 # ------------------------------------------------------------------------------------------ many episodes
 
 
-def _worker_init(threads: int) -> None:
+WATCHDOG_PERIOD_S = 0.5
+"""How often a worker checks that its parent is still alive where ``PR_SET_PDEATHSIG`` is unavailable."""
+
+
+def die_with_parent(parent_pid: int) -> None:
+    """Make this (worker) process end when ``parent_pid`` ends, even by ``kill -9``.
+
+    On Linux the kernel sends SIGKILL at the parent's death (``prctl(PR_SET_PDEATHSIG)``); elsewhere, and
+    as a second guard, a daemon thread polls :func:`os.getppid` every ``WATCHDOG_PERIOD_S`` seconds. A
+    worker holds nothing worth saving: cache entries are written to temporary names and renamed, so a
+    killed worker leaves only temporaries the next run ignores. Without this, a killed ``flowkit extract``
+    left 2-4 workers (up to 838 MB) computing for minutes.
+    """
+    import signal
+
+    if os.getppid() != parent_pid:  # the parent died before we got here
+        os._exit(1)
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        PR_SET_PDEATHSIG = 1
+        libc.prctl(PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
+    except (OSError, AttributeError):  # not Linux: the watchdog alone
+        pass
+    if os.getppid() != parent_pid:  # died between the first check and prctl
+        os._exit(1)
+
+    def watchdog() -> None:
+        while os.getppid() == parent_pid:
+            time.sleep(WATCHDOG_PERIOD_S)
+        os.kill(os.getpid(), getattr(signal, "SIGKILL", signal.SIGTERM))
+
+    threading.Thread(target=watchdog, name="flowkit-parent-watchdog", daemon=True).start()
+
+
+def _worker_init(threads: int, parent_pid: int | None = None) -> None:
     """Give each process ``threads`` threads for OpenCV and for OpenMP (open3d), so that
-    ``--workers N`` processes share the cores instead of oversubscribing them."""
+    ``--workers N`` processes share the cores instead of oversubscribing them; with ``parent_pid``, end
+    the process when that parent ends (:func:`die_with_parent`)."""
+    if parent_pid is not None:
+        die_with_parent(parent_pid)
     # OpenMP reads this when open3d first loads it; spawned workers have not loaded it yet.
     os.environ.setdefault("OMP_NUM_THREADS", str(threads))
     try:
@@ -668,10 +707,9 @@ def _extract_parallel(specs, pipeline: Pipeline, opts: ExtractOptions, progress,
     threads = opts.threads or max(1, (os.cpu_count() or 1) // opts.workers)
     raw = {"raw": _pipeline_raw(pipeline), "source": pipeline.source}
     results: list[EpisodeResult] = []
-    with ctx.Manager() as manager:
+    with _manager(ctx) as manager:
         queue = manager.Queue()
-        with ProcessPoolExecutor(max_workers=opts.workers, mp_context=ctx, initializer=_worker_init,
-                                 initargs=(threads,)) as pool:
+        with worker_pool(opts.workers, threads, ctx) as pool:
             futures = {pool.submit(_run_in_worker, s, raw, opts, queue): s for s in specs}
             pending = set(futures)
             while pending:
@@ -698,6 +736,23 @@ def _extract_parallel(specs, pipeline: Pipeline, opts: ExtractOptions, progress,
     order = {s.name: i for i, s in enumerate(specs)}
     results.sort(key=lambda r: order[r.episode])
     return results
+
+
+def worker_pool(workers: int, threads: int, ctx: Any = None) -> ProcessPoolExecutor:
+    """The extraction's process pool: ``workers`` spawned processes of ``threads`` threads each, which
+    end when this process ends (:func:`die_with_parent`)."""
+    ctx = ctx if ctx is not None else mp.get_context("spawn")
+    return ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_worker_init,
+                               initargs=(threads, os.getpid()))
+
+
+def _manager(ctx: Any):
+    """A started multiprocessing manager (the progress queue's server) that also ends with this process."""
+    from multiprocessing.managers import SyncManager
+
+    manager = SyncManager(ctx=ctx)
+    manager.start(die_with_parent, (os.getpid(),))
+    return manager
 
 
 def _pipeline_raw(pipeline: Pipeline) -> dict[str, Any]:
