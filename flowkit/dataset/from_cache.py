@@ -8,16 +8,17 @@ from __future__ import annotations
 
 import itertools
 import json
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from flowkit.dataset.checks import check_episode
 from flowkit.dataset.config import DatasetWriterConfig
 from flowkit.dataset.episode import EpisodeArrays, LazyEpisode, load_gt_actions, pad_queries
 from flowkit.dataset.writer import WriteResult, write_dataset
-from flowkit.errors import ConfigError
+from flowkit.errors import ConfigError, FlowkitError
 from flowkit.etl.cache import StageCache
 
 DEFAULT_HORIZON = 16
@@ -114,9 +115,45 @@ def write_dataset_from_results(results: Iterable[Any], cache_dir: Path, pipeline
             cache_dir, name, spec=spec, task=task, horizon=horizon, pipeline_resolved=resolved,
             include_actions=cfg.include_actions))
 
-    sources = (source(r.episode) for r in results if r.ok)
+    sources = _checked_sources(results, source, Path(opts.out), cache_dir, include_actions=cfg.include_actions)
     first = next(sources, None)
     if first is None:
         return None
     repo_id = f"flowkit/{Path(opts.out).absolute().name}"
     return write_dataset(Path(opts.out), repo_id, itertools.chain([first], sources), cfg)
+
+
+def _checked_sources(results: Iterable[Any], source, out: Path, cache_dir: Path, *,
+                     include_actions: bool) -> Iterator[LazyEpisode]:
+    """The successful results' episodes, each checked (:func:`flowkit.dataset.checks.check_episode`)
+    before the writer gets it; a refused episode's result is marked failed with the reason and skipped,
+    so the other episodes are still written. Episodes already in the dataset pass unloaded (the writer
+    skips them)."""
+    from flowkit.dataset.meta import dataset_meta_path, read_layout, read_dataset_meta
+    from flowkit.dataset.writer import written_sources
+
+    known: set[str] = set()
+    dataset: tuple[Any, int] | None = None
+    if dataset_meta_path(out).is_file():
+        try:
+            known = set(written_sources(out))
+            dataset = (read_layout(out), int(read_dataset_meta(out)["fps"]))
+        except (FlowkitError, KeyError, TypeError, ValueError):
+            dataset = None  # the writer names the broken dataset
+    for r in results:
+        if not r.ok:
+            continue
+        lazy = source(r.episode)
+        if r.episode in known:
+            yield lazy
+            continue
+        try:
+            arrays = lazy.load()
+            w, h = json.loads((Path(cache_dir) / "episodes" / r.episode / "episode.json").read_text())["image_size"]
+            dataset = check_episode(arrays, image_hw=(int(h), int(w)), include_actions=include_actions,
+                                    dataset=dataset)
+        except FlowkitError as exc:
+            r.ok = False
+            r.error = f"not written to the dataset: {exc}"
+            continue
+        yield LazyEpisode(name=r.episode, loader=lambda arrays=arrays: arrays)
