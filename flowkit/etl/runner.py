@@ -576,13 +576,13 @@ def extract(opts: ExtractOptions, *, progress: Any = None) -> ExtractReport:
     and ``episode_done(result)`` (the CLI passes rich progress bars); None runs quietly. Failing episodes
     are reported in the result and do not stop the others.
     """
-    from flowkit.io import discover_episodes
+    from flowkit.io import scan_episodes
 
     pipeline = load_pipeline(opts.pipeline, opts.overrides)
     for name in (opts.until, opts.from_stage):
         if name:
             pipeline.index(name)
-    specs = discover_episodes(Path(opts.input))
+    specs, skipped = scan_episodes(Path(opts.input))
     cache_dir = opts.cache_dir
     out = Path(opts.out)
     if out.exists() and out.resolve() == cache_dir.resolve():
@@ -615,7 +615,8 @@ def extract(opts: ExtractOptions, *, progress: Any = None) -> ExtractReport:
                 if writer is not None:
                     writer.abandon()
                 raise
-        report = ExtractReport(episodes=results, cache_dir=cache_dir, out=out, pipeline=resolved)
+        report = ExtractReport(episodes=_with_skipped(results, skipped), cache_dir=cache_dir, out=out,
+                               pipeline=resolved)
         if opts.rerun_save is not None or opts.rerun_spawn:
             from flowkit.viz.cache import log_extraction
 
@@ -629,6 +630,17 @@ def extract(opts: ExtractOptions, *, progress: Any = None) -> ExtractReport:
             report.dataset = write_dataset_from_cache(report, pipeline, opts, specs)
         report.dataset_tail_s = time.perf_counter() - t_tail if write else 0.0
     return report
+
+
+def _with_skipped(results: list[EpisodeResult], skipped) -> list[EpisodeResult]:
+    """``results`` with a failed result for each entry discovery skipped (an empty episode folder, empty
+    ``left/`` and ``right/``), in natural name order: reported, never silently dropped."""
+    from flowkit.io.paths import natural_key
+
+    failed = [EpisodeResult(episode=s.name, path=str(s.path), ok=False, error=s.reason) for s in skipped]
+    if not failed:
+        return results
+    return sorted([*results, *failed], key=lambda r: natural_key(r.episode))
 
 
 def _pipeline_makes_dataset(pipeline: Pipeline, opts: ExtractOptions) -> bool:

@@ -4,15 +4,17 @@
 :class:`StereoSource` of raw RGB :class:`StereoFrame` pairs. See ``docs/inputs.md`` for accepted forms.
 """
 
-from flowkit.io.discover import ACCEPTED_FORMS, discover_episodes, open_source
+from flowkit.io.discover import ACCEPTED_FORMS, SkippedEpisode, discover_episodes, open_source, scan_episodes
 from flowkit.io.source import EPISODE_KINDS, EpisodeSpec, StereoFrame, StereoSource
 
 __all__ = [
     "ACCEPTED_FORMS",
     "EPISODE_KINDS",
     "EpisodeSpec",
+    "SkippedEpisode",
     "StereoFrame",
     "StereoSource",
     "discover_episodes",
     "open_source",
+    "scan_episodes",
 ]

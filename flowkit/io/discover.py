@@ -8,6 +8,7 @@ source registry. The accepted forms are described in ``docs/inputs.md`` and in `
 from __future__ import annotations
 
 from collections import Counter
+from dataclasses import dataclass
 from pathlib import Path
 
 from flowkit.errors import InputError
@@ -68,9 +69,7 @@ def classify_episode_dir(folder: Path, *, check_subfolders: bool = True) -> Epis
     lefts, rights = _side_videos(videos, "left"), _side_videos(videos, "right")
     if len(lefts) == 1 and len(rights) == 1:
         return EpisodeSpec(name=folder.name, path=folder, kind="video_pair", files=(lefts[0], rights[0]))
-    if check_subfolders and any(
-        p.is_dir() and classify_episode_dir(p, check_subfolders=False) is not None for p in entries
-    ):
+    if check_subfolders and any(p.is_dir() and _is_episode_dir(p) for p in entries):
         return None
     if len(mcaps) == 1 and not videos:
         return EpisodeSpec(name=folder.name, path=folder, kind="mcap", files=(mcaps[0],))
@@ -80,6 +79,26 @@ def classify_episode_dir(folder: Path, *, check_subfolders: bool = True) -> Epis
     if len(sbs) == 1 and not mcaps:
         return EpisodeSpec(name=folder.name, path=folder, kind="sbs", files=(sbs[0],))
     return None
+
+
+def _is_episode_dir(folder: Path) -> bool:
+    """True when ``folder`` holds one episode, a broken one (e.g. empty ``left/`` and ``right/``) included."""
+    try:
+        return classify_episode_dir(folder, check_subfolders=False) is not None
+    except InputError:
+        return True
+
+
+@dataclass(frozen=True)
+class SkippedEpisode:
+    """An entry of a folder of episodes that looks like an episode but cannot be one; ``reason`` says why
+    and how to fix it."""
+
+    name: str
+    path: Path
+    reason: str
+    empty: bool = False
+    """True for an empty sub-folder (reported by the extraction, ignored by :func:`discover_episodes`)."""
 
 
 def _file_episode(path: Path) -> EpisodeSpec | None:
@@ -111,13 +130,28 @@ def _unique_names(specs: list[EpisodeSpec]) -> list[EpisodeSpec]:
 
 
 def discover_episodes(path: Path) -> list[EpisodeSpec]:
+    """Episodes at ``path`` (see :func:`scan_episodes`); a broken episode in a folder of episodes raises
+    its :class:`InputError` (empty sub-folders are ignored)."""
+    specs, skipped = scan_episodes(path)
+    broken = [s for s in skipped if not s.empty]
+    if broken:
+        raise InputError(broken[0].reason)
+    return specs
+
+
+EMPTY_EPISODE_FOLDER = "empty episode folder (no recording in it); put the recording there or remove the folder"
+
+
+def scan_episodes(path: Path) -> tuple[list[EpisodeSpec], list[SkippedEpisode]]:
     """Episodes at ``path``: one episode (file or folder), or a folder of episodes, naturally sorted.
 
     Nothing is decoded; :func:`open_source` does the checks that need the data. Within a folder of
     episodes each entry is one episode: a sub-folder in one of the episode forms, an ``.mcap`` file or a
     side-by-side video; other entries (sidecar files such as ``calibration.json``, unrecognised folders)
-    are skipped. Raises :class:`InputError` on a missing path, an empty folder, or when nothing is
-    recognisable (the message lists the accepted forms).
+    are skipped. A sub-folder that is an episode but a broken one (``left/`` and ``right/`` without
+    frames), and an empty sub-folder, are returned as :class:`SkippedEpisode` entries beside the good
+    episodes, so that one bad episode does not stop the others. Raises :class:`InputError` on a missing
+    path, an empty folder, or when nothing is recognisable (the message lists the accepted forms).
     """
     path = Path(path)
     if not path.exists():
@@ -130,7 +164,7 @@ def discover_episodes(path: Path) -> list[EpisodeSpec]:
             raise InputError(
                 f"{path}: not a stereo recording (unsupported file type {path.suffix!r}); {ACCEPTED_FORMS}"
             )
-        return [spec]
+        return [spec], []
     try:
         entries = _visible(path)
     except OSError as exc:
@@ -139,18 +173,32 @@ def discover_episodes(path: Path) -> list[EpisodeSpec]:
         raise InputError(f"{path}: folder is empty; {ACCEPTED_FORMS}")
     spec = classify_episode_dir(path)
     if spec is not None:
-        return [spec]
+        return [spec], []
     specs: list[EpisodeSpec] = []
+    skipped: list[SkippedEpisode] = []
     for entry in entries:
-        child = classify_episode_dir(entry) if entry.is_dir() else _file_episode(entry)
+        if entry.is_dir():
+            try:
+                if not _visible(entry):
+                    skipped.append(SkippedEpisode(entry.name, entry, f"{entry}: {EMPTY_EPISODE_FOLDER}", empty=True))
+                    continue
+                child = classify_episode_dir(entry)
+            except (InputError, OSError) as exc:
+                reason = str(exc) if isinstance(exc, InputError) else f"{entry}: cannot list folder ({exc})"
+                skipped.append(SkippedEpisode(entry.name, entry, reason))
+                continue
+        else:
+            child = _file_episode(entry)
         if child is not None:
             specs.append(child)
+    if not specs and any(not s.empty for s in skipped):
+        return [], skipped
     if not specs:
         found = ", ".join(e.name + ("/" if e.is_dir() else "") for e in entries[:12])
         more = f" and {len(entries) - 12} more" if len(entries) > 12 else ""
         raise InputError(f"{path}: no stereo recording found (entries: {found}{more}); {ACCEPTED_FORMS}")
     specs.sort(key=lambda s: (natural_key(s.name), str(s.path)))
-    return _unique_names(specs)
+    return _unique_names(specs), skipped
 
 
 def open_source(

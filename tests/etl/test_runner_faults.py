@@ -57,3 +57,19 @@ def test_workers_die_with_a_killed_parent(tmp_path: Path) -> None:
                 os.kill(int(p.read_text()), signal.SIGKILL)
             except (ProcessLookupError, ValueError):
                 pass
+
+
+def test_broken_and_empty_episode_folders_are_reported_and_the_rest_run(episodes: Path, tmp_path: Path) -> None:
+    from flowkit.etl.runner import ExtractOptions, extract
+
+    (episodes / "ep_c" / "left").mkdir(parents=True)  # empty left/ and right/: used to stop the whole folder
+    (episodes / "ep_c" / "right").mkdir()
+    (episodes / "ep_d").mkdir()  # an empty episode folder: used to be skipped without a word
+    report = extract(ExtractOptions(pipeline="stereo", input=episodes, out=tmp_path / "out", workers=1,
+                                    until="rectify", threads=1))
+    status = {e.episode: (e.ok, e.error) for e in report.episodes}
+    assert list(status) == ["ep_a", "ep_b", "ep_c", "ep_d"]
+    assert status["ep_a"] == (True, None) and status["ep_b"] == (True, None)
+    assert not status["ep_c"][0] and "left/ and right/ hold no" in status["ep_c"][1]
+    assert not status["ep_d"][0] and "empty episode folder" in status["ep_d"][1]
+    assert not report.ok and [e.episode for e in report.failed] == ["ep_c", "ep_d"]

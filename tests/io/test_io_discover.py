@@ -187,3 +187,31 @@ def test_mcap_fingerprint_includes_topic_choice(tmp_path: Path) -> None:
         spec, left_topic="/stereo/right/image_raw", right_topic="/stereo/left/image_raw"
     ).fingerprint()
     assert a != b
+
+
+def test_one_broken_episode_does_not_stop_the_folder(tmp_path: Path) -> None:
+    """Empty left/ and right/ in one episode, and an empty episode folder, are reported beside the good one."""
+    from flowkit.io import scan_episodes
+
+    root = tmp_path / "data"
+    write_frame_dirs(root / "ep1", *_lr(), fps=30)
+    (root / "ep2" / "left").mkdir(parents=True)
+    (root / "ep2" / "right").mkdir()
+    (root / "ep3").mkdir()
+    specs, skipped = scan_episodes(root)
+    assert [s.name for s in specs] == ["ep1"]
+    assert [(s.name, s.empty) for s in skipped] == [("ep2", False), ("ep3", True)]
+    assert "ep2: left/ and right/ hold no" in skipped[0].reason
+    assert "ep3: empty episode folder" in skipped[1].reason and "remove the folder" in skipped[1].reason
+    # the strict form raises for the broken episode (and ignores the empty folder)
+    with pytest.raises(InputError, match=r"ep2: left/ and right/ hold no"):
+        discover_episodes(root)
+    shutil.rmtree(root / "ep2")
+    assert [s.name for s in discover_episodes(root)] == ["ep1"]
+
+
+def test_only_empty_sub_folders_is_nothing_recognisable(tmp_path: Path) -> None:
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    with pytest.raises(InputError, match="no stereo recording found"):
+        discover_episodes(tmp_path)
