@@ -15,6 +15,7 @@ left image the stages work in. Only ``frame: 0`` is supported: every stage start
 
 from __future__ import annotations
 
+import difflib
 import json
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -28,6 +29,16 @@ PROMPTS_FORMAT = "flowkit.prompts"
 PROMPTS_VERSION = 1
 
 UV = tuple[float, float]
+
+MAX_OBJECT_FRACTION = 0.5
+"""Largest share of the image the frame-0 object mask may cover: a manipulated object (needle, tissue
+flap, gauze) fills far less of an endoscope's view; more means the clicks were on the background."""
+
+#: Keys ``prompts.json`` may hold at each level (any other key is refused, naming the nearest valid one;
+#: keys starting with ``_`` are comments).
+_ROOT_KEYS = ("format", "version", "frame", "object", "tools")
+_OBJECT_KEYS = ("points", "box", "negative_points")
+_TOOL_KEYS = ("name", "jaw_tips", "jaw_base")
 
 _EXAMPLE = (
     '{"format": "flowkit.prompts", "version": 1, "frame": 0, "object": {"points": [[u, v]]}, '
@@ -108,6 +119,28 @@ class Prompts:
         for i, tool in enumerate(self.tools):
             check(f"tools[{i}] ({tool.name}) jaw keypoints", tool.keypoints())
 
+    def check_object_mask(self, mask: np.ndarray, *, max_fraction: float = MAX_OBJECT_FRACTION) -> None:
+        """Raise :class:`InputError` when the frame-0 object mask grown from these prompts is background.
+
+        ``mask``: (H, W) bool, the object at the prompt frame. Clicks on the background (tissue, table)
+        grow a mask over most of the image, or one that reaches all four image borders; such an episode
+        would extract and validate but track the scene instead of the object. Refused when the mask
+        covers more than ``max_fraction`` of the image or touches every border.
+        """
+        mask = np.asarray(mask, dtype=bool)
+        h, w = mask.shape
+        fraction = float(mask.mean()) if mask.size else 0.0
+        borders = sum(bool(edge.any()) for edge in (mask[0], mask[-1], mask[:, 0], mask[:, -1]))
+        if fraction > max_fraction or borders == 4:
+            pts = self.object.points_array().round(1).tolist()
+            why = (f"covers {100 * fraction:.0f} % of the {w}x{h} image" if fraction > max_fraction
+                   else "reaches all four image borders")
+            raise InputError(
+                f"{self.source} (episode {self.episode}): object.points {pts} look like clicks on the "
+                f"background: the object mask they give at frame {self.frame} {why}; click on the object "
+                "itself (and add a box around it, or negative_points on the background)"
+            )
+
     def to_rectified(self, calibration: Any, rect: Any) -> Prompts:
         """The same prompts in RECTIFIED left-image pixels (a no-op when already rectified).
 
@@ -177,6 +210,17 @@ class Prompts:
 
         if not isinstance(d, dict):
             raise fail("<root>", f"expected a JSON object, got {type(d).__name__}")
+
+        def known_keys(node: dict, allowed: tuple[str, ...], where: str) -> None:
+            for key in node:
+                if key in allowed or (isinstance(key, str) and key.startswith("_")):
+                    continue
+                near = difflib.get_close_matches(str(key), allowed, n=1, cutoff=0.6)
+                hint = f"did you mean {near[0]!r}?" if near else f"valid keys: {', '.join(allowed)}"
+                raise fail(f"{where}{key}", f"unknown key {key!r} ({hint})",
+                           'rename or remove it (keys starting with "_" are comments)')
+
+        known_keys(d, _ROOT_KEYS, "")
         if d.get("format", PROMPTS_FORMAT) != PROMPTS_FORMAT:
             raise fail("format", f"is {d.get('format')!r}, not {PROMPTS_FORMAT!r}")
         if d.get("version", PROMPTS_VERSION) != PROMPTS_VERSION:
@@ -186,13 +230,13 @@ class Prompts:
                 f"this flowkit reads version {PROMPTS_VERSION}",
             )
         frame = d.get("frame", 0)
-        if frame != 0:
+        if isinstance(frame, bool) or frame != 0:
             raise fail("frame", f"is {frame!r}", "prompts must be given on frame 0 (the first frame)")
 
         def uv(value: Any, field_name: str) -> UV:
             try:
                 arr = np.asarray(value, dtype=np.float64)
-            except (TypeError, ValueError):
+            except (TypeError, ValueError, OverflowError):
                 raise fail(field_name, f"{value!r} is not a [u, v] pair of numbers") from None
             if arr.shape != (2,) or not np.all(np.isfinite(arr)):
                 raise fail(field_name, f"{value!r} is not a [u, v] pair of finite numbers")
@@ -210,6 +254,7 @@ class Prompts:
                 "missing" if obj is None else f"expected an object, got {obj!r}",
                 'add "object": {"points": [[u, v], ...]} with at least one click on the object',
             )
+        known_keys(obj, _OBJECT_KEYS, "object.")
         points = uv_list(obj.get("points", []), "object.points")
         if not points:
             raise fail(
@@ -222,7 +267,7 @@ class Prompts:
             b = obj["box"]
             try:
                 barr = np.asarray(b, dtype=np.float64)
-            except (TypeError, ValueError):
+            except (TypeError, ValueError, OverflowError):
                 barr = np.zeros(0)
             if barr.shape != (4,) or not np.all(np.isfinite(barr)) or barr[0] >= barr[2] or barr[1] >= barr[3]:
                 raise fail("object.box", f"{b!r} is not [u0, v0, u1, v1] with u0 < u1 and v0 < v1")
@@ -238,6 +283,7 @@ class Prompts:
             where = f"tools[{i}]"
             if not isinstance(t, dict):
                 raise fail(where, f"expected an object, got {t!r}")
+            known_keys(t, _TOOL_KEYS, f"{where}.")
             name = t.get("name", f"tool{i}")
             if not isinstance(name, str) or not name:
                 raise fail(f"{where}.name", f"{name!r} is not a non-empty string")
@@ -277,6 +323,8 @@ def load_prompts(path: Path, *, episode: str) -> Prompts:
         )
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+    except OSError as exc:
+        raise InputError(f"{path} (episode {episode}): cannot read ({exc.strerror}); check its permissions") from None
+    except (ValueError, UnicodeDecodeError, RecursionError) as exc:  # JSONDecodeError is a ValueError
         raise InputError(f"{path} (episode {episode}): not valid JSON ({exc}); fix the file (format: {_EXAMPLE})") from None
     return Prompts.from_dict(data, source=str(path), episode=episode)

@@ -533,6 +533,7 @@ class MasksClassical(FrameStage):
                 episode=ctx.episode,
                 stage=self.name,
             )
+        prompts.check_object_mask(mask)
         return mask
 
     def _refine_object_color(self, rgb: np.ndarray, warped: np.ndarray, tools_any: np.ndarray) -> np.ndarray:

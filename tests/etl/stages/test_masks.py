@@ -170,3 +170,12 @@ def test_grabcut_does_not_depend_on_opencv_rng_state():
         results.append(stage._grabcut(img, gc.copy()))
     for r in results[1:]:
         np.testing.assert_array_equal(r, results[0])
+
+
+def test_clicks_on_the_background_are_refused():
+    """A click on the olive background grew a mask over 81 % of the scene that extracted and validated."""
+    frames, _ = _frames(1)
+    p = dataclasses.replace(default_prompts(), object=ObjectPrompt(points=((8.0, 64.0),)), episode="epB")
+    with pytest.raises(InputError, match=r"episode epB\): object.points \[\[8.0, 64.0\]\] look like clicks on the "
+                                         r"background: the object mask they give at frame 0 covers 81 % of the 96x72 image"):
+        _run(MasksClassical(), make_ctx(1, prompts=p, episode="epB"), frames)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -78,3 +79,55 @@ def test_to_rectified_on_an_ideal_rig_is_the_identity(tmp_path):
     np.testing.assert_allclose(r.object.points, p.object.points, atol=1e-6)
     np.testing.assert_allclose(r.tools[0].keypoints(), p.tools[0].keypoints(), atol=1e-6)
     assert r.to_rectified(ctx.calibration, ctx.rect) is r
+
+
+@pytest.mark.parametrize(("path", "key", "near"), [
+    ((), "tool", "'tools'"),  # a "tool" list used to give zero tools without a word
+    ((), "objects", "'object'"),
+    (("object",), "point", "'points'"),
+    (("object",), "negative_point", "'negative_points'"),
+    (("tools", 0), "jaw_tip", "'jaw_tips'"),
+    (("tools", 0), "colour", "valid keys: name, jaw_tips, jaw_base"),
+])
+def test_unknown_keys_are_refused_with_the_nearest_valid_name(tmp_path, path, key, near):
+    data = json.loads(json.dumps(GOOD))
+    node = data
+    for step in path:
+        node = node[step]
+    node[key] = node.pop(key + "s", node.pop(key[:-1], []))  # rename (or add) the key
+    where = ".".join(str(s) for s in path).replace(".0", "[0]")
+    where = f"{where}." if where else ""
+    with pytest.raises(InputError, match=rf"episode ep0\): {re.escape(where + key)}: unknown key '{key}' \(.*"
+                                         rf"{re.escape(near)}"):
+        load_prompts(_write(tmp_path, data), episode="ep0")
+
+
+def test_comment_keys_are_allowed(tmp_path):
+    data = {**GOOD, "_comment": "clicked by A.", "object": {**GOOD["object"], "_note": "needle"}}
+    assert load_prompts(_write(tmp_path, data), episode="ep0").object.points == ((40.0, 36.0), (30.0, 30.0))
+
+
+@pytest.mark.parametrize("text", [
+    '{"object": {"points": [[1' + "0" * 400 + ', 3]]}}',  # an integer too large for a float
+    '{"object": {"points": [[40, 36]], "box": [1' + "0" * 400 + ', 0, 5, 5]}}',
+    '{"object": {"points": [[' + "1" * 5000 + ', 3]]}}',  # beyond Python's int-parsing digit limit
+    "[" * 100000 + "]" * 100000,  # nesting deeper than the parser's recursion limit
+])
+def test_numbers_out_of_range_are_input_errors(tmp_path, text):
+    with pytest.raises(InputError, match=r"prompts\.json \(episode ep0\)"):
+        load_prompts(_write(tmp_path, text), episode="ep0")
+
+
+def test_object_mask_on_the_background_is_refused(tmp_path):
+    p = load_prompts(_write(tmp_path, GOOD), episode="ep0")
+    mask = np.zeros((72, 96), bool)
+    mask[20:52, 18:62] = True  # 20 % of the image, away from the borders: an object
+    p.check_object_mask(mask)
+    border_to_border = mask.copy()
+    border_to_border[36, :] = True
+    border_to_border[:, 40] = True
+    with pytest.raises(InputError, match=r"look like clicks on the background.*reaches all four image borders"):
+        p.check_object_mask(border_to_border)
+    mask[:] = True
+    with pytest.raises(InputError, match=r"covers 100 % of the 96x72 image; click on the object itself"):
+        p.check_object_mask(mask)
