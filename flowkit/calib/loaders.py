@@ -21,7 +21,13 @@ import numpy as np
 import yaml
 
 from flowkit.calib.ros import CameraInfoFields
-from flowkit.calib.stereo import CALIBRATION_FORMAT, StereoCalibration, _check_rotation, calibration_error
+from flowkit.calib.stereo import (
+    CALIBRATION_FORMAT,
+    StereoCalibration,
+    _check_rotation,
+    calibration_error,
+    refuse_unknown_keys,
+)
 
 # --------------------------------------------------------------------------- OpenCV key names
 
@@ -53,6 +59,28 @@ LENGTH_UNITS_TO_M: dict[str, float] = {
     "millimetres": 1e-3,
     "millimeters": 1e-3,
 }
+
+#: Keys ``cv2.stereoCalibrate`` / ``stereoRectify`` scripts commonly save beside the ones flowkit reads;
+#: accepted and not used (flowkit computes its own rectification). Any other key is refused.
+OPENCV_IGNORED_KEYS: tuple[str, ...] = (
+    "R1", "R2", "P1", "P2", "Q", "E", "F", "rms", "rms_error", "reprojection_error", "avg_reprojection_error",
+    "calibration_time", "calibrationDate", "nframes", "num_frames", "roi1", "roi2", "validRoi1", "validRoi2",
+    "camera_name", "model", "distortion_model", "serial", "format", "version",
+)
+#: Keys of a ROS camera_info YAML: the ones flowkit reads, then ones it accepts and does not use.
+ROS_KEYS: tuple[str, ...] = (
+    "image_width", "image_height", "camera_name", "camera_matrix", "distortion_model",
+    "distortion_coefficients", "rectification_matrix", "projection_matrix",
+)
+ROS_IGNORED_KEYS: tuple[str, ...] = ("binning_x", "binning_y", "roi", "header", "frame_id")
+ROS_MATRIX_KEYS: tuple[str, ...] = ("rows", "cols", "data")
+
+
+def _opencv_valid_keys() -> tuple[str, ...]:
+    names = [n for names in OPENCV_KEYS.values() for n in names]
+    names += [*OPENCV_SIZE_KEYS, *(k for pair in OPENCV_SIZE_PAIRS for k in pair), *OPENCV_UNIT_KEYS]
+    return tuple(names)
+
 
 #: ROS ``distortion_model`` values flowkit can use (both are OpenCV's radial-tangential model).
 SUPPORTED_ROS_DISTORTION_MODELS: tuple[str, ...] = ("plumb_bob", "rational_polynomial")
@@ -180,6 +208,11 @@ def load_flowkit_json(path: Path | str) -> StereoCalibration:
             f"malformed JSON: {exc.msg}",
             "fix the JSON syntax or re-export with StereoCalibration.save()",
         ) from None
+    except (ValueError, RecursionError) as exc:  # an integer beyond the digit limit, nesting too deep
+        raise calibration_error(
+            str(path), "<file>", f"JSON value out of range ({type(exc).__name__}: {str(exc)[:120]})",
+            "fix the value or re-export with StereoCalibration.save()",
+        ) from None
     return StereoCalibration.from_dict(data, source=str(path))
 
 
@@ -233,7 +266,23 @@ def _read_filestorage(path: Path) -> dict[str, Any]:
                 "fix the syntax or re-export it",
             )
         root = fs.root()
-        return {name: _node_value(root.getNode(name)) for name in root.keys()}  # noqa: SIM118 (FileNode is not iterable)
+        if not root.isMap():  # e.g. a file cut after its %YAML header
+            raise calibration_error(
+                str(path), "<root>", "the OpenCV FileStorage file holds no key: value mapping",
+                "fix the syntax or re-export it",
+            )
+        values: dict[str, Any] = {}
+        for name in root.keys():  # noqa: SIM118 (FileNode is not iterable)
+            try:
+                values[name] = _node_value(root.getNode(name))
+            except (cv2.error, ValueError, OverflowError, SystemError) as exc:  # e.g. an empty opencv-matrix
+                cause = exc.__cause__ or exc.__context__ or exc
+                raise calibration_error(
+                    str(path), name, f"{name} cannot be read as a value or matrix ({type(cause).__name__}: "
+                    f"{str(cause).strip().splitlines()[-1] if str(cause).strip() else 'no data'})",
+                    "give it rows, cols, dt and data (e.g. 3x3 for a camera matrix), or re-export the file",
+                ) from None
+        return values
     finally:
         fs.release()
 
@@ -265,14 +314,19 @@ def _find_key(values: dict[str, Any], names: tuple[str, ...]) -> str | None:
 def _matrix_value(value: Any) -> Any:
     """Plain-YAML matrices may be nested lists or ``{rows, cols, data}`` mappings (opencv-matrix style)."""
     if isinstance(value, dict) and "data" in value:
-        arr = np.asarray(value["data"], dtype=np.float64)
-        if "rows" in value and "cols" in value:
-            arr = arr.reshape(int(value["rows"]), int(value["cols"]))
+        try:
+            arr = np.asarray(value["data"], dtype=np.float64)
+            if "rows" in value and "cols" in value:
+                arr = arr.reshape(int(value["rows"]), int(value["cols"]))
+        except (TypeError, ValueError, OverflowError):
+            return value  # StereoCalibration names the field that is not a matrix
         return arr
     return value
 
 
 def _calibration_from_opencv_values(values: dict[str, Any], *, source: str) -> StereoCalibration:
+    refuse_unknown_keys(values, _opencv_valid_keys(), source=source, where="", fix=_OPENCV_FIX,
+                        ignored=OPENCV_IGNORED_KEYS)
     found: dict[str, Any] = {}
     for field_name, names in OPENCV_KEYS.items():
         key = _find_key(values, names)
@@ -301,14 +355,14 @@ def _calibration_from_opencv_values(values: dict[str, Any], *, source: str) -> S
             )
         try:
             found["T"] = np.asarray(found["T"], dtype=np.float64) * LENGTH_UNITS_TO_M[unit]
-        except (TypeError, ValueError):
+        except (TypeError, ValueError, OverflowError):
             pass  # StereoCalibration names the non-numeric field
         if "T_world_cam" in found:
             try:
                 T_wc = np.array(found["T_world_cam"], dtype=np.float64).reshape(4, 4)
                 T_wc[:3, 3] *= LENGTH_UNITS_TO_M[unit]
                 found["T_world_cam"] = T_wc
-            except (TypeError, ValueError):
+            except (TypeError, ValueError, OverflowError):
                 pass
     return StereoCalibration(source=source, **found)
 
@@ -351,6 +405,10 @@ def _read_ros_camera_info(path: Path) -> CameraInfoFields:
     src = str(path)
     if not isinstance(data, dict):
         raise calibration_error(src, "<root>", "expected a camera_info mapping", _ROS_FIX)
+    refuse_unknown_keys(data, ROS_KEYS, source=src, where="", fix=_ROS_FIX, ignored=ROS_IGNORED_KEYS)
+    for key in ("camera_matrix", "distortion_coefficients", "rectification_matrix", "projection_matrix"):
+        if isinstance(data.get(key), dict):
+            refuse_unknown_keys(data[key], ROS_MATRIX_KEYS, source=src, where=f"{key}.", fix=_ROS_FIX)
 
     def need(key: str) -> Any:
         if key not in data or data[key] is None:
@@ -364,7 +422,7 @@ def _read_ros_camera_info(path: Path) -> CameraInfoFields:
             raise calibration_error(src, f"{key}.data", f"missing key '{key}.data'", _ROS_FIX)
         try:
             arr = np.asarray(raw, dtype=np.float64).reshape(-1)
-        except (TypeError, ValueError):
+        except (TypeError, ValueError, OverflowError):
             raise calibration_error(src, f"{key}.data", f"{key}.data is not numeric", _ROS_FIX) from None
         n = int(np.prod(shape))
         if shape and arr.size != n:
@@ -432,7 +490,7 @@ def from_camera_info(left: CameraInfoFields, right: CameraInfoFields) -> StereoC
             field_name = {"K": "camera_matrix", "R": "rectification_matrix", "P": "projection_matrix"}[name]
             try:
                 arr = np.asarray(getattr(info, name), dtype=np.float64).reshape(shape)
-            except (TypeError, ValueError):
+            except (TypeError, ValueError, OverflowError):
                 raise calibration_error(
                     info.source, field_name, f"{eye} {field_name} is not a {shape} numeric matrix", _ROS_FIX
                 ) from None
@@ -509,6 +567,11 @@ def _read_text(path: Path) -> str:
 def _parse_yaml(text: str, path: Path) -> Any:
     try:
         return yaml.safe_load(text)
+    except (ValueError, RecursionError, OverflowError) as exc:  # e.g. an integer of 5000 digits
+        raise calibration_error(
+            str(path), "<file>", f"YAML value out of range ({type(exc).__name__}: {str(exc)[:120]})",
+            "fix the value or re-export the file",
+        ) from None
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f"line {mark.line + 1} column {mark.column + 1}" if mark is not None else "<file>"

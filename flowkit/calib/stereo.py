@@ -33,6 +33,18 @@ CALIBRATION_VERSION = 1
 VALID_DISTORTION_LENGTHS = (0, 4, 5, 8, 12, 14)
 #: Largest plausible stereo baseline; surgical endoscopes are ~4-6 mm, bench rigs a few cm.
 MAX_BASELINE_M = 0.5
+#: Smallest plausible stereo baseline (the smallest stereo endoscopes are ~3 mm): a 5 um baseline is a
+#: unit error, and gives depth noise of metres.
+MIN_BASELINE_M = 5e-4
+#: Smallest and largest plausible image side, pixels (a 1x1 "image" passes every shape check).
+MIN_IMAGE_PX = 16
+MAX_IMAGE_PX = 32768
+#: Focal lengths, in units of the image width, between a 169 deg and a 0.6 deg field of view.
+MIN_FOCAL_PER_WIDTH = 0.05
+MAX_FOCAL_PER_WIDTH = 100.0
+#: The principal point lies at least this fraction of the image size inside every border: (0, 0), a
+#: corner, passed validation and then gave 100 % NaN depth.
+PRINCIPAL_POINT_MARGIN = 0.05
 #: Tolerance on ``R^T R = I`` and ``det R = 1``.
 ROTATION_TOL = 1e-6
 
@@ -46,7 +58,7 @@ def _as_matrix(value: Any, shape: tuple[int, ...], *, source: str, field_name: s
     """Return ``value`` as a read-only float64 array of ``shape``, or raise naming the field."""
     try:
         arr = np.array(value, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
+    except (TypeError, ValueError, OverflowError) as exc:
         raise calibration_error(
             source, field_name, f"{field_name} is not numeric ({exc})", f"give {field_name} as numbers"
         ) from None
@@ -79,7 +91,7 @@ def _check_finite(arr: np.ndarray, *, source: str, field_name: str) -> None:
 def _as_distortion(value: Any, *, source: str, field_name: str) -> np.ndarray:
     try:
         arr = np.array(value, dtype=np.float64).reshape(-1)
-    except (TypeError, ValueError) as exc:
+    except (TypeError, ValueError, OverflowError) as exc:
         raise calibration_error(
             source, field_name, f"{field_name} is not numeric ({exc})", f"give {field_name} as numbers"
         ) from None
@@ -123,6 +135,30 @@ def _check_intrinsics(K: np.ndarray, *, source: str, field_name: str) -> None:
         )
 
 
+def _check_intrinsics_in_image(K: np.ndarray, image_size: tuple[int, int], *, source: str, field_name: str) -> None:
+    """Raise unless the focal lengths and the principal point of ``K`` are possible for ``image_size``."""
+    w, h = image_size
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    for name, f, side in (("fx", fx, w), ("fy", fy, h)):
+        lo, hi = max(1.0, MIN_FOCAL_PER_WIDTH * max(w, h)), MAX_FOCAL_PER_WIDTH * max(w, h)
+        if not lo <= f <= hi:
+            raise calibration_error(
+                source, field_name,
+                f"{field_name} {name} = {f:g} px is not a possible focal length for a {w}x{h} image "
+                f"(expected {lo:g} to {hi:g} px, a 169 to 0.6 deg field of view)",
+                f"{field_name} must be in pixels of this image size; was it normalised, or given in mm?",
+            )
+    mx, my = PRINCIPAL_POINT_MARGIN * w, PRINCIPAL_POINT_MARGIN * h
+    if not (mx <= cx <= w - 1 - mx and my <= cy <= h - 1 - my):
+        raise calibration_error(
+            source, field_name,
+            f"{field_name} principal point (cx, cy) = ({cx:g}, {cy:g}) px is not inside the {w}x{h} image "
+            f"(expected cx in [{mx:g}, {w - 1 - mx:g}], cy in [{my:g}, {h - 1 - my:g}])",
+            f"{field_name} must be [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] in pixels with (cx, cy) near the "
+            "image centre; check image_size and that cx, cy were not left at 0",
+        )
+
+
 def _identity4() -> np.ndarray:
     return np.eye(4)
 
@@ -163,6 +199,8 @@ class StereoCalibration:
         for name in ("D1", "D2"):
             set_(self, name, _as_distortion(getattr(self, name), source=src, field_name=name))
         set_(self, "image_size", _as_image_size(self.image_size, source=src))
+        for name in ("K1", "K2"):
+            _check_intrinsics_in_image(getattr(self, name), self.image_size, source=src, field_name=name)
 
         R = _as_matrix(self.R, (3, 3), source=src, field_name="R")
         _check_rotation(
@@ -182,6 +220,14 @@ class StereoCalibration:
                 "baseline |T| is 0",
                 "T must be the left-to-right translation in metres from stereoCalibrate; "
                 "a zero baseline cannot give depth",
+            )
+        if baseline < MIN_BASELINE_M:
+            raise calibration_error(
+                src,
+                "T",
+                f"baseline |T| = {baseline * 1e3:g} mm is smaller than {MIN_BASELINE_M * 1e3:g} mm, the smallest "
+                "stereo endoscope's",
+                "T must be the left-to-right translation in metres; was it given in km, or scaled twice?",
             )
         if baseline > MAX_BASELINE_M:
             raise calibration_error(
@@ -316,6 +362,11 @@ class StereoCalibration:
                 "upgrade flowkit or re-export the calibration",
             )
 
+        refuse_unknown_keys(d, _FLOWKIT_KEYS, source=source, where="", fix=_FLOWKIT_FIX)
+        for eye in ("left", "right"):
+            if isinstance(d.get(eye), dict):
+                refuse_unknown_keys(d[eye], ("K", "D"), source=source, where=f"{eye}.", fix=_FLOWKIT_FIX)
+
         def get(*keys: str) -> Any:
             node: Any = d
             for i, key in enumerate(keys):
@@ -369,6 +420,24 @@ _FLOWKIT_FIX = (
 )
 
 
+_FLOWKIT_KEYS = ("format", "version", "image_size", "left", "right", "R", "T_m", "T_world_cam")
+
+
+def refuse_unknown_keys(node: dict, valid: tuple[str, ...] | list[str], *, source: str, where: str, fix: str,
+                        ignored: tuple[str, ...] = ()) -> None:
+    """Raise :class:`CalibrationError` for the first key of ``node`` not in ``valid`` (nor ``ignored``),
+    naming the nearest valid key (``difflib.get_close_matches``): a misspelled key used to be dropped
+    silently, leaving a default or another key's value in its place."""
+    import difflib
+
+    for key in node:
+        if key in valid or key in ignored:
+            continue
+        near = difflib.get_close_matches(str(key), list(valid), n=1, cutoff=0.6)
+        hint = f"did you mean {near[0]!r}?" if near else f"valid keys: {', '.join(valid)}"
+        raise calibration_error(source, f"{where}{key}", f"unknown key {key!r} ({hint})", f"rename or remove it; {fix}")
+
+
 def _round12(x: float) -> str:
     s = f"{x:.11e}"
     return "0" if float(s) == 0.0 else s  # -0.0 and 0.0 hash alike
@@ -378,11 +447,17 @@ def _as_image_size(value: Any, *, source: str, field_name: str = "image_size") -
     fix = "image_size is (width, height) of one eye in pixels, both positive integers"
     try:
         arr = np.asarray(value, dtype=np.float64).reshape(-1)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         raise calibration_error(source, field_name, f"{field_name} is {value!r}", fix) from None
     if arr.size != 2 or not np.all(np.isfinite(arr)) or np.any(arr != np.round(arr)):
         raise calibration_error(source, field_name, f"{field_name} is {value!r}", fix)
     w, h = int(arr[0]), int(arr[1])
     if w <= 0 or h <= 0:
         raise calibration_error(source, field_name, f"{field_name} is {w}x{h}, not positive", fix)
+    if min(w, h) < MIN_IMAGE_PX or max(w, h) > MAX_IMAGE_PX:
+        raise calibration_error(
+            source, field_name,
+            f"{field_name} is {w}x{h}, outside the possible {MIN_IMAGE_PX} to {MAX_IMAGE_PX} px per side",
+            fix,
+        )
     return (w, h)

@@ -118,7 +118,7 @@ def test_opencv_missing_key_lists_accepted_names(tmp_path: Path, rig: StereoCali
 
 
 def test_opencv_missing_image_size(tmp_path: Path, rig: StereoCalibration) -> None:
-    path = write_opencv(tmp_path / "nosize.yaml", rig, size="foo,bar")
+    path = write_opencv(tmp_path / "nosize.yaml", rig, size="rms,nframes")  # keys accepted and not read
     with pytest.raises(CalibrationError) as e:
         load_opencv(path)
     assert f"({path}: image_size)" in str(e.value) and "image_width" in str(e.value)
@@ -371,3 +371,49 @@ def test_validation_errors_name_the_loaded_file(tmp_path: Path, rig: StereoCalib
     path.write_text(json.dumps(d))
     with pytest.raises(CalibrationError, match=rf"focal length must be positive.*\({path}: K1\)"):
         load_calibration(path)
+
+
+def test_unknown_opencv_keys_name_the_nearest(tmp_path: Path, rig: StereoCalibration) -> None:
+    path = write_opencv(tmp_path / "typo.yaml", rig, names={"D2": "distCoeff2"})
+    with pytest.raises(CalibrationError, match=r"unknown key 'distCoeff2' \(did you mean 'distCoeffs2'\?\) "
+                                               r"\(.*typo.yaml: distCoeff2\)"):
+        load_calibration(path)
+    # what stereoCalibrate/stereoRectify scripts save beside K/D/R/T is accepted and not used
+    fs = cv2.FileStorage(str(tmp_path / "full.yaml"), cv2.FILE_STORAGE_WRITE)
+    for name in ("K1", "D1", "K2", "D2", "R", "T"):
+        fs.write(name, getattr(rig, name))
+    fs.write("image_size", np.array(rig.image_size, dtype=np.float64))
+    for name in ("E", "F", "R1", "R2", "P1", "P2", "Q"):
+        fs.write(name, np.eye(3))
+    fs.write("rms", 0.31)
+    fs.release()
+    assert_same_rig(load_calibration(tmp_path / "full.yaml"), rig)
+
+
+def test_unknown_ros_keys_name_the_nearest(tmp_path: Path, rig: StereoCalibration) -> None:
+    lp, rp = write_ros_pair(tmp_path, rig)
+    left = yaml.safe_load(lp.read_text())
+    left["camera_matirx"] = left.pop("camera_matrix")
+    lp.write_text(yaml.safe_dump(left))
+    with pytest.raises(CalibrationError, match=r"unknown key 'camera_matirx' \(did you mean 'camera_matrix'\?\)"):
+        load_ros_camera_info_pair(lp, rp)
+
+
+@pytest.mark.parametrize(("name", "text", "field"), [
+    ("big.yaml", "%YAML:1.0\nK1: !!opencv-matrix\n   rows: 1\n   cols: 1\n   dt: d\n   data: [ 1" + "0" * 400 + " ]\n",
+     None),
+    ("big.json", '{"format": "flowkit.stereo_calibration", "version": 1, "image_size": [1' + "0" * 5000 + ", 2]}",
+     "<file>"),
+    ("big_plain.yaml", "K1: [[1" + "0" * 5000 + ", 0, 1], [0, 1, 1], [0, 0, 1]]\n", "<file>"),
+    ("empty.xml", '<?xml version="1.0"?>\n<opencv_storage>\n<K1 type_id="opencv-matrix"><rows>0</rows><cols>0</cols>'
+     "<dt>d</dt><data></data></K1>\n</opencv_storage>\n", None),
+])
+def test_out_of_range_values_and_empty_matrices_are_calibration_errors(tmp_path: Path, name: str, text: str,
+                                                                      field: str | None) -> None:
+    """1e400-sized integers (OverflowError) and an empty OpenCV matrix (ValueError) used to be tracebacks."""
+    (tmp_path / name).write_text(text)
+    with pytest.raises(CalibrationError) as e:
+        load_calibration(tmp_path / name)
+    assert str(tmp_path / name) in str(e.value)
+    if field is not None:
+        assert f"{name}: {field})" in str(e.value)

@@ -155,3 +155,47 @@ def test_from_dict_errors_name_the_key(rig: StereoCalibration) -> None:
         StereoCalibration.from_dict({**rig.to_dict(), "format": "kalibr"}, source="x.json")
     with pytest.raises(CalibrationError, match=r"\(x\.json: version\)"):
         StereoCalibration.from_dict({**rig.to_dict(), "version": 7}, source="x.json")
+
+
+def _K(fx: float, cx: float, cy: float, fy: float | None = None) -> np.ndarray:
+    return np.array([[fx, 0.0, cx], [0.0, fx if fy is None else fy, cy], [0.0, 0.0, 1.0]])
+
+
+@pytest.mark.parametrize(("K", "words"), [
+    (_K(300.0, 0.0, 0.0), "principal point (cx, cy) = (0, 0) px is not inside the 320x240 image"),
+    (_K(300.0, 400.0, 120.0), "(cx, cy) = (400, 120)"),
+    (_K(300.0, 160.0, -5.0), "(cx, cy) = (160, -5)"),
+    (_K(0.5, 160.0, 120.0), "fx = 0.5 px is not a possible focal length for a 320x240 image"),
+    (_K(300.0, 160.0, 120.0, fy=1e6), "fy = 1e+06 px is not a possible focal length"),
+])
+def test_impossible_intrinsics_are_refused(K: np.ndarray, words: str) -> None:
+    """A principal point at (0, 0) used to pass and give 100 % NaN depth in --pipeline stereo."""
+    assert words in _raises("K1", K1=K)
+
+
+def test_principal_point_off_centre_but_inside_is_fine() -> None:
+    make_rig(K1=_K(300.0, 40.0, 200.0))  # a cropped sensor: far from the centre, still in the image
+
+
+def test_impossible_image_sizes_and_baselines() -> None:
+    assert "1x1, outside the possible 16 to 32768 px" in _raises("image_size", image_size=(1, 1))
+    assert "8x240" in _raises("image_size", image_size=(8, 240))
+    msg = _raises("T", T=[-5e-6, 0.0, 0.0])  # 5 um
+    assert "baseline |T| = 0.005 mm is smaller than 0.5 mm" in msg
+    make_rig(T=[-0.0008, 0.0, 0.0])  # a 0.8 mm micro-stereo rig is still fine
+
+
+def test_huge_integers_are_calibration_errors() -> None:
+    assert "not numeric" in _raises("T", T=[-(10**400), 0, 0])
+    assert "image_size is" in _raises("image_size", image_size=(10**400, 240))
+
+
+def test_unknown_flowkit_json_keys_name_the_nearest(rig: StereoCalibration) -> None:
+    d = rig.to_dict()
+    d["T_mm"] = d.pop("T_m")
+    with pytest.raises(CalibrationError, match=r"unknown key 'T_mm' \(did you mean 'T_m'\?\) \(c.json: T_mm\)"):
+        StereoCalibration.from_dict(d, source="c.json")
+    d = rig.to_dict()
+    d["left"]["dist"] = d["left"].pop("D")
+    with pytest.raises(CalibrationError, match=r"unknown key 'dist' \(valid keys: K, D\) \(c.json: left.dist\)"):
+        StereoCalibration.from_dict(d, source="c.json")
