@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Optional
 
 import typer
+from rich.markup import escape
 
 from flowkit.cli.console import cli_console
 from flowkit.errors import FlowkitError
@@ -32,7 +33,8 @@ def _friendly(fn):
         try:
             return fn(*args, **kwargs)
         except FlowkitError as exc:
-            console.print(f"[bold red]error:[/] {type(exc).__name__}: {exc}", highlight=False, markup=True)
+            # escape: "[u0, v0, u1, v1]" or "[episode ep1]" in a message is text, not rich markup
+            console.print(f"[bold red]error:[/] {type(exc).__name__}: {escape(str(exc))}", highlight=False, markup=True)
             raise typer.Exit(2) from None
 
     return wrapper
@@ -89,7 +91,7 @@ def extract(
         out_console.print(stage_table(report))
     for e in report.episodes:
         for w in e.warnings:
-            console.print(f"[yellow]warning[/] [{e.episode}] {w}", highlight=False)
+            console.print(f"[yellow]warning[/] {escape(f'[{e.episode}] {w}')}", highlight=False)
     out_console.print(f"stage cache: {report.cache_dir}")
     if report.dataset is not None:
         ds = report.dataset
@@ -109,8 +111,8 @@ def extract(
         out_console.print(f"rerun recording: {report.rerun_path}  (open with: rerun {report.rerun_path})")
     if not report.ok:
         for e in report.failed:
-            console.print(f"[bold red]failed[/] {e.episode} ({e.path}): {e.error}", highlight=False)
-        console.print(f"fix the input(s) above, then resume with:\n  {resume_command(opts)}", highlight=False)
+            console.print(f"[bold red]failed[/] {escape(f'{e.episode} ({e.path}): {e.error}')}", highlight=False)
+        console.print(f"fix the input(s) above, then resume with:\n  {escape(resume_command(opts))}", highlight=False)
         raise typer.Exit(1)
 
 

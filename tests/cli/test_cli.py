@@ -54,3 +54,23 @@ def test_failed_episode_exit_code_and_resume_hint(tmp_path):
 def test_stages_lists_the_registry():
     r = runner.invoke(app, ["stages"])
     assert r.exit_code == 0 and "sgbm" in r.output
+
+
+def test_square_brackets_in_messages_are_printed(tmp_path):
+    """Rich markup ate "[u0, v0, u1, v1]": the message read "is not  with u0 < u1"."""
+    import json
+
+    write_frame_dir_episode(tmp_path / "in" / "ep", SPEC)
+    (tmp_path / "in" / "ep" / "prompts.json").write_text(json.dumps(
+        {"object": {"points": [[40, 36]], "box": [60, 20, 18, 52]}}))  # inverted: u0 > u1
+    r = runner.invoke(app, ["extract", str(tmp_path / "in"), "--out", str(tmp_path / "ds"), "--until", "rectify",
+                            "--threads", "1"])
+    assert r.exit_code == 1, r.output
+    failed = "".join(r.output[r.output.index("failed ep ("):].split())  # the failure line, wrapped by rich
+    assert "isnot[u0,v0,u1,v1]withu0<u1" in failed and "[60,20,18,52]" in failed
+
+
+def test_square_brackets_in_flowkit_errors_are_printed(tmp_path):
+    bad = tmp_path / "[take 1]"
+    r = runner.invoke(app, ["extract", str(bad), "--out", str(tmp_path / "ds")])
+    assert r.exit_code == 2 and "".join(f"{bad}: input not found".split()) in "".join(r.output.split()), r.output
