@@ -506,9 +506,48 @@ def _compute_stage(spec_stage, ctx, cache: StageCache, entries: dict[str, CacheE
 # ------------------------------------------------------------------------------------------ many episodes
 
 
-def _worker_init(threads: int) -> None:
+WATCHDOG_PERIOD_S = 0.5
+"""How often a worker checks that its parent is still alive where ``PR_SET_PDEATHSIG`` is unavailable."""
+
+
+def die_with_parent(parent_pid: int) -> None:
+    """Make this (worker) process end when ``parent_pid`` ends, even by ``kill -9``.
+
+    On Linux the kernel sends SIGKILL at the parent's death (``prctl(PR_SET_PDEATHSIG)``); elsewhere, and
+    as a second guard, a daemon thread polls :func:`os.getppid` every ``WATCHDOG_PERIOD_S`` seconds. A
+    worker holds nothing worth saving: cache entries are written to temporary names and renamed, so a
+    killed worker leaves only temporaries the next run ignores. Without this, a killed ``flowkit extract``
+    left 2-4 workers (up to 838 MB) computing for minutes.
+    """
+    import signal
+
+    if os.getppid() != parent_pid:  # the parent died before we got here
+        os._exit(1)
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        PR_SET_PDEATHSIG = 1
+        libc.prctl(PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
+    except (OSError, AttributeError):  # not Linux: the watchdog alone
+        pass
+    if os.getppid() != parent_pid:  # died between the first check and prctl
+        os._exit(1)
+
+    def watchdog() -> None:
+        while os.getppid() == parent_pid:
+            time.sleep(WATCHDOG_PERIOD_S)
+        os.kill(os.getpid(), getattr(signal, "SIGKILL", signal.SIGTERM))
+
+    threading.Thread(target=watchdog, name="flowkit-parent-watchdog", daemon=True).start()
+
+
+def _worker_init(threads: int, parent_pid: int | None = None) -> None:
     """Give each process ``threads`` threads for OpenCV and for OpenMP (open3d), so that
-    ``--workers N`` processes share the cores instead of oversubscribing them."""
+    ``--workers N`` processes share the cores instead of oversubscribing them; with ``parent_pid``, end
+    the process when that parent ends (:func:`die_with_parent`)."""
+    if parent_pid is not None:
+        die_with_parent(parent_pid)
     # OpenMP reads this when open3d first loads it; spawned workers have not loaded it yet.
     os.environ.setdefault("OMP_NUM_THREADS", str(threads))
     try:
@@ -537,13 +576,13 @@ def extract(opts: ExtractOptions, *, progress: Any = None) -> ExtractReport:
     and ``episode_done(result)`` (the CLI passes rich progress bars); None runs quietly. Failing episodes
     are reported in the result and do not stop the others.
     """
-    from flowkit.io import discover_episodes
+    from flowkit.io import scan_episodes
 
     pipeline = load_pipeline(opts.pipeline, opts.overrides)
     for name in (opts.until, opts.from_stage):
         if name:
             pipeline.index(name)
-    specs = discover_episodes(Path(opts.input))
+    specs, skipped = scan_episodes(Path(opts.input))
     cache_dir = opts.cache_dir
     out = Path(opts.out)
     if out.exists() and out.resolve() == cache_dir.resolve():
@@ -581,7 +620,8 @@ def extract(opts: ExtractOptions, *, progress: Any = None) -> ExtractReport:
                 if writer is not None:
                     writer.abandon()
                 raise
-        report = ExtractReport(episodes=results, cache_dir=cache_dir, out=out, pipeline=resolved)
+        report = ExtractReport(episodes=_with_skipped(results, skipped), cache_dir=cache_dir, out=out,
+                               pipeline=resolved)
         if opts.rerun_save is not None or opts.rerun_spawn:
             from flowkit.viz.cache import log_extraction
 
@@ -599,6 +639,17 @@ def extract(opts: ExtractOptions, *, progress: Any = None) -> ExtractReport:
                 e.warnings.append("dataset: the video encoder dropped frame(s); the episode was encoded "
                                   "again without streaming encoding and checked")
     return report
+
+
+def _with_skipped(results: list[EpisodeResult], skipped) -> list[EpisodeResult]:
+    """``results`` with a failed result for each entry discovery skipped (an empty episode folder, empty
+    ``left/`` and ``right/``), in natural name order: reported, never silently dropped."""
+    from flowkit.io.paths import natural_key
+
+    failed = [EpisodeResult(episode=s.name, path=str(s.path), ok=False, error=s.reason) for s in skipped]
+    if not failed:
+        return results
+    return sorted([*results, *failed], key=lambda r: natural_key(r.episode))
 
 
 def _pipeline_makes_dataset(pipeline: Pipeline, opts: ExtractOptions) -> bool:
@@ -677,10 +728,9 @@ def _extract_parallel(specs, pipeline: Pipeline, opts: ExtractOptions, progress,
     threads = opts.threads or max(1, (os.cpu_count() or 1) // opts.workers)
     raw = {"raw": _pipeline_raw(pipeline), "source": pipeline.source}
     results: list[EpisodeResult] = []
-    with ctx.Manager() as manager:
+    with _manager(ctx) as manager:
         queue = manager.Queue()
-        with ProcessPoolExecutor(max_workers=opts.workers, mp_context=ctx, initializer=_worker_init,
-                                 initargs=(threads,)) as pool:
+        with worker_pool(opts.workers, threads, ctx) as pool:
             futures = {pool.submit(_run_in_worker, s, raw, opts, queue): s for s in specs}
             pending = set(futures)
             while pending:
@@ -707,6 +757,23 @@ def _extract_parallel(specs, pipeline: Pipeline, opts: ExtractOptions, progress,
     order = {s.name: i for i, s in enumerate(specs)}
     results.sort(key=lambda r: order[r.episode])
     return results
+
+
+def worker_pool(workers: int, threads: int, ctx: Any = None) -> ProcessPoolExecutor:
+    """The extraction's process pool: ``workers`` spawned processes of ``threads`` threads each, which
+    end when this process ends (:func:`die_with_parent`)."""
+    ctx = ctx if ctx is not None else mp.get_context("spawn")
+    return ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_worker_init,
+                               initargs=(threads, os.getpid()))
+
+
+def _manager(ctx: Any):
+    """A started multiprocessing manager (the progress queue's server) that also ends with this process."""
+    from multiprocessing.managers import SyncManager
+
+    manager = SyncManager(ctx=ctx)
+    manager.start(die_with_parent, (os.getpid(),))
+    return manager
 
 
 def _pipeline_raw(pipeline: Pipeline) -> dict[str, Any]:
