@@ -39,14 +39,15 @@ from flowkit.train.config import TrainConfig
 from flowkit.train.data import Batch, FrameTable, Split, load_frame_table, split_episodes
 from flowkit.train.distributed import DistInfo, barrier, cleanup, init_distributed
 from flowkit.train.loss import flow_matching_path, loss_weights, weighted_mse
-from flowkit.train.metrics import BASELINE_NAMES, METRIC_NAMES, baseline_metrics, contact_flow_metrics
+from flowkit.train.metrics import BASELINE_NAMES, METRIC_NAMES, SPLIT_METRIC_NAMES, validation_metrics
 
 log = logging.getLogger(__name__)
 
 METRICS_FILE = "metrics.csv"
 SAMPLE_METRIC_NAMES: tuple[str, ...] = ("sample_ade_mm", "sample_fde_mm")
 METRICS_COLUMNS: tuple[str, ...] = (
-    "step", "lr", "train_loss", "val_loss", *METRIC_NAMES, *SAMPLE_METRIC_NAMES, *BASELINE_NAMES, "samples_per_s"
+    "step", "lr", "train_loss", "val_loss", *METRIC_NAMES, *SAMPLE_METRIC_NAMES, *BASELINE_NAMES, "samples_per_s",
+    *SPLIT_METRIC_NAMES,
 )
 
 
@@ -172,18 +173,30 @@ def _val_rows(split: Split, max_samples: int) -> np.ndarray:
     return rows
 
 
-@torch.no_grad()
-def evaluate(model: ContactFlowGenerator, table: FrameTable, rows: np.ndarray, cfg: TrainConfig,
-             device: torch.device) -> dict[str, float]:
-    """Validation of ``model`` on ``rows`` (no augmentation, fixed noise).
+def validation_targets(table: FrameTable, rows: np.ndarray) -> tuple[np.ndarray, ...]:
+    """(target, valid, q_t, q_{t-1}) of ``rows``; non-finite targets count as invalid and are zeroed, as in
+    :meth:`FrameTable.batch`. q_{t-1} is the query row of P_{t-1} (``prev_row``), so q_t at an episode's
+    first frame."""
+    target, queries = table.target[rows], table.queries[rows]
+    finite = np.isfinite(target).all(-1)
+    valid, target = table.valid[rows] * finite, np.where(finite[..., None], target, 0.0)
+    return target, valid, queries, table.queries[table.prev_row[rows]]
 
-    Returns the Eq. 8 loss, the metrics of :func:`flowkit.train.metrics.contact_flow_metrics` of the mean
-    of ``cfg.eval_samples`` samples (``eval_euler_steps`` Euler steps each, z_t computed once per frame),
-    ``sample_ade_mm`` / ``sample_fde_mm`` of the first sample alone, and the trivial baselines of
-    :func:`flowkit.train.metrics.baseline_metrics` on the same rows.
+
+@torch.no_grad()
+def sample_validation(model: ContactFlowGenerator, table: FrameTable, rows: np.ndarray, cfg: TrainConfig,
+                      device: torch.device, *, samples: int | None = None) -> tuple[np.ndarray, np.ndarray, float]:
+    """k samples of contact flow for every row (no augmentation, noise fixed by ``cfg.seed``), and the loss.
+
+    ``samples`` (default ``cfg.eval_samples``) samples per frame, ``cfg.eval_euler_steps`` Euler steps each,
+    z_t computed once per frame.
+
+    Returns:
+        flows (S, M, K, H, 3) float32 metres, contacts (S, M, K, H) float32, and the Eq. 8 loss on the rows.
     """
     model.eval()
-    flows, contacts, first, losses, weights = [], [], [], [], []
+    samples = cfg.eval_samples if samples is None else samples
+    flows, contacts, losses, weights = [], [], [], []
     for i in range(0, len(rows), cfg.batch_size):
         batch = table.batch(rows[i : i + cfg.batch_size], min_cloud_points=cfg.data.min_cloud_points).to(device)
         g = torch.Generator().manual_seed(step_seed(cfg.seed, i, 0, stream=99))
@@ -192,22 +205,29 @@ def evaluate(model: ContactFlowGenerator, table: FrameTable, rows: np.ndarray, c
         cond = model.encode(batch.cloud_prev, batch.cloud_now, batch.queries)
         kv = model.velocity.key_values(cond)
         fs, cs = [], []
-        for _ in range(cfg.eval_samples):
+        for _ in range(samples):
             noise = torch.randn(batch.target.shape, generator=g).to(device)
             f, c = model.integrate(cond, noise, steps=cfg.eval_euler_steps, kv=kv)
             fs.append(f)
             cs.append(c)
-        first.append(fs[0].cpu().numpy())
-        flows.append(torch.stack(fs).mean(0).cpu().numpy())
-        contacts.append(torch.stack(cs).mean(0).cpu().numpy())
-    target, queries = table.target[rows], table.queries[rows]
-    finite = np.isfinite(target).all(-1)  # as in FrameTable.batch: non-finite targets count as invalid
-    valid, target = table.valid[rows] * finite, np.where(finite[..., None], target, 0.0)
-    out = contact_flow_metrics(np.concatenate(flows), np.concatenate(contacts), target, valid, queries)
-    one = contact_flow_metrics(np.concatenate(first), np.concatenate(contacts), target, valid, queries)
-    out.update(sample_ade_mm=one["ade_mm"], sample_fde_mm=one["fde_mm"])
-    out.update(baseline_metrics(target, valid, queries))
-    out["val_loss"] = sum(losses) / max(1, sum(weights))
+        flows.append(torch.stack(fs).cpu().numpy())
+        contacts.append(torch.stack(cs).cpu().numpy())
+    return np.concatenate(flows, axis=1), np.concatenate(contacts, axis=1), sum(losses) / max(1, sum(weights))
+
+
+@torch.no_grad()
+def evaluate(model: ContactFlowGenerator, table: FrameTable, rows: np.ndarray, cfg: TrainConfig,
+             device: torch.device, *, samples: int | None = None) -> dict[str, float]:
+    """Validation of ``model`` on ``rows`` (no augmentation, fixed noise).
+
+    Returns the Eq. 8 loss (``val_loss``) and :func:`flowkit.train.metrics.validation_metrics` of
+    ``samples`` (default ``cfg.eval_samples``) samples per frame: the metrics of their mean, the first
+    sample alone, the trivial baselines, minADE@k and the flow errors split by query state (moving /
+    static then moving / static) beside zero-motion and constant-velocity baselines.
+    """
+    flows, contacts, loss = sample_validation(model, table, rows, cfg, device, samples=samples)
+    out = validation_metrics(flows, contacts, *validation_targets(table, rows))
+    out["val_loss"] = loss
     return out
 
 
@@ -269,7 +289,7 @@ def _prepare_run_dir(cfg: TrainConfig, dist: DistInfo) -> Path | None:
 
 
 TRAIN_SCALARS: tuple[str, ...] = ("train_loss", "lr", "samples_per_s")
-VAL_SCALARS: tuple[str, ...] = ("val_loss", *METRIC_NAMES, *SAMPLE_METRIC_NAMES, *BASELINE_NAMES)
+VAL_SCALARS: tuple[str, ...] = ("val_loss", *METRIC_NAMES, *SAMPLE_METRIC_NAMES, *BASELINE_NAMES, *SPLIT_METRIC_NAMES)
 
 
 def _log_eval_checkpoint(done, window, n_window, t_window, cfg, ema, table, val_rows, device, scheduler,
