@@ -24,9 +24,27 @@ def register(app: typer.Typer, friendly) -> None:
         resume: bool = typer.Option(False, help="Continue from the run folder's latest checkpoint."),
         overwrite: bool = typer.Option(False, help="Start over in an existing run folder."),
         rerun: bool = typer.Option(False, "--rerun", help="Log training scalars to rerun."),
+        eval_only: bool = typer.Option(False, "--eval-only", help="Evaluate --checkpoint on the held-out "
+                                       "episodes instead of training (--out: the JSON report)."),
+        checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="With --eval-only: a run folder "
+                                                  "runs/NAME or a step folder."),
+        recordings: Optional[Path] = typer.Option(None, "--recordings", help="With --eval-only: the simulator "
+                                                  "recordings (with gt/) the episodes came from, for the "
+                                                  "grasp-point error."),
+        val_samples: int = typer.Option(500, "--val-samples", help="With --eval-only: validation frames per task."),
+        k: int = typer.Option(5, "--k", help="With --eval-only: samples per frame (minADE@k)."),
     ) -> None:
-        """Train the flow-matching contact-flow generator (PointNet++ encoder, DiT velocity field)."""
+        """Train the flow-matching contact-flow generator (PointNet++ encoder, DiT velocity field).
+
+        With --eval-only, evaluate a checkpoint on the run's held-out episodes instead: flow errors by
+        query state against zero-motion and constant-velocity baselines, contact F1, and the grasp-point
+        error at decision states against Random and Max Flow.
+        """
         from flowkit.cli.console import cli_console
+
+        if eval_only:
+            _eval_only(dataset, checkpoint, recordings, val_samples, k, out, device, seed)
+            return
 
         from flowkit.train.config import load_preset
         from flowkit.train.trainer import train as run_train
@@ -52,6 +70,79 @@ def register(app: typer.Typer, friendly) -> None:
         if result.best is not None:
             c.print(f"best validation {result.best['metric']} {result.best['value']:.3f} at step {result.best['step']}: "
                     f"{result.run_dir / 'checkpoints' / 'best'}")
+
+
+def _eval_only(dataset: Path, checkpoint: Path | None, recordings: Path | None, val_samples: int, k: int,
+               out: Path | None, device: str, seed: int | None) -> None:
+    import json
+
+    from flowkit.cli.console import cli_console
+    from flowkit.errors import ConfigError
+    from flowkit.train.evaluation import EvalConfig, evaluate_checkpoint
+
+    if checkpoint is None:
+        raise ConfigError("--eval-only needs --checkpoint runs/NAME (the run folder or a step folder)")
+    cfg = EvalConfig(dataset=str(dataset), checkpoint=str(checkpoint), recordings=str(recordings or ""),
+                     val_samples=val_samples, samples=k, device=device, seed=seed or 0)
+    report = evaluate_checkpoint(cfg)
+    c = cli_console()
+    for table in evaluation_tables(report):
+        c.print(table)
+    if report.grasp is None:
+        c.print(f"grasp-point error skipped: {report.grasp_skipped}")
+    if out is not None:
+        Path(out).parent.mkdir(parents=True, exist_ok=True)
+        Path(out).write_text(json.dumps(report.to_json(), indent=2) + "\n")
+        c.print(f"report: {out}")
+
+
+def _fmt(x: float | None, spec: str = ".2f") -> str:
+    return "-" if x is None or x != x else format(x, spec)
+
+
+def evaluation_tables(report) -> list:
+    """Rich tables of an :class:`~flowkit.train.evaluation.EvalReport`: flow errors by query state, contact,
+    and the grasp-point error with its paired comparisons."""
+    from rich.table import Table
+
+    from flowkit.train.metrics import GRASP_METHODS, QUERY_STATES
+
+    f = report.flow
+    rows = ", ".join(f"{t}: {n}" for t, n in report.rows_per_task.items())
+    t1 = Table(title=f"flow error (mm) on held-out frames ({rows}), k = {report.samples} samples")
+    for col in ("query state", "share", "mean of samples", f"minADE@{report.samples}", "averaged pred.",
+                "zero motion", "const. velocity"):
+        t1.add_column(col)
+    for s in QUERY_STATES:
+        t1.add_row(s.replace("_", " "), _fmt(f[f"{s}_share"], ".0%"), _fmt(f[f"{s}_mean_sample_ade_mm"]),
+                   _fmt(f[f"{s}_min_ade_mm"]), _fmt(f[f"{s}_ade_mm"]), _fmt(f[f"{s}_zero_ade_mm"]),
+                   _fmt(f[f"{s}_cv_ade_mm"]))
+    t1.add_row("all", "100%", _fmt(f["mean_sample_ade_mm"]), _fmt(f["min_ade_mm"]), _fmt(f["ade_mm"]),
+               _fmt(f["zero_ade_mm"]), _fmt(f["cv_ade_mm"]))
+    t2 = Table(title="contact")
+    for col in ("metric", "model", "contact everywhere"):
+        t2.add_column(col)
+    t2.add_row("contact F1", _fmt(f["contact_f1"], ".3f"), _fmt(f["all_contact_f1"], ".3f"))
+    tables = [t1, t2]
+    if report.grasp is not None:
+        g = report.grasp
+        tasks = list(g["n"])
+        t3 = Table(title="grasp-point error at decision states (mm), median [IQR]")
+        t3.add_column("method")
+        for t in tasks:
+            t3.add_column(f"{t} (n={g['n'][t]})")
+        t3.add_column("Δ vs SurgFlow [95% CI] (all)")
+        t3.add_column("p Holm (all)")
+        for m in GRASP_METHODS:
+            cells = [f"{_fmt(v[0], '.1f')} [{_fmt(v[1], '.1f')}-{_fmt(v[2], '.1f')}]"
+                     for v in (g["median_iqr_mm"][m][t] for t in tasks)]
+            comp = g["comparisons"]["all"].get(m)
+            delta = "" if comp is None else (f"{_fmt(comp['delta_median_mm'], '.1f')} "
+                                             f"[{_fmt(comp['ci_low_mm'], '.1f')}, {_fmt(comp['ci_high_mm'], '.1f')}]")
+            p = "" if comp is None else _fmt(comp["p_holm"], ".2g")
+            t3.add_row(m, *cells, delta, p)
+        tables.append(t3)
+    return tables
 
 
 # (model metric, the trivial baseline it must beat, what that baseline predicts); F1 higher is better,

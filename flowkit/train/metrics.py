@@ -288,8 +288,9 @@ def arc_distance_m(a_m: np.ndarray, b_m: np.ndarray, centre_m: np.ndarray, norma
         norm = np.linalg.norm(d)
         return d / norm if norm > 0 else d
 
-    cos = float(np.clip(direction(a_m) @ direction(b_m), -1.0, 1.0))
-    return float(radius_m * math.acos(cos))
+    da, db = direction(a_m), direction(b_m)
+    # atan2(|a x b|, a . b): accurate at small angles, where acos of the dot product is not
+    return float(radius_m * math.atan2(float(np.linalg.norm(np.cross(da, db))), float(da @ db)))
 
 
 def _usable(queries_m: np.ndarray) -> np.ndarray:
