@@ -158,3 +158,16 @@ def test_cli_eval_only_prints_tables_and_writes_json(evaluated_run, tmp_path):
     assert "grasp-point error skipped" in res.output and "--recordings" in res.output and "minADE@1" in res.output
     res = CliRunner().invoke(app, ["train", str(ds), "--eval-only"])
     assert res.exit_code != 0 and "--checkpoint" in res.output
+
+
+def test_training_validation_logs_split_figures_next_to_the_old_columns(evaluated_run):
+    import csv
+
+    _, _, run_dir, _, _ = evaluated_run
+    with (run_dir / "metrics.csv").open() as f:
+        row = [r for r in csv.DictReader(f) if r["val_loss"]][-1]
+    assert float(row["ade_mm"]) > 0 and float(row["zero_ade_mm"]) > 0 and row["random_grasp_error_mm"] != ""
+    assert float(row["min_ade_mm"]) <= float(row["mean_sample_ade_mm"]) + 1e-9
+    shares = [float(row[f"{s}_share"]) for s in ("moving", "static_then_moving", "static")]
+    assert sum(shares) == pytest.approx(1.0) and shares[0] > 0  # the synthetic object is carried
+    assert float(row["moving_cv_ade_mm"]) < float(row["moving_zero_ade_mm"])  # constant speed: CV wins
