@@ -14,7 +14,7 @@ from flowkit.dataset.episode import EpisodeArrays, EpisodeSource, LazyEpisode, l
 from flowkit.dataset.features import DatasetLayout, build_features
 from flowkit.dataset.reader import episode_arrays, load_dataset
 from flowkit.dataset.summary import EpisodeSummary, Summary, render_summary, summarize
-from flowkit.dataset.targets import contact_flow_targets, episode_quality
+from flowkit.dataset.targets import EpisodeTargets, contact_flow_targets, episode_quality, episode_targets
 from flowkit.dataset.validate import Issue, ValidationReport, validate
 from flowkit.dataset.writer import WriteResult, recover, write_dataset, written_sources
 
@@ -31,6 +31,8 @@ __all__ = [
     "WriteResult",
     "build_features",
     "contact_flow_targets",
+    "episode_targets",
+    "EpisodeTargets",
     "episode_arrays",
     "episode_quality",
     "load_dataset",

@@ -79,6 +79,7 @@ def build_features(layout: DatasetLayout) -> dict[str, dict[str, Any]]:
     feats[keys.POINTCLOUD_COUNT] = {"dtype": "int64", "shape": (1,), "names": None}
     feats[keys.QUERIES] = {"dtype": "float32", "shape": (K, 3), "names": ["queries", "xyz"]}
     feats[keys.QUERY_VISIBILITY] = {"dtype": "float32", "shape": (K,), "names": None}
+    feats[keys.QUERY_KNOWN] = {"dtype": "float32", "shape": (K,), "names": None}
     feats[keys.CONTACT] = {"dtype": "float32", "shape": (K,), "names": None}
     for tool in range(layout.n_tools):
         feats[keys.jaw_midpoint(tool)] = {"dtype": "float32", "shape": (3,), "names": ["x", "y", "z"]}
@@ -90,6 +91,7 @@ def build_features(layout: DatasetLayout) -> dict[str, dict[str, Any]]:
         "names": ["queries", "horizon", "dx_dy_dz_contact"],
     }
     feats[keys.CONTACT_FLOW_VALID] = {"dtype": "float32", "shape": (K, H), "names": ["queries", "horizon"]}
+    feats[keys.CONTACT_VALID] = {"dtype": "float32", "shape": (K, H), "names": ["queries", "horizon"]}
     if layout.n_arms is not None:
         names = [f"arm{a}.{n}" for a in range(layout.n_arms) for n in keys.STATE_NAMES_PER_ARM]
         for key in (keys.STATE, keys.ACTION):

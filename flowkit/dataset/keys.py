@@ -10,11 +10,13 @@ IMAGE_LEFT = "observation.images.left"  # (3, H_img, W_img) video, left rectifie
 IMAGE_RIGHT = "observation.images.right"  # (3, H_img, W_img) video, right rectified image
 POINTCLOUD = "observation.pointcloud"  # (N, 3) float32, metres, object frame
 POINTCLOUD_COUNT = "observation.pointcloud_count"  # (1,) int64, real (non-resampled) points in the cloud
-QUERIES = "observation.queries"  # (K, 3) float32, query positions q_t, metres, object frame
+QUERIES = "observation.queries"  # (K, 3) float32, q_t (last covered position while not covered), m, object frame
 QUERY_VISIBILITY = "observation.query_visibility"  # (K,) float32 in {0, 1}, v_t^i
+QUERY_KNOWN = "observation.query_known"  # (K,) float32 in {0, 1}: queries holds a position (covered now or before)
 CONTACT = "observation.contact"  # (K,) float32 in [0, 1], filtered contact c_t^i (Eq. 4)
 CONTACT_FLOW = "contact_flow"  # (K, H, 4) float32: displacement q_{t+h} - q_t (m) and c_{t+h} (Eqs. 1-2)
-CONTACT_FLOW_VALID = "contact_flow_valid"  # (K, H) float32 in {0, 1}: target valid (tracked, inside episode)
+CONTACT_FLOW_VALID = "contact_flow_valid"  # (K, H) float32 in {0, 1}: displacement valid (tracked at t, t+h; inside)
+CONTACT_VALID = "contact_flow_contact_valid"  # (K, H) float32 in {0, 1}: contact c_{t+h} valid (known at t; inside)
 
 
 def jaw_midpoint(tool: int) -> str:

@@ -7,6 +7,8 @@ arrays agree.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from flowkit.errors import InputError
@@ -58,6 +60,72 @@ def contact_flow_targets(
         targets[: T - h, :, h - 1, 3] = np.where(v, contact[h:], 0.0)
         valid[: T - h, :, h - 1] = v
     return targets, valid
+
+
+@dataclass(frozen=True)
+class EpisodeTargets:
+    """Training inputs and targets of one episode built by :func:`episode_targets` (T frames, K queries).
+
+    Attributes:
+        queries_m: (T, K, 3) float32 query positions written to the dataset, metres, object frame: q_t
+            where the smoothed track covers t, else the last covered position (held), 0 before the first.
+        known: (T, K) bool, True where ``queries_m`` is a position of the query (covered at t or at an
+            earlier frame); False for a query never seen so far (and for padded queries).
+        targets: (T, K, H, 4) float32, ``(q_{t+h} - q_t, c_{t+h})`` (Eqs. 1-2): the displacement where
+            ``flow_valid``, the contact where ``contact_valid``, exactly 0 elsewhere.
+        flow_valid: (T, K, H) bool, the query is covered at t and at t+h, t+h < T.
+        contact_valid: (T, K, H) bool, the query is ``known`` at t and t+h < T: contact c_{t+h} is defined
+            while the query is hidden (Eq. 4 holds it), so it stays supervised when the track is not.
+    """
+
+    queries_m: np.ndarray
+    known: np.ndarray
+    targets: np.ndarray
+    flow_valid: np.ndarray
+    contact_valid: np.ndarray
+
+
+def held_positions(queries_m: np.ndarray, coverage: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each query's position at t, or its last covered one when not covered at t.
+
+    ``queries_m``: (T, K, 3) metres (NaN where not covered); ``coverage``: (T, K) bool. Returns
+    ``(held_m, known)``: (T, K, 3) float64 (0 where the query was not covered at t nor before) and
+    (T, K) bool ``known``.
+    """
+    q = np.asarray(queries_m, dtype=np.float64)
+    cov = np.asarray(coverage, dtype=bool) & np.isfinite(q).all(axis=-1)
+    T, K = cov.shape
+    # Row index of the last covered frame <= t (-1 before the first): a running maximum over time.
+    last = np.maximum.accumulate(np.where(cov, np.arange(T)[:, None], -1), axis=0)
+    known = last >= 0
+    held = q[np.maximum(last, 0), np.arange(K)[None, :]]
+    return np.where(known[..., None], held, 0.0), known
+
+
+def episode_targets(
+    queries_m: np.ndarray, coverage: np.ndarray, contact: np.ndarray, H: int
+) -> EpisodeTargets:
+    """Query inputs and contact-flow targets of one episode, contact kept while a query is hidden.
+
+    Same inputs as :func:`contact_flow_targets`. The displacement of Eq. (1) needs the track at t and
+    t+h; the contact c_{t+h} does not: Eq. (4) defines it at every frame (held while the query is
+    occluded), so its target is valid wherever the query has a position at t (its last covered one
+    when hidden, see :func:`held_positions`) and t+h lies inside the episode. Returns
+    :class:`EpisodeTargets`.
+    """
+    targets, flow_valid = contact_flow_targets(queries_m, coverage, contact, H)
+    held, known = held_positions(queries_m, np.asarray(coverage, dtype=bool))
+    contact = np.asarray(contact, dtype=np.float64)
+    T, K = known.shape
+    H = int(H)
+    contact_valid = np.zeros((T, K, H), dtype=bool)
+    for h in range(1, min(H, T - 1) + 1):
+        contact_valid[: T - h, :, h - 1] = known[: T - h]
+        targets[: T - h, :, h - 1, 3] = np.where(known[: T - h], contact[h:], 0.0)
+    return EpisodeTargets(
+        queries_m=held.astype(np.float32), known=known, targets=targets, flow_valid=flow_valid,
+        contact_valid=contact_valid,
+    )
 
 
 def rising_edges(signal: np.ndarray, threshold: float = CONTACT_EVENT_THRESHOLD) -> int:

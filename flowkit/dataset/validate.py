@@ -284,19 +284,28 @@ def _check_values(
             hi,
             issues,
         )
-    mask_key = spec.get("zero_where")
-    if mask_key and mask_key in arrays:
+    zero_where = spec.get("zero_where")
+    # A mask key for the whole value, or {channel: mask key} (contact_flow: displacement and contact
+    # channels have their own validity).
+    per_channel = (
+        {int(c): m for c, m in zero_where.items()} if isinstance(zero_where, dict) else {None: zero_where}
+    ) if zero_where else {}
+    for channel, mask_key in per_channel.items():
+        if mask_key not in arrays:
+            continue
         invalid = np.asarray(arrays[mask_key]) == 0  # (T, K, H) for contact_flow
+        part = value if channel is None else value[..., channel]
         nonzero = (
-            invalid[..., None] & (value != 0) if value.ndim == invalid.ndim + 1 else invalid & (value != 0)
+            invalid[..., None] & (part != 0) if part.ndim == invalid.ndim + 1 else invalid & (part != 0)
         )
         if nonzero.any():
             per_frame = nonzero.reshape(len(value), -1)
+            part_name = "" if channel is None else f" in channel {channel}"
             issues.append(
                 Issue(
                     where,
                     key,
-                    f"{int(per_frame.sum())} nonzero entries where {mask_key} is 0, frames "
+                    f"{int(per_frame.sum())} nonzero entries{part_name} where {mask_key} is 0, frames "
                     f"{_frames(per_frame)}",
                     "targets must be exactly 0 where invalid; " + _REWRITE,
                     index,

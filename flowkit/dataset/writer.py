@@ -38,7 +38,7 @@ from flowkit.dataset.meta import (
     read_layout,
     write_json_atomic,
 )
-from flowkit.dataset.targets import contact_flow_targets, episode_quality
+from flowkit.dataset.targets import episode_quality, episode_targets
 from flowkit.errors import ConfigError, InputError, LockError
 from flowkit.etl.cache import fsync_dir
 
@@ -188,15 +188,16 @@ def _quiet_libav() -> None:
 def episode_frame_arrays(arrays: EpisodeArrays, *, include_actions: bool = False) -> dict[str, np.ndarray]:
     """Every non-video feature of one episode as (T, ...) arrays in the dataset's dtypes, never NaN.
 
-    Computes the contact-flow targets (Eqs. 1-2) with :func:`contact_flow_targets`; queries not covered
-    are written as 0 with visibility 0; non-finite jaw midpoints as 0 with ``jaw_valid`` 0.
+    Computes the queries and contact-flow targets (Eqs. 1-2) with :func:`episode_targets`: a query not
+    covered at t is written at its last covered position with visibility 0 (``query_known`` 1), or as 0
+    with ``query_known`` 0 before its first covered frame; contact targets are kept while it is hidden; non-finite jaw midpoints as 0 with ``jaw_valid`` 0.
     """
     T = arrays.num_frames
     queries = np.asarray(arrays.queries_smooth_m, dtype=np.float64)
     finite_q = np.isfinite(queries).all(axis=-1)
     coverage = np.asarray(arrays.coverage, dtype=bool) & finite_q
     contact = np.clip(np.nan_to_num(np.asarray(arrays.contact, dtype=np.float64), nan=0.0), 0.0, 1.0)
-    targets, valid = contact_flow_targets(queries, coverage, contact, arrays.horizon)
+    tg = episode_targets(queries, coverage, contact, arrays.horizon)
 
     points = np.asarray(arrays.points_obj_m, dtype=np.float32)
     count = np.asarray(arrays.count, dtype=np.int64)
@@ -218,11 +219,13 @@ def episode_frame_arrays(arrays: EpisodeArrays, *, include_actions: bool = False
     out: dict[str, np.ndarray] = {
         keys.POINTCLOUD: points,
         keys.POINTCLOUD_COUNT: count.reshape(T, 1),
-        keys.QUERIES: np.where(coverage[..., None], queries, 0.0).astype(np.float32),
+        keys.QUERIES: tg.queries_m,
         keys.QUERY_VISIBILITY: (np.asarray(arrays.visibility, dtype=bool) & coverage).astype(np.float32),
+        keys.QUERY_KNOWN: tg.known.astype(np.float32),
         keys.CONTACT: contact.astype(np.float32),
-        keys.CONTACT_FLOW: targets,
-        keys.CONTACT_FLOW_VALID: valid.astype(np.float32),
+        keys.CONTACT_FLOW: tg.targets,
+        keys.CONTACT_FLOW_VALID: tg.flow_valid.astype(np.float32),
+        keys.CONTACT_VALID: tg.contact_valid.astype(np.float32),
     }
     for tool in range(arrays.num_tools):
         out[keys.jaw_midpoint(tool)] = jaw[:, tool]

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from flowkit.dataset.targets import contact_flow_targets, episode_quality, rising_edges
+from flowkit.dataset.targets import contact_flow_targets, episode_quality, episode_targets, rising_edges
 from flowkit.errors import InputError
 
 
@@ -74,3 +74,43 @@ def test_rising_edges_and_quality():
     assert q["mean_visibility"] == 0.75
     assert q["contact_events"] == 1
     assert q["valid_target_fraction"] == 0.25
+
+
+def test_episode_targets_keep_contact_of_a_query_hidden_by_the_grasp():
+    # T=5, K=3, H=2. Query 0 is tracked throughout; query 1 is covered at t=0,1, then hidden by the
+    # closing jaw (t>=2) while Eq. (4) holds its contact at 0.6; query 2 is first covered at t=3.
+    nan = np.nan
+    q = np.array(
+        [
+            [[0.00, 0, 0], [0.0, 0.01, 0], [nan, nan, nan]],
+            [[0.01, 0, 0], [0.0, 0.02, 0], [nan, nan, nan]],
+            [[0.02, 0, 0], [nan, nan, nan], [nan, nan, nan]],
+            [[0.03, 0, 0], [nan, nan, nan], [0.0, 0.0, 0.05]],
+            [[0.04, 0, 0], [nan, nan, nan], [0.0, 0.0, 0.06]],
+        ]
+    )
+    cov = np.isfinite(q).all(-1)
+    c = np.array([[0, 0.0, 0], [0, 0.3, 0], [0, 0.6, 0], [0, 0.6, 0.1], [0, 0.6, 0.2]])
+    tg = episode_targets(q, cov, c, 2)
+
+    # q_t written for the model: held at the last covered position, 0 before the first one.
+    np.testing.assert_array_equal(tg.known, [[1, 1, 0], [1, 1, 0], [1, 1, 0], [1, 1, 1], [1, 1, 1]])
+    np.testing.assert_allclose(tg.queries_m[4, 1], [0.0, 0.02, 0.0])  # held since t=1
+    np.testing.assert_array_equal(tg.queries_m[2, 2], [0, 0, 0])
+    np.testing.assert_allclose(tg.queries_m[3, 2], [0, 0, 0.05], atol=1e-7)
+
+    # Displacement needs the track at t and t+h: query 1 only at (t=0, h=1).
+    np.testing.assert_array_equal(tg.flow_valid[:, 1], [[1, 0], [0, 0], [0, 0], [0, 0], [0, 0]])
+    # Contact is defined while hidden: valid wherever the query is known at t and t+h < T.
+    np.testing.assert_array_equal(tg.contact_valid[:, 1], [[1, 1], [1, 1], [1, 1], [1, 0], [0, 0]])
+    np.testing.assert_array_equal(tg.contact_valid[:, 2], [[0, 0], [0, 0], [0, 0], [1, 0], [0, 0]])
+    np.testing.assert_allclose(tg.targets[1, 1, :, 3], [0.6, 0.6])  # c_2, c_3 of the hidden query
+    np.testing.assert_allclose(tg.targets[0, 1, 1], [0, 0, 0, 0.6])  # contact kept, displacement 0
+    np.testing.assert_allclose(tg.targets[0, 1, 0], [0, 0.01, 0, 0.3], atol=1e-7)
+    np.testing.assert_allclose(tg.targets[3, 2, 0], [0, 0, 0.01, 0.2], atol=1e-7)
+    # Exactly 0 wherever a channel is invalid (the dataset schema's zero_where).
+    assert not tg.targets[..., :3][~tg.flow_valid].any() and not tg.targets[..., 3][~tg.contact_valid].any()
+    # The old builder drops exactly the contact of the hidden query.
+    _, old_valid = contact_flow_targets(q, cov, c, 2)
+    np.testing.assert_array_equal(old_valid, tg.flow_valid)
+    assert tg.contact_valid[:, 1].sum() == 7 and (tg.contact_valid & ~old_valid)[:, 1].sum() == 6

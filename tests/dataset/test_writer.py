@@ -38,9 +38,12 @@ def test_round_trip_arrays_equal(action_dataset):
         for key, value in expected.items():
             stored = got[key].reshape(value.shape)
             np.testing.assert_array_equal(stored, value, err_msg=key)
-        # never NaN in the dataset; uncovered query 0 at the last frames is written as 0, invisible
+        # never NaN in the dataset; query 0, uncovered at the last 2 frames, is held at its last covered
+        # position (frame T-3), invisible but known
+        src = make_episode(name, seed=seed, with_actions=True)
         assert np.isfinite(got[keys.QUERIES]).all()
-        assert (got[keys.QUERIES][-1, 0] == 0).all() and got[keys.QUERY_VISIBILITY][-1, 0] == 0
+        np.testing.assert_array_equal(got[keys.QUERIES][-1, 0], src.queries_smooth_m[-3, 0])
+        assert got[keys.QUERY_VISIBILITY][-1, 0] == 0 and got[keys.QUERY_KNOWN][-1, 0] == 1
         assert got[keys.jaw_valid(1)].reshape(-1)[0] == 0 and (got[keys.jaw_midpoint(1)][0] == 0).all()
 
 
