@@ -15,7 +15,7 @@ import yaml
 from safetensors.torch import load_file, save_file
 
 from flowkit.errors import ConfigError, InputError
-from flowkit.model.config import ModelConfig
+from flowkit.model.config import LEGACY_MODEL_FIELDS, ModelConfig
 from flowkit.model.generator import ContactFlowGenerator
 from flowkit.model.normalization import Normalization
 
@@ -75,7 +75,9 @@ def resolve_checkpoint(path: str | Path) -> Path:
 
 
 def read_model_config(ckpt: Path) -> ModelConfig:
-    """The :class:`ModelConfig` in ``ckpt/config.yaml`` (its ``model:`` section)."""
+    """The :class:`ModelConfig` in ``ckpt/config.yaml`` (its ``model:`` section); fields the file lacks
+    (written before they existed) take :data:`~flowkit.model.config.LEGACY_MODEL_FIELDS`, the behaviour
+    the checkpoint was trained with."""
     path = ckpt / CONFIG_FILE
     if not path.is_file():
         raise InputError(f"{path}: missing; a checkpoint folder must contain the resolved config")
@@ -84,6 +86,9 @@ def read_model_config(ckpt: Path) -> ModelConfig:
     except yaml.YAMLError as exc:
         raise InputError(f"{path}: not valid YAML ({exc})") from exc
     section = data.get("model", data) if isinstance(data, dict) else None
+    if isinstance(section, dict):
+        # Fields added later default to the behaviour the checkpoint was trained with, not today's default.
+        section = {**LEGACY_MODEL_FIELDS, **section}
     try:
         return ModelConfig.from_dict(section, where=f"{path}: model")
     except ConfigError as exc:

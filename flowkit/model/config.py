@@ -52,6 +52,13 @@ def _check(cond: bool, cls: str, name: str, value: Any, fix: str) -> None:
         raise ConfigError(f"{cls}.{name} = {value!r} is invalid: {fix}")
 
 
+MOTION_CUES: tuple[str, ...] = ("aligned", "nearest")
+QUERY_STATES: tuple[str, ...] = ("flag_mask", "flag", "mask", "none")
+# Values of fields added after checkpoints were first written: a checkpoint's config.yaml without them
+# was trained with these (see flowkit.model.checkpoint.read_model_config).
+LEGACY_MODEL_FIELDS: dict[str, Any] = {"motion_cue": "nearest", "query_state": "none"}
+
+
 @dataclass(frozen=True, kw_only=True)
 class ModelConfig(Config):
     """Architecture of the contact-flow generator: PointNet++ encoder g_phi (Eq. 5) + DiT velocity v_theta.
@@ -92,6 +99,21 @@ class ModelConfig(Config):
     Without it the model has to compare positions across the two token sets to see motion, and on
     needle_pickup it did not (predictions changed by 0.03 mm when P_{t-1} was replaced by P_t)."""
 
+    motion_cue: str = "aligned"
+    """How the motion features of ``motion_scale_m`` are computed (only used when it is > 0), both on
+    the real points only (``count`` rows; the cyclic padding of a sparse cloud never enters):
+    ``aligned`` (default): the shift s between the centroids of the real points of P_{t-1} and P_t, then
+    the nearest real neighbour of p + s, so a translation larger than the point spacing (a needle's ~93
+    points move ~1 mm a frame) gives exactly the shift and a static cloud exactly 0; ``nearest``: the
+    nearest neighbour of p itself over all rows (checkpoints written before this field)."""
+    query_state: str = "flag_mask"
+    """What the model is told about queries whose position at t is not observed (the dataset holds
+    them at their last covered position, ``observation.query_known`` 0 before the first one):
+    ``flag``: a learned embedding of the query's state (visible, held, never seen) is added to its
+    features; ``mask``: never-seen queries are removed from the attention keys (self-attention and
+    the conditioning tokens); ``flag_mask`` (default): both; ``none``: neither (checkpoints written
+    before this field)."""
+
     def __post_init__(self) -> None:
         c = type(self).__name__
         _check(self.horizon >= 1, c, "horizon", self.horizon, "use at least 1 future step")
@@ -120,6 +142,19 @@ class ModelConfig(Config):
         _check(self.euler_steps >= 1, c, "euler_steps", self.euler_steps, "use at least one Euler step")
         _check(self.motion_scale_m >= 0, c, "motion_scale_m", self.motion_scale_m,
                "use 0 (no motion features) or a positive scale in metres, e.g. 0.001")
+        _check(self.motion_cue in MOTION_CUES, c, "motion_cue", self.motion_cue, f"choose one of {MOTION_CUES}")
+        _check(self.query_state in QUERY_STATES, c, "query_state", self.query_state,
+               f"choose one of {QUERY_STATES}")
+
+    @property
+    def query_flag(self) -> bool:
+        """True when the query-state embedding is an input (``query_state`` ``flag`` or ``flag_mask``)."""
+        return self.query_state in ("flag", "flag_mask")
+
+    @property
+    def query_mask(self) -> bool:
+        """True when never-seen queries are masked out of attention keys (``mask`` or ``flag_mask``)."""
+        return self.query_state in ("mask", "flag_mask")
 
     def build(self):
         """The :class:`flowkit.model.generator.ContactFlowGenerator` this config describes."""

@@ -83,15 +83,17 @@ class Attention(nn.Module):
         k, v = self.kv(context).chunk(2, dim=-1)
         return self._split(k), self._split(v)
 
-    def forward(self, x: Tensor, kv: tuple[Tensor, Tensor] | None = None) -> Tensor:
-        """x (B, K, C) -> (B, K, C); ``kv`` from :meth:`key_values` for cross-attention."""
+    def forward(self, x: Tensor, kv: tuple[Tensor, Tensor] | None = None, key_mask: Tensor | None = None) -> Tensor:
+        """x (B, K, C) -> (B, K, C); ``kv`` from :meth:`key_values` for cross-attention; ``key_mask``
+        (B, T_keys) bool, False for keys no query may attend to (None: all)."""
         b, k_len, c = x.shape
         if self.cross:
             assert kv is not None
             q, (k, v) = self._split(self.q(x)), kv
         else:
             q, k, v = (self._split(t) for t in self.qkv(x).chunk(3, dim=-1))
-        y = F.scaled_dot_product_attention(q, k, v)
+        mask = None if key_mask is None else key_mask[:, None, None, :]
+        y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
         return self.out(y.transpose(1, 2).reshape(b, k_len, c))
 
 
@@ -112,11 +114,15 @@ class DiTBlock(nn.Module):
         nn.init.zeros_(self.ada[1].weight)
         nn.init.zeros_(self.ada[1].bias)
 
-    def forward(self, x: Tensor, mod: Tensor, kv: tuple[Tensor, Tensor]) -> Tensor:
-        """x (B, K, C), mod = ``self.ada(t_emb)`` (B or 1, 9C), kv cross-attention keys/values -> (B, K, C)."""
+    def forward(
+        self, x: Tensor, mod: Tensor, kv: tuple[Tensor, Tensor],
+        query_mask: Tensor | None = None, token_mask: Tensor | None = None,
+    ) -> Tensor:
+        """x (B, K, C), mod = ``self.ada(t_emb)`` (B or 1, 9C), kv cross-attention keys/values -> (B, K, C);
+        ``query_mask`` (B, K) / ``token_mask`` (B, T) the key masks of the two attentions (None: all keys)."""
         s1, b1, g1, s2, b2, g2, s3, b3, g3 = mod.chunk(9, dim=-1)
-        x = x + g1.unsqueeze(1) * self.self_attn(_modulate(self.norm1(x), b1, s1))
-        x = x + g2.unsqueeze(1) * self.cross_attn(_modulate(self.norm2(x), b2, s2), kv)
+        x = x + g1.unsqueeze(1) * self.self_attn(_modulate(self.norm1(x), b1, s1), key_mask=query_mask)
+        x = x + g2.unsqueeze(1) * self.cross_attn(_modulate(self.norm2(x), b2, s2), kv, key_mask=token_mask)
         x = x + g3.unsqueeze(1) * self.mlp(_modulate(self.norm3(x), b3, s3))
         return x
 
@@ -176,7 +182,7 @@ class VelocityField(nn.Module):
             mod = self.time_modulation(tau)
         x = self.in_proj(y_tau.reshape(b, k, h * ch)) + cond.query_features
         for blk, blk_kv, blk_mod in zip(self.blocks, kv, mod.blocks):
-            x = blk(x, blk_mod, blk_kv)
+            x = blk(x, blk_mod, blk_kv, cond.query_key_mask, cond.token_key_mask)
         shift, scale = mod.final.chunk(2, dim=-1)
         out = self.head(_modulate(self.final_norm(x), shift, scale))
         return out.view(b, k, h, ch)

@@ -34,25 +34,67 @@ class Conditioning:
     Attributes:
         query_features: (B, K, C) z^q_t, added to each query token of the velocity field.
         tokens: (B, T, C) the conditioning token set, T = 2 * cloud tokens + K.
+        query_key_mask: (B, K) bool or None: False for queries no attention may read (never seen);
+            None: every query is a key.
+        token_key_mask: (B, T) bool or None: the same for the conditioning tokens (cloud tokens always on).
     """
 
     query_features: Tensor
     tokens: Tensor
+    query_key_mask: Tensor | None = None
+    token_key_mask: Tensor | None = None
 
 
-def cloud_motion(cloud_prev: Tensor, cloud_now: Tensor, *, at_prev: bool = True) -> Tensor:
+def real_mask(count: Tensor, n: int) -> Tensor:
+    """(B,) real-point counts -> (B, N) bool, True for rows ``< count`` (the rest repeat real rows)."""
+    return torch.arange(n, device=count.device)[None, :] < count.reshape(-1, 1)
+
+
+def _masked_centroid(cloud: Tensor, real: Tensor) -> Tensor:
+    w = real.to(cloud.dtype)[..., None]
+    return (cloud * w).sum(1) / w.sum(1).clamp_min(1.0)
+
+
+def cloud_motion(
+    cloud_prev: Tensor,
+    cloud_now: Tensor,
+    *,
+    at_prev: bool = True,
+    real_prev: Tensor | None = None,
+    real_now: Tensor | None = None,
+    align: bool = False,
+) -> Tensor:
     """Nearest-neighbour motion P_{t-1} -> P_t at each point of one cloud, metres, object frame.
 
     Args:
         cloud_prev, cloud_now: (B, N, 3) P_{t-1} and P_t (padding rows repeat real points, so they get
             the motion of the point they repeat).
-        at_prev: True: for each p in P_{t-1}, NN_{P_t}(p) - p; False: for each p in P_t, p - NN_{P_{t-1}}(p).
+        at_prev: True: for each p in P_{t-1}, NN_{P_t}(p + s) - p; False: for each p in P_t,
+            p - NN_{P_{t-1}}(p - s).
+        real_prev, real_now: (B, N) bool, the real rows of each cloud (:func:`real_mask`); only they are
+            neighbours and enter the centroids. None: every row.
+        align: True: s is the shift between the centroids of the real points (so a translation larger than
+            the point spacing is matched to the right points); False: s = 0 (plain nearest neighbour).
 
     Returns:
-        (B, N, 3) forward displacements; zero wherever the two clouds coincide (a static object).
+        (B, N, 3) forward displacements: exactly 0 for a static cloud (same real points, any order) and
+        exactly the shift for a translated one when ``align`` (up to float rounding).
     """
-    src, dst = (cloud_prev, cloud_now) if at_prev else (cloud_now, cloud_prev)
-    nn_idx = torch.cdist(src, dst).argmin(dim=-1, keepdim=True)  # (B, N, 1)
+    if align:
+        s = _masked_centroid(cloud_now, real_now if real_now is not None else torch.ones_like(cloud_now[..., 0], dtype=torch.bool))
+        s = s - _masked_centroid(
+            cloud_prev, real_prev if real_prev is not None else torch.ones_like(cloud_prev[..., 0], dtype=torch.bool)
+        )
+        s = s[:, None, :]
+    else:
+        s = torch.zeros_like(cloud_prev[:, :1])
+    src, dst, dst_real, shift = (
+        (cloud_prev, cloud_now, real_now, s) if at_prev else (cloud_now, cloud_prev, real_prev, -s)
+    )
+    dist = torch.cdist(src + shift, dst)
+    if dst_real is not None:
+        dist = dist.masked_fill(~dst_real[:, None, :], float("inf"))
+    nn_idx = dist.argmin(dim=-1, keepdim=True)  # (B, N, 1)
     offset = gather_points(dst, nn_idx)[:, :, 0] - src
     return offset if at_prev else -offset
 
@@ -73,14 +115,34 @@ class ObservationEncoder(nn.Module):
         self.type_embed = nn.Parameter(torch.zeros(3, c))
         nn.init.normal_(self.type_embed, std=0.02)
         self.norm = nn.LayerNorm(c)
+        self.state_embed: nn.Embedding | None = None
+        if cfg.query_flag:
+            self.state_embed = nn.Embedding(3, c)
+            nn.init.normal_(self.state_embed.weight, std=0.02)
 
-    def forward(self, cloud_prev: Tensor, cloud_now: Tensor, queries: Tensor) -> Conditioning:
+    def forward(
+        self,
+        cloud_prev: Tensor,
+        cloud_now: Tensor,
+        queries: Tensor,
+        *,
+        real_prev: Tensor | None = None,
+        real_now: Tensor | None = None,
+        query_visible: Tensor | None = None,
+        query_known: Tensor | None = None,
+    ) -> Conditioning:
         """Encode one observation (Eq. 5).
 
         Args:
             cloud_prev: (B, N, 3) P_{t-1}, metres, object frame.
             cloud_now: (B, N, 3) P_t, metres, object frame.
-            queries: (B, K, 3) Q_t, metres, object frame.
+            queries: (B, K, 3) Q_t, metres, object frame (a hidden query at its last known position).
+            real_prev, real_now: (B, N) bool, the real rows of each cloud (:func:`real_mask` of the
+                point count; rows beyond repeat real ones, and patch masking's refills are not real);
+                None: every row. Only the ``aligned`` motion features use them.
+            query_visible: (B, K) v_t in {0, 1}; None: every query visible.
+            query_known: (B, K) in {0, 1}, 0 for a query never seen so far; None: every query known.
+                Used per ``ModelConfig.query_state``.
 
         Returns:
             :class:`Conditioning` with query features (B, K, C) and tokens (B, 2 * N' + K, C).
@@ -90,7 +152,13 @@ class ObservationEncoder(nn.Module):
         clouds = torch.cat([cloud_prev, cloud_now], dim=0)  # one backbone pass for both frames
         motion = None
         if self.cfg.motion_scale_m > 0:
-            motion = torch.cat([cloud_motion(cloud_prev, cloud_now), cloud_motion(cloud_prev, cloud_now, at_prev=False)])
+            if self.cfg.motion_cue == "aligned":
+                kw = {"real_prev": real_prev, "real_now": real_now, "align": True}
+            else:
+                kw = {}
+            motion = torch.cat(
+                [cloud_motion(cloud_prev, cloud_now, **kw), cloud_motion(cloud_prev, cloud_now, at_prev=False, **kw)]
+            )
             motion = motion / self.cfg.motion_scale_m
         xyzs, levels, first_idx = self.backbone.abstract(clouds, motion)
         i_near, w = knn_weights(queries, cloud_now, k=self.cfg.query_knn)  # (B, K, k) neighbours in P_t
@@ -112,10 +180,22 @@ class ObservationEncoder(nn.Module):
             tok_xyz, tok_feat = gather_points(clouds, idx), sub[:, :n_tok]
             q_feat = interpolate(sub[b:, n_tok:].reshape(b, k, i_near.shape[-1], -1), w)
         q_feat = q_feat + self.pos_embed(queries / self.pos_scale)
+        known = None if query_known is None else query_known > 0.5
+        if self.state_embed is not None:
+            # 0 visible, 1 held at its last known position, 2 never seen (position unknown).
+            vis = torch.ones_like(queries[..., 0], dtype=torch.bool) if query_visible is None else query_visible > 0.5
+            kn = torch.ones_like(vis) if known is None else known
+            state = torch.where(vis & kn, 0, torch.where(kn, 1, 2))
+            q_feat = q_feat + self.state_embed(state)
 
         tok = tok_feat + self.pos_embed(tok_xyz / self.pos_scale)
         prev_tok = tok[:b] + self.type_embed[0]
         now_tok = tok[b:] + self.type_embed[1]
         q_tok = q_feat + self.type_embed[2]
         tokens = self.norm(torch.cat([prev_tok, now_tok, q_tok], dim=1))
-        return Conditioning(query_features=q_feat, tokens=tokens)
+        q_mask = t_mask = None
+        if self.cfg.query_mask and known is not None:
+            # A sample without any known query keeps them all (an all-False key mask has no softmax).
+            q_mask = known | ~known.any(dim=1, keepdim=True)
+            t_mask = torch.cat([torch.ones_like(tokens[:, : tokens.shape[1] - k, 0], dtype=torch.bool), q_mask], dim=1)
+        return Conditioning(query_features=q_feat, tokens=tokens, query_key_mask=q_mask, token_key_mask=t_mask)

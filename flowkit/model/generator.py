@@ -42,22 +42,30 @@ class ContactFlowGenerator(nn.Module):
         """(..., 4) standardized -> physical units (displacement m, contact)."""
         return y * self.target_std + self.target_mean
 
-    def encode(self, cloud_prev: Tensor, cloud_now: Tensor, queries: Tensor) -> Conditioning:
-        """z_t = g_phi(P_{t-1}, P_t, Q_t) (Eq. 5); shapes (B, N, 3), (B, N, 3), (B, K, 3)."""
-        return self.encoder(cloud_prev, cloud_now, queries)
+    def encode(self, cloud_prev: Tensor, cloud_now: Tensor, queries: Tensor, **inputs: Tensor | None) -> Conditioning:
+        """z_t = g_phi(P_{t-1}, P_t, Q_t) (Eq. 5); shapes (B, N, 3), (B, N, 3), (B, K, 3).
 
-    def forward(self, cloud_prev: Tensor, cloud_now: Tensor, queries: Tensor, y_tau: Tensor, tau: Tensor) -> Tensor:
+        ``inputs``: the optional per-sample inputs of :meth:`ObservationEncoder.forward` (``real_prev``,
+        ``real_now``, ``query_visible``, ``query_known``); a missing one means all points real, all
+        queries visible and known."""
+        return self.encoder(cloud_prev, cloud_now, queries, **inputs)
+
+    def forward(
+        self, cloud_prev: Tensor, cloud_now: Tensor, queries: Tensor, y_tau: Tensor, tau: Tensor,
+        **inputs: Tensor | None,
+    ) -> Tensor:
         """Training forward: v_theta(Y^tau, tau, z_t) (Eq. 8).
 
         Args:
             cloud_prev, cloud_now: (B, N, 3) metres, object frame.
             queries: (B, K, 3) metres, object frame.
             y_tau: (B, K, H, 4) standardized noisy targets; tau: (B,) in [0, 1].
+            inputs: optional ``real_prev``, ``real_now``, ``query_visible``, ``query_known``, see :meth:`encode`.
 
         Returns:
             (B, K, H, 4) velocity in standardized space.
         """
-        return self.velocity(y_tau, tau, self.encode(cloud_prev, cloud_now, queries))
+        return self.velocity(y_tau, tau, self.encode(cloud_prev, cloud_now, queries, **inputs))
 
     def sample(
         self,
@@ -68,11 +76,13 @@ class ContactFlowGenerator(nn.Module):
         steps: int | None = None,
         noise: Tensor | None = None,
         generator: torch.Generator | None = None,
+        **inputs: Tensor | None,
     ) -> tuple[Tensor, Tensor]:
         """Generate contact flow by fixed-step Euler integration of Eq. 9 from tau = 0 to 1.
 
         Args:
             cloud_prev, cloud_now: (B, N, 3); queries: (B, K, 3); metres, object frame.
+            inputs: optional ``real_prev``, ``real_now``, ``query_visible``, ``query_known``, see :meth:`encode`.
             steps: Euler steps (default ``cfg.euler_steps``).
             noise: (B, K, H, 4) the starting sample Y^0; drawn from N(0, I) with ``generator`` if None.
 
@@ -81,7 +91,7 @@ class ContactFlowGenerator(nn.Module):
             clipped to [0, 1].
         """
         b, k = queries.shape[:2]
-        cond = self.encode(cloud_prev, cloud_now, queries)  # z_t computed once
+        cond = self.encode(cloud_prev, cloud_now, queries, **inputs)  # z_t computed once
         if noise is None:
             noise = torch.randn(
                 (b, k, self.cfg.horizon, 4), generator=generator, device=queries.device, dtype=queries.dtype

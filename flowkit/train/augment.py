@@ -63,7 +63,8 @@ def mask_patches(
     mask_ratio: float,
     prob: float = 1.0,
     generator: torch.Generator | None = None,
-) -> tuple[Tensor, Tensor]:
+    return_keep: bool = False,
+) -> tuple[Tensor, ...]:
     """Point-MAE-style patch masking of both clouds with shared patch centres.
 
     Centres are ``num_patches`` random points of P_t; every point of either cloud belongs to its nearest
@@ -75,19 +76,23 @@ def mask_patches(
         cloud_prev, cloud_now: (B, N, 3).
 
     Returns:
-        The masked (cloud_prev, cloud_now), same shapes.
+        The masked (cloud_prev, cloud_now), same shapes; with ``return_keep`` also (keep_prev, keep_now),
+        (B, N) bool, False for the rows that were replaced (copies of kept rows, not real points).
     """
     b, n, _ = cloud_now.shape
     p = min(num_patches, n)
     n_mask = int(round(mask_ratio * p))
     if n_mask == 0 or prob <= 0:
+        if return_keep:
+            all_kept = torch.ones(b, n, dtype=torch.bool, device=cloud_now.device)
+            return cloud_prev, cloud_now, all_kept, all_kept
         return cloud_prev, cloud_now
     centre_idx = torch.rand(b, n, generator=generator).argsort(dim=1)[:, :p]  # (B, P) distinct points
     centres = torch.gather(cloud_now, 1, centre_idx[..., None].expand(-1, -1, 3))
     masked_patch = torch.zeros(b, p, dtype=torch.bool)
     masked_patch.scatter_(1, torch.rand(b, p, generator=generator).argsort(dim=1)[:, :n_mask], True)
     apply = torch.rand(b, generator=generator) < prob
-    out = []
+    out, kept = [], []
     for cloud in (cloud_prev, cloud_now):
         owner = torch.cdist(cloud, centres).argmin(dim=-1)  # (B, N)
         drop = torch.gather(masked_patch, 1, owner) & apply[:, None]
@@ -97,4 +102,7 @@ def mask_patches(
         fill = torch.multinomial(keep.float(), n, replacement=True, generator=generator)  # (B, N) kept rows
         src = torch.where(keep, torch.arange(n).expand(b, n), fill)
         out.append(torch.gather(cloud, 1, src[..., None].expand(-1, -1, 3)))
+        kept.append(keep)
+    if return_keep:
+        return out[0], out[1], kept[0], kept[1]
     return out[0], out[1]

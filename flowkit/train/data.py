@@ -30,14 +30,23 @@ REQUIRED_FEATURES: tuple[str, ...] = (
 )
 
 
+# Written by datasets from this version on; older datasets load with the behaviour they were made for
+# (every query known, contact supervised exactly where the displacement is).
+OPTIONAL_FEATURES: tuple[str, ...] = (keys.QUERY_KNOWN, keys.CONTACT_VALID)
+
+
 @dataclass
 class Batch:
     """A batch of training samples (torch tensors), every 3D quantity in metres in the object frame.
 
     Attributes:
-        cloud_prev: (B, N, 3) P_{t-1}.  cloud_now: (B, N, 3) P_t.  queries: (B, K, 3) Q_t.
-        visibility: (B, K) v_t in {0, 1}.  target: (B, K, H, 4) contact flow (displacement m, contact).
-        valid: (B, K, H) contact_flow_valid.  sample_valid: (B,) 0 for frames to ignore.
+        cloud_prev: (B, N, 3) P_{t-1}.  cloud_now: (B, N, 3) P_t.  queries: (B, K, 3) Q_t (hidden
+        queries at their last known position).  visibility: (B, K) v_t in {0, 1}.
+        target: (B, K, H, 4) contact flow (displacement m, contact).
+        valid: (B, K, H) contact_flow_valid (displacement).  sample_valid: (B,) 0 for frames to ignore.
+        contact_valid: (B, K, H) contact_flow_contact_valid (contact channel).
+        query_known: (B, K) 1 where Q_t holds a position of the query (0: never seen so far).
+        real_prev, real_now: (B, N) bool, rows that are real points (not padding, not patch-mask refills).
     """
 
     cloud_prev: torch.Tensor
@@ -47,10 +56,26 @@ class Batch:
     target: torch.Tensor
     valid: torch.Tensor
     sample_valid: torch.Tensor
+    # None (a batch built by hand): contact supervised where ``valid`` is, every query known, every row real.
+    contact_valid: torch.Tensor | None = None
+    query_known: torch.Tensor | None = None
+    real_prev: torch.Tensor | None = None
+    real_now: torch.Tensor | None = None
+
+    @property
+    def contact_weight_mask(self) -> torch.Tensor:
+        """(B, K, H) where the contact channel is supervised: ``contact_valid``, else ``valid``."""
+        return self.valid if self.contact_valid is None else self.contact_valid
+
+    def model_inputs(self) -> dict[str, torch.Tensor]:
+        """The optional per-sample inputs of :meth:`ContactFlowGenerator.encode` this batch holds."""
+        out = {"real_prev": self.real_prev, "real_now": self.real_now,
+               "query_visible": self.visibility, "query_known": self.query_known}
+        return {k: v for k, v in out.items() if v is not None}
 
     def to(self, device: torch.device | str) -> Batch:
         """The batch on ``device``."""
-        return Batch(**{k: v.to(device) for k, v in self.__dict__.items()})
+        return Batch(**{k: None if v is None else v.to(device) for k, v in self.__dict__.items()})
 
     def replace(self, **changes: torch.Tensor) -> Batch:
         """A copy with some tensors replaced."""
@@ -74,6 +99,8 @@ class FrameTable:
     prev_row: np.ndarray  # (F,) int64
     fps: float
     root: Path
+    known: np.ndarray | None = None  # (F, K) query_known; None (older datasets): every query known
+    contact_valid: np.ndarray | None = None  # (F, K, H); None (older datasets): equal to valid
 
     def __len__(self) -> int:
         return int(self.cloud.shape[0])
@@ -92,17 +119,25 @@ class FrameTable:
         target = self.target[rows]
         finite = np.isfinite(target).all(-1)
         valid = self.valid[rows] * finite
+        contact_valid = (self.valid if self.contact_valid is None else self.contact_valid)[rows] * finite
+        known = np.ones_like(self.visibility[rows]) if self.known is None else self.known[rows]
         target = np.where(finite[..., None], target, 0.0).astype(np.float32)
         sample_valid = (self.count[rows] >= min_cloud_points).astype(np.float32)
+        n = self.cloud.shape[1]
+        prev = self.prev_row[rows]
         t = torch.from_numpy
         return Batch(
-            cloud_prev=t(self.cloud[self.prev_row[rows]]),
+            cloud_prev=t(self.cloud[prev]),
             cloud_now=t(self.cloud[rows]),
             queries=t(self.queries[rows]),
             visibility=t(self.visibility[rows].astype(np.float32)),
             target=t(target),
             valid=t(valid.astype(np.float32)),
             sample_valid=t(sample_valid),
+            contact_valid=t(contact_valid.astype(np.float32)),
+            query_known=t(known.astype(np.float32)),
+            real_prev=t(np.arange(n)[None, :] < self.count[prev][:, None]),
+            real_now=t(np.arange(n)[None, :] < self.count[rows][:, None]),
         )
 
 
@@ -149,7 +184,8 @@ def _check_shapes(arrays: dict[str, np.ndarray], info: Path) -> None:
 def load_frame_table(root: str | Path, repo_id: str = "") -> FrameTable:
     """Open the dataset through lerobot and read the training columns into a :class:`FrameTable`."""
     ds = open_lerobot(root, repo_id)
-    cols = [*REQUIRED_FEATURES, "index", "episode_index"]
+    optional = [k for k in OPTIONAL_FEATURES if k in ds.meta.features]
+    cols = [*REQUIRED_FEATURES, *optional, "index", "episode_index"]
     arrays = ds.hf_dataset.select_columns(cols).with_format("numpy")[:]
     arrays = {k: np.asarray(v) for k, v in arrays.items()}
     info = Path(root) / "meta" / "info.json"
@@ -178,6 +214,8 @@ def load_frame_table(root: str | Path, repo_id: str = "") -> FrameTable:
         prev_row=prev_row.astype(np.int64),
         fps=float(ds.fps),
         root=Path(root),
+        known=arrays[keys.QUERY_KNOWN].astype(np.float32) if keys.QUERY_KNOWN in arrays else None,
+        contact_valid=arrays[keys.CONTACT_VALID].astype(np.float32) if keys.CONTACT_VALID in arrays else None,
     )
 
 

@@ -21,6 +21,7 @@ def loss_weights(
     magnitude_cap: float,
     contact_weight: float = 1.0,
     sample_valid: Tensor | None = None,
+    contact_valid: Tensor | None = None,
 ) -> Tensor:
     """Per-element weights W of Eq. 8 (Sec. "Supervision weighting and augmentation").
 
@@ -32,18 +33,22 @@ def loss_weights(
         magnitude_scale_m, magnitude_cap: flow weight ``min(1 + |dy| / magnitude_scale_m, magnitude_cap)``
             with |dy| the true displacement norm in metres.
         sample_valid: (B,) optional, 0 drops a whole sample (e.g. an empty cloud).
+        contact_valid: (B, K, H) optional contact_flow_contact_valid: where the contact channel is
+            supervised (it is kept while a query is hidden, Eq. 4); None: ``valid``.
 
     Returns:
         (B, K, H, 4) non-negative weights.
     """
     valid = valid.to(target.dtype)
+    c_valid = valid if contact_valid is None else contact_valid.to(target.dtype)
     if sample_valid is not None:
         valid = valid * sample_valid.to(target.dtype)[:, None, None]
+        c_valid = c_valid * sample_valid.to(target.dtype)[:, None, None]
     vis = visibility.to(target.dtype)
     occl = vis + (1.0 - vis) * occluded_flow_weight  # (B, K)
     mag = torch.clamp(1.0 + target[..., :3].norm(dim=-1) / magnitude_scale_m, max=magnitude_cap)
     w_flow = valid * occl[:, :, None] * mag  # (B, K, H)
-    w_contact = valid * contact_weight
+    w_contact = c_valid * contact_weight
     return torch.cat([w_flow[..., None].expand(*w_flow.shape, 3), w_contact[..., None]], dim=-1)
 
 

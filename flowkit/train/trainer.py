@@ -139,11 +139,14 @@ def augment_batch(batch: Batch, cfg: TrainConfig, generator: torch.Generator) ->
     if a.rotation != "none":
         batch = rotate_batch(batch, random_rotations(b, a.rotation, max_angle_deg=a.max_angle_deg, generator=generator))
     if a.mask_patches:
-        prev, now = mask_patches(
+        prev, now, keep_prev, keep_now = mask_patches(
             batch.cloud_prev, batch.cloud_now, num_patches=a.num_patches, mask_ratio=a.mask_ratio,
-            prob=a.mask_prob, generator=generator,
+            prob=a.mask_prob, generator=generator, return_keep=True,
         )
-        batch = batch.replace(cloud_prev=prev, cloud_now=now)
+        changes = {"cloud_prev": prev, "cloud_now": now}
+        if batch.real_prev is not None:  # refilled rows are copies, not real points (motion cue)
+            changes.update(real_prev=batch.real_prev & keep_prev, real_now=batch.real_now & keep_now)
+        batch = batch.replace(**changes)
     return batch
 
 
@@ -155,12 +158,12 @@ def training_loss(model: torch.nn.Module, core: ContactFlowGenerator, batch: Bat
     tau = torch.rand(b, generator=generator).to(batch.target.device)
     y = core.standardize(batch.target)
     y_tau, u = flow_matching_path(y, noise, tau)  # Eq. 7
-    v = model(batch.cloud_prev, batch.cloud_now, batch.queries, y_tau, tau)
+    v = model(batch.cloud_prev, batch.cloud_now, batch.queries, y_tau, tau, **batch.model_inputs())
     lc = cfg.loss
     w = loss_weights(
         batch.target, batch.valid, batch.visibility, occluded_flow_weight=lc.occluded_flow_weight,
         magnitude_scale_m=lc.magnitude_scale_m, magnitude_cap=lc.magnitude_cap, contact_weight=lc.contact_weight,
-        sample_valid=batch.sample_valid,
+        sample_valid=batch.sample_valid, contact_valid=batch.contact_weight_mask,
     )
     return weighted_mse(v, u, w)  # Eq. 8
 
@@ -189,7 +192,7 @@ def evaluate(model: ContactFlowGenerator, table: FrameTable, rows: np.ndarray, c
         g = torch.Generator().manual_seed(step_seed(cfg.seed, i, 0, stream=99))
         losses.append(float(training_loss(model, model, batch, cfg, g)) * len(batch.target))
         weights.append(len(batch.target))
-        cond = model.encode(batch.cloud_prev, batch.cloud_now, batch.queries)
+        cond = model.encode(batch.cloud_prev, batch.cloud_now, batch.queries, **batch.model_inputs())
         kv = model.velocity.key_values(cond)
         fs, cs = [], []
         for _ in range(cfg.eval_samples):

@@ -140,6 +140,7 @@ def test_downsampled_tokens_and_query_features_match_the_full_propagation():
         idx = farthest_point_sample(clouds, 16)
         tok = gather_points(feats, idx) + enc.pos_embed(gather_points(clouds, idx) / enc.pos_scale)
         q_feat = three_nn_interpolate(q, now, feats[B:], k=enc.cfg.query_knn) + enc.pos_embed(q / enc.pos_scale)
+        q_feat = q_feat + enc.state_embed.weight[0]  # every query visible: state 0 (query_state flag)
     assert torch.allclose(cond.query_features, q_feat, atol=1e-5)
     expect = enc.norm(torch.cat([tok[:B] + enc.type_embed[0], tok[B:] + enc.type_embed[1], q_feat + enc.type_embed[2]], 1))
     assert torch.allclose(cond.tokens, expect, atol=1e-5)

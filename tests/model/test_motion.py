@@ -66,3 +66,55 @@ def test_cpu_real_preset_is_cpu_small_with_motion_features_and_no_magnitude_weig
     assert real.model == small.model.replace(motion_scale_m=0.001)
     assert real.loss == small.loss.replace(magnitude_cap=1.0)
     assert real.augment == small.augment and real.steps == small.steps
+
+
+def _sparse_cloud(n_real=13, n=96, seed=1):
+    """A needle-like sparse cloud: ``n_real`` points 0.3 mm apart on a 2 cm arc, padded cyclically to n."""
+    g = torch.Generator().manual_seed(seed)
+    s = torch.linspace(0, 1, n_real)
+    real = torch.stack([0.02 * s, 0.004 * torch.sin(3 * s), 0.0005 * torch.randn(n_real, generator=g)], dim=1)
+    return real
+
+
+def _pad(real, n, order):
+    rows = real[order]
+    return rows[torch.arange(n) % len(rows)][None], torch.tensor([len(rows)])
+
+
+def test_aligned_motion_cue_is_zero_on_a_static_sparse_cloud_and_the_shift_on_a_translated_one():
+    from flowkit.model.encoder import real_mask
+
+    real, n = _sparse_cloud(), 96
+    prev, c_prev = _pad(real, n, torch.arange(13))
+    # P_t holds the same real points in another order, so its cyclic padding repeats other rows
+    static, c_now = _pad(real, n, torch.randperm(13, generator=torch.Generator().manual_seed(2)))
+    rp, rn = real_mask(c_prev, n), real_mask(c_now, n)
+    for at_prev in (True, False):
+        cue = cloud_motion(prev, static, at_prev=at_prev, real_prev=rp, real_now=rn, align=True)
+        assert torch.count_nonzero(cue) == 0
+    d = torch.tensor([0.0012, -0.0007, 0.0003])  # 1.4 mm: several times the 0.3 mm point spacing
+    moved = static + d
+    for at_prev in (True, False):
+        cue = cloud_motion(prev, moved, at_prev=at_prev, real_prev=rp, real_now=rn, align=True)
+        assert torch.allclose(cue, d.expand(1, n, 3), atol=1e-8)
+        # the plain nearest neighbour matches the wrong points at this speed
+        plain = cloud_motion(prev, moved, at_prev=at_prev)
+        assert (plain - d).norm(dim=-1).max() > 2e-4
+
+
+def test_aligned_cue_ignores_rows_that_are_not_real_points():
+    # A padding row that is not a copy of a real point (e.g. a stale row) must neither be matched nor
+    # shift the centroid: with the real masks the cue stays the exact shift.
+    from flowkit.model.encoder import real_mask
+
+    real, n = _sparse_cloud(), 32
+    prev, c = _pad(real, n, torch.arange(13))
+    now = prev + torch.tensor([0.001, 0.0, 0.0])
+    now[0, 20:] = 0.05  # junk rows beyond count
+    cue = cloud_motion(prev, now, real_prev=real_mask(c, n), real_now=real_mask(c, n), align=True)
+    assert torch.allclose(cue, torch.tensor([0.001, 0.0, 0.0]).expand(1, n, 3), atol=1e-8)
+
+
+def test_motion_cue_must_be_a_known_name():
+    with pytest.raises(ConfigError, match="motion_cue"):
+        ModelConfig(motion_cue="icp")

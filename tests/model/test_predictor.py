@@ -10,6 +10,7 @@ import torch
 from flowkit.errors import InputError
 from flowkit.model import ContactFlowGenerator, ModelConfig, Normalization, Predictor
 from flowkit.model.checkpoint import EMA_FILE, LATEST_FILE, write_model_files
+from flowkit.model.config import LEGACY_MODEL_FIELDS
 from flowkit.train.synthetic import tiny_model_config
 
 DATA = Path(__file__).parent / "data" / "predictor_regression.npz"
@@ -72,7 +73,8 @@ def test_seed_controls_the_sample(model, inputs):
 
 def test_predictor_reproduces_the_regression_artifact():
     d = np.load(DATA)
-    cfg = ModelConfig.from_dict(json.loads(str(d["config"])))
+    # written before motion_cue/query_state existed: loads with the behaviour it was made with
+    cfg = ModelConfig.from_dict({**LEGACY_MODEL_FIELDS, **json.loads(str(d["config"]))})
     norm = d["norm"].tolist()
     m = ContactFlowGenerator(cfg, Normalization(mean=tuple(norm[:4]), std=tuple(norm[4:])))
     m.load_state_dict({k[2:]: torch.from_numpy(d[k]) for k in d.files if k.startswith("w/")})

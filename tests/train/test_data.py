@@ -75,3 +75,48 @@ def test_horizon_mismatch_is_a_config_error(synth_ds, tmp_path):
     with pytest.raises(ConfigError, match="set model.horizon: 4"):
         train(cfg)
     assert not (tmp_path / "run").exists()  # nothing written for a bad config
+
+
+def test_datasets_without_the_new_features_load_with_the_old_behaviour(synth_ds):
+    # flowkit.train.synthetic writes no query_known / contact_flow_contact_valid: every query is known and
+    # contact is supervised exactly where the displacement is.
+    table = load_frame_table(synth_ds)
+    assert table.known is None and table.contact_valid is None
+    b = table.batch(np.arange(4))
+    assert torch.equal(b.contact_valid, b.valid) and torch.equal(b.query_known, torch.ones_like(b.visibility))
+    assert b.real_now.all() and b.real_prev.all()  # synthetic clouds have count == N
+
+
+def test_batch_marks_real_rows_from_the_counts_and_reads_the_new_features(tmp_path):
+    from flowkit.dataset.config import DatasetWriterConfig
+    from flowkit.dataset.writer import write_dataset
+    from tests.dataset.synthetic import make_episode
+
+    ep = make_episode("rec_a", seed=0)
+    root = tmp_path / "ds"
+    write_dataset(root, "flowkit/t", [ep], DatasetWriterConfig(parallel_encoding=False))
+    table = load_frame_table(root)
+    assert table.known is not None and table.contact_valid is not None
+    b = table.batch(np.array([0, 3]))
+    count = np.asarray(ep.count)
+    n = table.cloud.shape[1]
+    np.testing.assert_array_equal(b.real_now.numpy(), np.arange(n)[None] < count[[0, 3], None])
+    np.testing.assert_array_equal(b.real_prev.numpy(), np.arange(n)[None] < count[[0, 2], None])
+    # query 0 is uncovered at the last 2 frames: displacement invalid, contact still supervised
+    last = table.batch(np.array([len(table) - 3]))
+    assert last.valid[0, 0, 0] == 0 and last.contact_valid[0, 0, 0] == 1 and last.query_known[0, 0] == 1
+
+
+def test_patch_masking_marks_refilled_rows_as_not_real(synth_ds):
+    from flowkit.train import AugmentConfig
+    from flowkit.train.trainer import augment_batch
+
+    table = load_frame_table(synth_ds)
+    cfg = tiny_train_config(synth_ds, synth_ds.parent / "unused",
+                            augment=AugmentConfig(rotation="none", num_patches=8, mask_ratio=0.5, mask_prob=1.0))
+    b = augment_batch(table.batch(np.arange(4)), cfg, torch.Generator().manual_seed(0))
+    removed = (~b.real_now).sum(dim=1)
+    assert (removed > 0).all() and (removed < b.real_now.shape[1]).all()
+    # a kept row is still where it was; a removed one is a copy of a kept row
+    orig = table.batch(np.arange(4))
+    assert torch.equal(b.cloud_now[b.real_now], orig.cloud_now[b.real_now])
