@@ -56,6 +56,10 @@ class Predictor:
         steps: int | None = None,
         seed: int | None = None,
         noise: np.ndarray | torch.Tensor | None = None,
+        count_prev: int | np.ndarray | None = None,
+        count_now: int | np.ndarray | None = None,
+        query_visible: np.ndarray | None = None,
+        query_known: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
         """Contact flow for ``queries`` (Eq. 9: z_t once, fixed-step Euler, standardization inverted).
 
@@ -66,6 +70,10 @@ class Predictor:
             steps: Euler steps (default: the checkpoint's ``euler_steps``).
             seed: seeds the starting noise for reproducible samples (default: torch's global RNG).
             noise: (B?, K, H, 4) explicit starting noise, overrides ``seed``.
+            count_prev, count_now: real points of each cloud, () or (B,) (rows beyond repeat them, as
+                ``observation.pointcloud_count``); None: every row is real.
+            query_visible, query_known: (K,) or (B, K) in {0, 1} (``observation.query_visibility`` /
+                ``query_known``); None: every query visible / known.
 
         Returns:
             flow (B?, K, H, 3) float32 displacements q_{t+h} - q_t in metres, object frame, and contact
@@ -97,8 +105,19 @@ class Predictor:
             g = torch.Generator(device="cpu").manual_seed(int(seed))
             start = torch.randn(shape, generator=g)
         dev = self.device
+        n = prev.shape[1]
+        inputs: dict[str, torch.Tensor] = {}
+        for name, count in (("real_prev", count_prev), ("real_now", count_now)):
+            if count is not None:
+                c = torch.as_tensor(np.asarray(count, dtype=np.int64).reshape(-1)).expand(b)
+                inputs[name] = (torch.arange(n)[None, :] < c[:, None]).to(dev)
+        for name, flag in (("query_visible", query_visible), ("query_known", query_known)):
+            if flag is not None:
+                f = torch.as_tensor(np.asarray(flag, dtype=np.float32))
+                inputs[name] = (f[None] if f.ndim == 1 else f).expand(b, k).to(dev)
         flow, contact = self.model.sample(
-            prev.to(dev), now.to(dev), q.to(dev), steps=steps, noise=None if start is None else start.to(dev)
+            prev.to(dev), now.to(dev), q.to(dev), steps=steps, noise=None if start is None else start.to(dev),
+            **inputs,
         )
         flow_np, contact_np = flow.float().cpu().numpy(), contact.float().cpu().numpy()
         if not batched:

@@ -86,3 +86,20 @@ def test_checkpoints_written_before_the_field_load_with_the_old_behaviour(tmp_pa
 def test_query_state_must_be_a_known_name():
     with pytest.raises(ConfigError, match="query_state"):
         ModelConfig(query_state="hide")
+
+
+def test_predictor_passes_counts_and_query_flags():
+    import numpy as np
+
+    from flowkit.model import Predictor
+
+    m = _randomized("flag_mask")
+    prev, now, q, vis, known = _obs()
+    p = Predictor(m)
+    noise = np.random.default_rng(0).normal(size=(K, H, 4)).astype(np.float32)
+    a = p.predict(prev[0].numpy(), now[0].numpy(), q[0].numpy(), noise=noise)
+    b = p.predict(prev[0].numpy(), now[0].numpy(), q[0].numpy(), noise=noise, count_prev=N, count_now=N,
+                  query_visible=vis[0].numpy(), query_known=known[0].numpy())
+    assert np.abs(a[0] - b[0]).max() > 1e-6  # the held / never-seen queries are told apart
+    c = p.predict(prev[0].numpy(), now[0].numpy(), q[0].numpy(), noise=noise, count_prev=N, count_now=N)
+    np.testing.assert_allclose(a[0], c[0], atol=1e-6)  # all rows real == no counts
