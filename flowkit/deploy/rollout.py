@@ -19,6 +19,7 @@ NaN), which is recorded with its reason; nothing is raised for a failed rollout.
 
 from __future__ import annotations
 
+import json
 import time
 from dataclasses import asdict, dataclass, field
 
@@ -113,14 +114,25 @@ class _TruePerception:
 
 
 class _OnlinePerception:
-    """The extraction's stages frame by frame on the rendered stereo frames (issue: one pipeline, two drivers)."""
+    """The extraction's stages frame by frame on the rendered stereo frames (one pipeline, two drivers)."""
 
     def __init__(self, cfg: DeployConfig, ctx):
-        from flowkit.etl.online import OnlinePerception
-        from flowkit.sim.record import annotate_prompts_from_context
+        import tempfile
+        from pathlib import Path
 
-        self.driver = OnlinePerception.from_simulation(ctx.rig.calibration(), annotate_prompts_from_context(ctx),
-                                                       pipeline=cfg.pipeline, overrides=cfg.pipeline_overrides)
+        from flowkit.etl.online import OnlinePerception
+        from flowkit.etl.pipeline import load_pipeline
+        from flowkit.etl.prompts import load_prompts
+        from flowkit.sim.record import PROMPTS_FORMAT, PROMPTS_VERSION  # noqa: F401  (the annotator's format)
+
+        # The simulated annotator clicks on the first frame exactly as for a recording, and the prompts go through
+        # the same file parser as a recording's prompts.json.
+        with tempfile.TemporaryDirectory(prefix="flowkit-deploy-") as tmp:
+            path = Path(tmp) / "prompts.json"
+            path.write_text(json.dumps(_annotate_live(ctx, cfg)))
+            prompts = load_prompts(path, episode=f"{cfg.task}_{cfg.robot}_live")
+        self.driver = OnlinePerception(ctx.rig.calibration(), prompts, load_pipeline(cfg.pipeline, cfg.pipeline_overrides),
+                                       episode=f"{cfg.task}_{cfg.robot}_live")
         self.fed = 0
         self.last = None
         self.frame_ms: list[float] = []
@@ -133,8 +145,40 @@ class _OnlinePerception:
             self.frame_ms.append(1000 * (time.perf_counter() - t0))
             self.fed += 1
         o = self.last
+        valid = np.asarray(o.query_valid, bool) & np.all(np.isfinite(o.queries_obj_m), axis=1)
         return Observation(cloud_prev_obj_m=o.cloud_prev_obj_m, cloud_obj_m=o.cloud_obj_m,
-                           queries_obj_m=o.queries_obj_m, query_valid=o.query_valid, origin_world_m=o.origin_world_m)
+                           queries_obj_m=np.nan_to_num(o.queries_obj_m), query_valid=valid,
+                           origin_world_m=np.asarray(o.origin_world_m, float))
+
+
+def _annotate_live(ctx, cfg: DeployConfig) -> dict:
+    """The simulated annotator's frame-0 prompts (:func:`flowkit.sim.record.annotate_prompts`) from live state."""
+    from types import SimpleNamespace
+
+    from flowkit.sim.record import annotate_prompts
+
+    seg = ctx.render_seg_left()
+    mask = np.isin(seg, ctx.scene.object.body_ids).astype(np.uint8)
+    names = tuple(ctx.arms)
+    jaw = np.stack([np.asarray(ctx.arms[n].jaw_tip_points_world(), float) for n in names])[None]
+    data = SimpleNamespace(masks_object=mask[None], arm_names=names, rig=ctx.rig, jaw_points_world_m=jaw,
+                           config=SimpleNamespace(task=cfg.task, seed=cfg.seed))
+    return annotate_prompts(data)
+
+
+def pipeline_sizes(pipeline: str, overrides: tuple[str, ...] = ()) -> tuple[int | None, int | None]:
+    """(K, N): ``queries.num_queries`` and ``pointclouds.num_points`` of a pipeline with its overrides."""
+    from flowkit.etl.pipeline import load_pipeline
+
+    pl = load_pipeline(pipeline, tuple(overrides))
+
+    def field(stage: str, name: str) -> int | None:
+        if stage not in pl.stage_names:
+            return None
+        v = getattr(pl.stages[pl.index(stage)].config, name, None)
+        return None if v is None else int(v)
+
+    return field("queries", "num_queries"), field("pointclouds", "num_points")
 
 
 def _arm_observation(arm, origin: np.ndarray) -> ArmObservation:

@@ -120,12 +120,9 @@ def expected_sizes(cfg: DeployConfig) -> tuple[int | None, int | None]:
     """(K, N) the deploy perception produces."""
     if cfg.perception == "true":
         return cfg.num_queries, cfg.num_points
-    try:
-        from flowkit.etl.online import pipeline_sizes
+    from flowkit.deploy.rollout import pipeline_sizes
 
-        return pipeline_sizes(cfg.pipeline, cfg.pipeline_overrides)
-    except ImportError:
-        return None, None
+    return pipeline_sizes(cfg.pipeline, cfg.pipeline_overrides)
 
 
 def _read_log(path: Path) -> list[dict]:
