@@ -37,7 +37,7 @@ import time
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import cv2
 import numpy as np
@@ -46,6 +46,10 @@ from flowkit.errors import ConfigError, InputError, StageError
 from flowkit.etl.context import EpisodeContext
 from flowkit.etl.pipeline import SPECIAL_INPUTS, Pipeline, StageSpec, load_pipeline
 from flowkit.etl.stage import Arrays, EpisodeStage, FrameStage, Stage
+
+if TYPE_CHECKING:
+    from flowkit.calib.stereo import StereoCalibration
+    from flowkit.etl.prompts import Prompts
 
 #: Stages whose outputs make an observation; the pipeline must run them online.
 REQUIRED_ONLINE = ("lift3d", "pointclouds")
@@ -170,7 +174,8 @@ class OnlinePerception:
         episode: name used in stage messages.
     """
 
-    def __init__(self, calibration: Any, prompts: Any, pipeline_config: Pipeline, *, num_queries: int | None = None,
+    def __init__(self, calibration: StereoCalibration, prompts: Prompts, pipeline_config: Pipeline, *,
+                 num_queries: int | None = None,
                  num_points: int | None = None, episode: str = "online"):
         from flowkit.calib.rectify import compute_rectification
         from flowkit.etl.stages.masks import rectified_prompts
