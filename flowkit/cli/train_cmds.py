@@ -97,7 +97,9 @@ def _eval_only(dataset: Path, checkpoint: Path | None, recordings: Path | None, 
 
 
 def _fmt(x: float | None, spec: str = ".2f") -> str:
-    return "-" if x is None or x != x else format(x, spec)
+    import math
+
+    return "-" if x is None or math.isnan(x) else format(x, spec)
 
 
 def evaluation_tables(report) -> list:

@@ -165,7 +165,7 @@ def episode_tasks(root: str | Path, episodes: np.ndarray) -> dict[int, str]:
             for e in missing:
                 tasks = meta.episodes[e]["tasks"]
                 out[e] = str(tasks[0]) if len(tasks) else "default"
-        except Exception as exc:  # a dataset without per-episode tasks is still evaluable as one task
+        except (OSError, KeyError, IndexError, TypeError, ValueError) as exc:  # still evaluable as one task
             log.warning("%s: no per-episode tasks (%s); treating all episodes as one task", root, exc)
     return {int(e): out.get(int(e), "default") for e in episodes}
 

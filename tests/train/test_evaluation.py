@@ -124,7 +124,7 @@ def test_decision_states_read_from_the_recordings(evaluated_run):
 
 
 def test_evaluate_checkpoint_end_to_end(evaluated_run):
-    ds, recordings, run_dir, _, cfg = evaluated_run
+    ds, recordings, run_dir, _, _ = evaluated_run
     ec = EvalConfig(dataset=str(ds), checkpoint=str(run_dir), recordings=str(recordings), val_samples=8,
                     samples=3, device="cpu")
     rep = evaluate_checkpoint(ec)

@@ -5,7 +5,21 @@ import math
 import numpy as np
 import pytest
 
-from flowkit.train.metrics import baseline_metrics, contact_flow_metrics
+from flowkit.train.metrics import (
+    QUERY_STATES,
+    arc_distance_m,
+    baseline_metrics,
+    constant_velocity_flow,
+    contact_flow_metrics,
+    fit_circle,
+    grasp_point_summary,
+    holm,
+    paired_comparison,
+    query_states,
+    select_grasp_points,
+    split_flow_metrics,
+    validation_metrics,
+)
 
 
 def test_metrics_known_answer():
@@ -60,20 +74,6 @@ def test_grasp_error_median_and_baselines_known_answer():
 
 
 # --- split flow errors, minADE@k --------------------------------------------------------------------------
-
-from flowkit.train.metrics import (  # noqa: E402
-    QUERY_STATES,
-    arc_distance_m,
-    constant_velocity_flow,
-    fit_circle,
-    grasp_point_summary,
-    holm,
-    paired_comparison,
-    query_states,
-    select_grasp_points,
-    split_flow_metrics,
-    validation_metrics,
-)
 
 
 def _three_state_frame():
