@@ -160,10 +160,16 @@ def needle_grasp_rotation(
     cloud_m: np.ndarray, point_m: np.ndarray, *, up_dir: np.ndarray, R_current: np.ndarray,
     shaft_dir: np.ndarray | None = None, tilt: float = 0.35, radius_m: float = 0.004,
 ) -> np.ndarray:
-    """(3, 3) tip rotation for grasping a needle at ``point_m``: hinge along the local tangent, approach
-    from above the needle's plane, tilted toward the shaft (module docstring)."""
+    """(3, 3) tip rotation for grasping a needle at ``point_m``: hinge along the local tangent, approach from
+    above perpendicular to it (``up`` with its tangent component removed; the needle-plane normal only when the
+    tangent is vertical), tilted toward the shaft (module docstring)."""
     t = needle_tangent(cloud_m, point_m, radius_m=radius_m)
-    n = needle_plane_normal(cloud_m, t, up_dir=up_dir)
+    # Approach from above, perpendicular to the local tangent ("relative to the local needle tangent", Sec. III-D),
+    # not opposite the needle's plane normal: a needle resting on its edge (the simulator's, and a needle held by
+    # the other arm) has a horizontal plane normal, and approaching along it drives the wrist out of range.
+    up = _unit(up_dir)
+    n = up - (up @ t) * t
+    n = _unit(n) if np.linalg.norm(n) > _EPS else needle_plane_normal(cloud_m, t, up_dir=up_dir)
     z = approach_axis(n, shaft_dir, tilt)
     return rotation_from_axes(z, t, np.asarray(R_current, dtype=np.float64))
 
