@@ -43,9 +43,13 @@ class ControllerConfig:
     """r_c, metres: two grasping queries closer than this share a cluster (transitively)."""
     min_cluster_size: int = 1
     """Clusters with fewer queries are ignored by the gating (1: a single query can trigger a grasp)."""
-    support_radius_m: float = 0.015
+    support_radius_m: float = 0.0065
     """A HOLDING arm's support cluster must have a query within this distance of its jaw midpoint,
-    metres; otherwise the arm has no support and releases."""
+    metres; otherwise the arm has no support and releases. The default is the radius inside which one jaw's
+    evidence (Eq. 3, with the extraction's d_prox = 5 mm and lambda = 2 mm) can exceed 0.5: d_prox + lambda ln 2.
+    Contact farther away is another jaw's (a handover's receiver), not this grasp's. A FREE arm's gating also
+    ignores clusters within this distance of a holding arm's jaw (they are that grasp, spreading over the
+    horizon as its contact rises)."""
     approach_standoff_m: float = 0.01
     """Pre-grasp offset of the tip backwards along the approach axis, metres."""
     approach_duration_s: float = 1.0

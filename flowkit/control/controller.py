@@ -293,7 +293,8 @@ class ContactFlowController:
                 waypoints[n], decisions[n] = self._track(pred, obs[n], sup)
 
         free = [n for n in self.arm_names if self._state[n].mode == "free" and n not in decisions]
-        for n, (wps, dec) in self._gate(pred, [obs[n] for n in free], claimed).items():
+        held_mids = [obs[n].jaw_midpoint_m for n in holding if self._state[n].mode == "holding"]
+        for n, (wps, dec) in self._gate(pred, [obs[n] for n in free], claimed, held_mids).items():
             waypoints[n], decisions[n] = wps, dec
             self._state[n].mode = dec.mode_after
 
@@ -383,35 +384,48 @@ class ContactFlowController:
         return wps, ArmDecision(arm=arm.name, action="idle", mode_after="free", jaw_closed_observed=bool(arm.jaw_closed))
 
     def _gate(
-        self, pred: ContactFlowPrediction, arms: list[ArmObservation], claimed: np.ndarray
+        self, pred: ContactFlowPrediction, arms: list[ArmObservation], claimed: np.ndarray,
+        held_mids: list[np.ndarray] | None = None,
     ) -> dict[str, tuple[list[Waypoint], ArmDecision]]:
-        """Sec. III-D gating for the FREE ``arms`` over the unclaimed valid queries."""
+        """Sec. III-D gating for the FREE ``arms`` over the unclaimed valid queries.
+
+        The onset is the first horizon step with a *new* cluster: a cluster that holds a claimed query (a holding
+        arm's support) or lies within ``support_radius_m`` of a holding arm's jaw midpoint is that grasp's contact
+        spreading as it rises, not a new engagement, and is skipped.
+        """
         cfg = self.cfg
         out = {a.name: self._idle(pred, a) for a in arms}
         if not arms:
             return out
         eligible = pred.valid & ~claimed
-        j = first_onset_step(pred.contact, eligible, cfg.tau_on)
-        clusters: list[np.ndarray] = []
-        while j is not None:
+        mids = np.zeros((0, 3)) if not held_mids else np.stack([np.asarray(m, dtype=np.float64) for m in held_mids])
+        for j in range(pred.horizon):
+            above = pred.valid & (pred.contact[:, j] > cfg.tau_on)
+            if not np.any(above & eligible):
+                continue
             q_on = pred.queries_m + pred.flow_m[:, j]
             c_on = pred.contact[:, j]
-            cand = np.flatnonzero(eligible & (c_on > cfg.tau_on))
-            clusters = clusters_of(cand, q_on, cfg.cluster_radius_m, cfg.min_cluster_size)
-            if clusters:
-                break
-            # Only clusters smaller than min_cluster_size at this step: the onset is the next step that has one.
-            later = first_onset_step(pred.contact[:, j + 1 :], eligible, cfg.tau_on)
-            j = None if later is None else j + 1 + later
-        if j is None:
+            clusters = []
+            for cl in clusters_of(np.flatnonzero(above), q_on, cfg.cluster_radius_m, cfg.min_cluster_size):
+                if claimed[cl].any():
+                    continue
+                if mids.size and float(np.min(np.linalg.norm(q_on[cl][:, None] - mids[None], axis=-1))) <= cfg.support_radius_m:
+                    continue
+                clusters.append(cl)
+            if not clusters:
+                continue
+            g_idx = [grasp_point(cl, c_on, q_on) for cl in clusters]
+            # Proximity to each arm's port when every arm gives one (where an arm can reach from does not change
+            # with where it was parked), else to its jaw midpoint.
+            anchors = ([a.remote_center_obj_m for a in arms] if all(a.remote_center_obj_m is not None for a in arms)
+                       else [a.jaw_midpoint_m for a in arms])
+            assignment = assign_clusters_to_arms(
+                q_on[g_idx], np.stack([np.asarray(x, dtype=np.float64) for x in anchors]), np.array([c_on[g] for g in g_idx])
+            )
+            for ci, ai in assignment.items():
+                arm = arms[ai]
+                out[arm.name] = self._approach(pred, arm, clusters[ci], g_idx[ci], q_on[g_idx[ci]], j)
             return out
-        g_idx = [grasp_point(cl, c_on) for cl in clusters]
-        assignment = assign_clusters_to_arms(
-            q_on[g_idx], np.stack([a.jaw_midpoint_m for a in arms]), np.array([c_on[g] for g in g_idx])
-        )
-        for ci, ai in assignment.items():
-            arm = arms[ai]
-            out[arm.name] = self._approach(pred, arm, clusters[ci], g_idx[ci], q_on[g_idx[ci]], j)
         return out
 
     def _approach(

@@ -97,12 +97,20 @@ def assign_clusters_to_arms(
     return {int(idx[r]): int(c) for r, c in zip(rows, cols)}
 
 
-def grasp_point(indices: np.ndarray, contact: np.ndarray) -> int:
-    """``q^max``: the query of highest contact among ``indices`` (ties: the first in ``indices``).
+def grasp_point(indices: np.ndarray, contact: np.ndarray, points: np.ndarray | None = None, *,
+                tie_tol: float = 1e-3) -> int:
+    """``q^max``: the query of highest contact among ``indices``.
+
+    Contact often plateaus (Eq. 3's ``d_prox`` gives every query within it the same evidence), so several
+    queries share the maximum. With ``points`` given, the tie (contact within ``tie_tol`` of the maximum) is
+    broken by the query nearest the tied queries' centroid: the middle of the plateau, where the demonstrating jaw
+    was. Without ``points``: the first of the tied queries in ``indices``.
 
     Args:
         indices: (m,) query indices of one cluster, m >= 1.
         contact: (K,) contact of every query at the onset step.
+        points: (K, 3) query positions at the onset step, or None.
+        tie_tol: contact difference that counts as a tie.
 
     Returns:
         The query index (an element of ``indices``).
@@ -110,8 +118,14 @@ def grasp_point(indices: np.ndarray, contact: np.ndarray) -> int:
     idx = np.asarray(indices, dtype=np.int64).reshape(-1)
     if idx.size == 0:
         raise ValueError("grasp_point: empty cluster")
-    c = np.asarray(contact, dtype=np.float64)
-    return int(idx[int(np.argmax(c[idx]))])
+    c = np.asarray(contact, dtype=np.float64)[idx]
+    if points is None:
+        return int(idx[int(np.argmax(c))])
+    tied = idx[c >= c.max() - tie_tol]
+    if tied.size == 1:
+        return int(tied[0])
+    p = np.asarray(points, dtype=np.float64)[tied]
+    return int(tied[int(np.argmin(np.linalg.norm(p - p.mean(axis=0), axis=1)))])
 
 
 def clusters_of(candidates: np.ndarray, points: np.ndarray, radius: float, min_size: int) -> list[np.ndarray]:

@@ -37,6 +37,7 @@ class NeedleHandover(NeedlePickup):
     def build(self, world: SimWorld, rng: np.random.Generator, *, center_world_m: np.ndarray, render_seg_left) -> TaskScene:
         """The pickup scene with the target marker reused as the presentation point."""
         scene = super().build(world, rng, center_world_m=center_world_m, render_seg_left=render_seg_left)
+        _tail_toward_first_arm(world, scene.object, np.asarray(center_world_m, float))
         c = np.asarray(center_world_m, float)
         scene.extra["present_world_m"] = c + np.array([rng.uniform(-0.006, 0.006), rng.uniform(-0.006, 0.006), 0.028])
         return scene
@@ -84,3 +85,38 @@ class NeedleHandover(NeedlePickup):
         if not lo <= s <= hi:
             return Outcome(success=False, reason=f"{taker} holds the needle at s = {s:.2f}, outside [{lo}, {hi}]")
         return Outcome(success=True, reason=f"{taker} holds the needle at s = {s:.2f}")
+
+
+#: How far right of the scene centre (world +x) arm 1's whole grasp region (s up to 0.3) must lie, metres.
+GIVER_MIN_X_M = 0.005
+#: Arc parameters sampled over arm 1's grasp region (the expert picks up at s in [0.15, 0.3]).
+GIVER_REGION_S = tuple(np.linspace(0.1, 0.35, 6))
+
+
+def _tail_toward_first_arm(world: SimWorld, needle, center_world_m: np.ndarray) -> None:
+    """Turn the needle 180 degrees about the vertical through its centroid when its tail end (where arm 1 grasps)
+    lies on the second arm's side (world -x; both robots put their first arm's port at +x), then slide it along x
+    until the tail's whole grasp region is at least GIVER_MIN_X_M on the first arm's side of the scene centre.
+
+    The roles are fixed by arm order in the success rule, while a policy assigns grasps to arms by proximity
+    (paper Sec. III-D); with the tail toward the first arm, who gives and who receives is observable from the
+    object, as in the paper's setup. Nothing random is drawn, so the rest of each seed is unchanged.
+    """
+    import pybullet as p
+
+    from flowkit.sim.grasp import _quat_xyzw
+
+    cid = world.client_id
+    giver = np.stack([needle_frame_at(world, needle, float(a))[0] for a in GIVER_REGION_S])
+    receiver = np.stack([needle_frame_at(world, needle, float(a))[0] for a in np.linspace(*RECEIVE_REGION, 4)])
+    pos, orn = p.getBasePositionAndOrientation(needle.body_id, physicsClientId=cid)  # pybullet's own base frame
+    R = np.asarray(p.getMatrixFromQuaternion(orn), dtype=np.float64).reshape(3, 3)
+    pos = np.asarray(pos, dtype=np.float64)
+    if giver[:, 0].mean() < receiver[:, 0].mean():
+        c = needle_centroid(world, needle)
+        Rz = np.diag([-1.0, -1.0, 1.0])
+        R, pos = Rz @ R, Rz @ (pos - c) + c
+        giver = (giver - c) @ Rz.T + c
+    shift = max(0.0, float(center_world_m[0]) + GIVER_MIN_X_M - float(giver[:, 0].min()))
+    pos = pos + np.array([shift, 0.0, 0.0])
+    p.resetBasePositionAndOrientation(needle.body_id, pos.tolist(), _quat_xyzw(R), physicsClientId=cid)
