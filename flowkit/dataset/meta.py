@@ -51,6 +51,30 @@ def write_json_atomic(path: Path, data: dict[str, Any]) -> None:
         raise
 
 
+LEROBOT_STATS_PATH = "meta/stats.json"
+
+
+def sort_stats_json(root: str | Path) -> None:
+    """Rewrite LeRobot's ``meta/stats.json`` under ``root`` with its keys sorted (same values, same format).
+
+    LeRobot aggregates the statistics over a *set* of feature names, so the key order, and the bytes,
+    changed with Python's hash seed from run to run: two equal datasets were never byte-identical. A
+    missing file (nothing finalized yet) is left alone.
+    """
+    path = Path(root) / LEROBOT_STATS_PATH
+    if not path.is_file():
+        return
+    data = json.loads(path.read_text(encoding="utf-8"))
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            json.dump(data, fh, indent=4, ensure_ascii=False, sort_keys=True)  # LeRobot's format, sorted
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
 def read_json(path: Path) -> dict[str, Any]:
     """Read a JSON object, raising :class:`InputError` naming the file when it is missing or broken."""
     try:

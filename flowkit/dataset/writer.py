@@ -448,6 +448,9 @@ class _StagedSession:
     def commit(self) -> None:
         """Finalize LeRobot's writers, mark the staging folder complete and swap it in."""
         backend.finalize(self.dataset)
+        from flowkit.dataset.meta import sort_stats_json  # LeRobot's key order follows the hash seed
+
+        sort_stats_json(self.staging)
         self.dataset = None
         images = self.staging / "images"
         if images.is_dir():
