@@ -41,7 +41,14 @@ def register(app: typer.Typer, friendly) -> None:
         if seed is not None:
             overrides["seed"] = seed
         cfg = load_preset(config, **overrides)
-        result = run_train(cfg)
+        try:
+            with _without_trainer_resume_hint():
+                result = run_train(cfg)
+        except KeyboardInterrupt:
+            hint = resume_hint(dataset=dataset, run_dir=cfg.run_dir, config=config, device=device, steps=steps,
+                               seed=seed, rerun=rerun)
+            cli_console(stderr=True).print(f"interrupted; resume with:\n  {hint}", highlight=False, markup=False)
+            raise typer.Exit(130) from None
         if int(os.environ.get("RANK", "0")) != 0:  # under torchrun only rank 0 reports
             return
         c = cli_console()
@@ -52,6 +59,46 @@ def register(app: typer.Typer, friendly) -> None:
         if result.best is not None:
             c.print(f"best validation {result.best['metric']} {result.best['value']:.3f} at step {result.best['step']}: "
                     f"{result.run_dir / 'checkpoints' / 'best'}")
+
+
+def resume_hint(*, dataset: Path, run_dir: Path, config: str, device: str = "auto", steps: int | None = None,
+                seed: int | None = None, rerun: bool = False) -> str:
+    """The ``flowkit train`` command that continues an interrupted run: the user's own options (only ones
+    ``flowkit train`` has) plus ``--out RUN_DIR --resume``."""
+    import shlex
+
+    parts = ["flowkit", "train", str(dataset), "--out", str(run_dir)]
+    if config != "cpu_small":
+        parts += ["--config", config]
+    if device != "auto":
+        parts += ["--device", device]
+    if steps is not None:
+        parts += ["--steps", str(steps)]
+    if seed is not None:
+        parts += ["--seed", str(seed)]
+    if rerun:
+        parts.append("--rerun")
+    parts.append("--resume")
+    return " ".join(shlex.quote(p) for p in parts)
+
+
+class _TrainerHintFilter:
+    """Drops the trainer's own "interrupted; resume with: ..." log line, whose options (``--name``,
+    ``--output-dir``) ``flowkit train`` does not have; the CLI prints :func:`resume_hint` instead."""
+
+    def filter(self, record) -> bool:
+        return not str(record.msg).startswith("interrupted; resume with")
+
+
+class _without_trainer_resume_hint:
+    def __enter__(self):
+        import logging
+
+        self._logger, self._filter = logging.getLogger("flowkit.train.trainer"), _TrainerHintFilter()
+        self._logger.addFilter(self._filter)
+
+    def __exit__(self, *exc) -> None:
+        self._logger.removeFilter(self._filter)
 
 
 # (model metric, the trivial baseline it must beat, what that baseline predicts); F1 higher is better,
