@@ -32,9 +32,8 @@ def check_episode(
     ``image_hw``: (height, width) of one rectified eye, pixels. ``dataset``: the (layout, fps) the
     dataset already has (from its ``meta/flowkit/dataset.json`` or from the first episode of this run);
     None for the first episode. Returns this episode's (layout, integer fps). Checks: at least
-    ``MIN_FRAMES`` frames; at least one tool; finite cloud rows within ``count``; finite contact (Eq. 4
-    gives values in [0, 1], so NaN/inf is a broken stage, never "no contact" or "full contact"); finite
-    covered queries; the same N, H, tools, image size and fps as the dataset (fewer queries K are padded
+    ``MIN_FRAMES`` frames; at least one tool; finite cloud rows within ``count``; finite covered
+    queries (finite contact is checked by :class:`EpisodeArrays` itself); the same N, H, tools, image size and fps as the dataset (fewer queries K are padded
     by the writer, more are refused).
     """
     where = f"episode {arrays.name!r}"
@@ -59,13 +58,6 @@ def check_episode(
             f"{where}: object cloud points_obj_m[{t}, {n}] is NaN or inf ({int(bad.sum())} bad point(s) in "
             f"{int(bad.any(axis=1).sum())} frame(s)); the pointclouds stage's cache entry is corrupt: rerun "
             "flowkit extract with --from pointclouds"
-        )
-    contact = np.asarray(arrays.contact, dtype=np.float64)
-    if not np.isfinite(contact).all():
-        t, k = (int(i) for i in np.argwhere(~np.isfinite(contact))[0])
-        raise InputError(
-            f"{where}: contact[{t}, {k}] is {contact[t, k]} (contact must be a number in [0, 1], Eq. 4); "
-            "the contact stage's cache entry is corrupt: rerun flowkit extract with --from contact"
         )
     queries = np.asarray(arrays.queries_smooth_m, dtype=np.float64)
     covered = np.asarray(arrays.coverage, dtype=bool)

@@ -120,7 +120,13 @@ class EpisodeArrays:
                 f"[{count.min()}, {count.max()}]"
             )
         contact = np.asarray(self.contact, dtype=np.float64)
-        finite = contact[np.isfinite(contact)]
+        if not np.isfinite(contact).all():  # was silently written as 0 (NaN) or 1 (inf)
+            t, k = (int(i) for i in np.argwhere(~np.isfinite(contact))[0])
+            raise InputError(
+                f"{where}: contact[{t}, {k}] is {contact[t, k]}; contact must be a number in [0, 1] (Eq. 4) at "
+                f"every frame and query ({int((~np.isfinite(contact)).sum())} non-finite value(s))"
+            )
+        finite = contact
         if finite.size and (finite.min() < -_CONTACT_SLACK or finite.max() > 1 + _CONTACT_SLACK):
             raise InputError(
                 f"{where}: contact must lie in [0, 1] (Eq. 4), got range [{finite.min():.4g}, "

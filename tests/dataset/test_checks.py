@@ -71,8 +71,9 @@ def test_good_episode_gives_its_layout_and_fps() -> None:
 @pytest.mark.parametrize(("make", "message"), [
     (lambda: _sliced("one", 1), rf"'one': has 1 frame\(s\) but a dataset episode needs at least {MIN_FRAMES}"),
     (lambda: _nan_cloud("nan"), r"'nan': object cloud points_obj_m\[3, 5\] is NaN or inf .*--from pointclouds"),
-    (lambda: _contact("nanc", np.nan), r"'nanc': contact\[4, 1\] is nan .*--from contact"),
-    (lambda: _contact("infc", np.inf), r"'infc': contact\[4, 1\] is inf"),
+    # NaN/inf contact used to be written as 0/1; EpisodeArrays itself refuses it now
+    (lambda: _contact("nanc", np.nan), r"'nanc': contact\[4, 1\] is nan; contact must be a number in \[0, 1\]"),
+    (lambda: _contact("infc", np.inf), r"'infc': contact\[4, 1\] is inf; .*\(1 non-finite value\(s\)\)"),
     (lambda: _no_tools("bare"), r"'bare': has no tools, .*\"tools\" in its prompts.json"),
 ])
 def test_bad_episodes_are_refused_with_the_reason(make, message) -> None:
