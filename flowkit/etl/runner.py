@@ -425,11 +425,36 @@ def run_episode(spec, pipeline: Pipeline, opts: ExtractOptions, progress: Progre
         result.ok = True
     except FlowkitError as exc:
         result.error = str(exc) if stage_name is None or isinstance(exc, StageError) else f"stage {stage_name}: {exc}"
+    except OSError as exc:  # a full disk, a read-only cache, an unreadable recording: say which file
+        result.error = f"stage {stage_name or '-'}: {os_error_message(exc, opts.cache_dir, 'the stage cache')}"
     except Exception as exc:  # an unexpected failure: report it with its traceback, keep going
         tb = traceback.format_exc(limit=6)
         result.error = f"stage {stage_name or '-'}: unexpected {type(exc).__name__}: {exc}\n{tb}"
     result.seconds = time.perf_counter() - t0
     return result
+
+
+def os_error_message(exc: OSError, folder: Path, what: str) -> str:
+    """``exc`` as a sentence naming the file (or, when the OS gave none, ``folder``) and the fix.
+
+    ``No space left on device`` used to arrive without any file name; a read-only output as a raw
+    ``OSError`` traceback.
+    """
+    import errno
+
+    where = exc.filename if exc.filename else f"{what} {folder}"
+    reason = exc.strerror or str(exc) or type(exc).__name__
+    fix = {errno.ENOSPC: f"free disk space there, or put {what} on another disk",
+           errno.EDQUOT: f"free disk space there, or put {what} on another disk",
+           errno.EROFS: f"the file system is read-only: put {what} somewhere writable",
+           errno.EACCES: "check its permissions (or choose a folder you can write)",
+           errno.EPERM: "check its permissions (or choose a folder you can write)"}.get(
+               exc.errno, "check the path, its permissions and the free disk space")
+    if what == "the stage cache":
+        fix += " (--cache FOLDER)"
+    elif what == "the dataset":
+        fix += " (--out FOLDER)"
+    return f"cannot write or read {where}: {reason}; {fix}"
 
 
 def _write_episode_record(cache: StageCache, spec, source, calib, opts: ExtractOptions, ctx) -> None:
@@ -587,6 +612,25 @@ def extract(opts: ExtractOptions, *, progress: Any = None) -> ExtractReport:
     out = Path(opts.out)
     if out.exists() and out.resolve() == cache_dir.resolve():
         raise ConfigError("--cache must differ from --out: the dataset and the stage cache live apart")
+    try:
+        return _extract(opts, pipeline, specs, skipped, cache_dir, out, progress)
+    except OSError as exc:  # the stage cache or the dataset folder cannot be written (read-only, full)
+        where, what = (out, "the dataset") if _in_dataset(exc.filename, out, cache_dir) else (cache_dir, "the stage cache")
+        raise InputError(os_error_message(exc, where, what)) from exc
+
+
+def _in_dataset(filename: Any, out: Path, cache_dir: Path) -> bool:
+    """True when ``filename`` is in the dataset folder ``out`` or its ``.staging``/``.previous`` siblings."""
+    if not filename:
+        return False
+    f, o, c = Path(os.path.abspath(filename)), Path(out).absolute(), Path(cache_dir).absolute()
+    if f == c or c in f.parents:
+        return False
+    return any(p.parent == o.parent and p.name.startswith(o.name) for p in (f, *f.parents))
+
+
+def _extract(opts: ExtractOptions, pipeline: Pipeline, specs, skipped, cache_dir: Path, out: Path,
+             progress: Any) -> ExtractReport:
     results: list[EpisodeResult] = []
     with RunLock(cache_dir / ".lock", f"stage cache {cache_dir}"):
         (cache_dir / "episodes").mkdir(parents=True, exist_ok=True)
@@ -622,12 +666,17 @@ def extract(opts: ExtractOptions, *, progress: Any = None) -> ExtractReport:
 
             report.rerun_path = log_extraction(report, save=opts.rerun_save, spawn=opts.rerun_spawn)
         t_tail = time.perf_counter()
-        if writer is not None:
-            report.dataset = writer.finish()
-        elif write:
-            from flowkit.dataset.from_cache import write_dataset_from_cache
+        try:
+            if writer is not None:
+                report.dataset = writer.finish()
+            elif write:
+                from flowkit.dataset.from_cache import write_dataset_from_cache
 
-            report.dataset = write_dataset_from_cache(report, pipeline, opts, specs)
+                report.dataset = write_dataset_from_cache(report, pipeline, opts, specs)
+        except OSError as exc:  # read-only or full --out: name it (the episodes stay cached)
+            if exc.filename and not _in_dataset(exc.filename, out, cache_dir):
+                raise
+            raise InputError(os_error_message(exc, out, "the dataset")) from exc
         report.dataset_tail_s = time.perf_counter() - t_tail if write else 0.0
     return report
 

@@ -73,3 +73,66 @@ def test_broken_and_empty_episode_folders_are_reported_and_the_rest_run(episodes
     assert not status["ep_c"][0] and "left/ and right/ hold no" in status["ep_c"][1]
     assert not status["ep_d"][0] and "empty episode folder" in status["ep_d"][1]
     assert not report.ok and [e.episode for e in report.failed] == ["ep_c", "ep_d"]
+
+
+def test_os_errors_name_the_file_and_the_fix(tmp_path: Path) -> None:
+    import errno
+
+    from flowkit.etl.runner import os_error_message
+
+    full = OSError(errno.ENOSPC, "No space left on device")  # np.save into a full disk gives no file name
+    msg = os_error_message(full, tmp_path / "ds.flowkit-cache", "the stage cache")
+    assert msg == (f"cannot write or read the stage cache {tmp_path / 'ds.flowkit-cache'}: No space left on device; "
+                   "free disk space there, or put the stage cache on another disk (--cache FOLDER)")
+    ro = OSError(errno.EROFS, "Read-only file system", str(tmp_path / "ds" / "meta" / "info.json"))
+    assert os_error_message(ro, tmp_path / "ds", "the dataset") == (
+        f"cannot write or read {tmp_path / 'ds' / 'meta' / 'info.json'}: Read-only file system; the file system is "
+        "read-only: put the dataset somewhere writable (--out FOLDER)")
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root writes into read-only folders")
+def test_read_only_cache_is_an_input_error(episodes: Path, tmp_path: Path) -> None:
+    from flowkit.errors import InputError
+    from flowkit.etl.runner import ExtractOptions, extract
+
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    locked.chmod(0o500)
+    try:
+        with pytest.raises(InputError, match=r"cannot write or read .*locked.*Permission denied; check its permissions"):
+            extract(ExtractOptions(pipeline="stereo", input=episodes, out=locked / "ds", workers=1, until="rectify"))
+    finally:
+        locked.chmod(0o700)
+
+
+def test_a_full_disk_in_a_stage_names_the_cache(episodes: Path, tmp_path: Path, monkeypatch) -> None:
+    """A stage whose cache write hits ENOSPC fails that episode with the cache folder named, no traceback."""
+    import errno
+
+    from flowkit.etl import cache
+    from flowkit.etl.runner import ExtractOptions, extract
+
+    def full(self, name, array):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(cache.EntryWriter, "put", full)
+    report = extract(ExtractOptions(pipeline="stereo", input=episodes, out=tmp_path / "ds", workers=1, threads=1))
+    errors = [e.error for e in report.episodes]
+    assert not report.ok and all(e is not None and "No space left on device; free disk space there" in e
+                                 and str(tmp_path / "ds.flowkit-cache") in e and "Traceback" not in e for e in errors), errors
+
+
+def test_read_only_file_system_is_an_input_error_naming_the_file(episodes: Path, tmp_path: Path, monkeypatch) -> None:
+    """The same as the test above where the tests run as root (which writes through chmod)."""
+    import errno
+
+    from flowkit.errors import InputError
+    from flowkit.etl import runner
+
+    def read_only(self):
+        raise OSError(errno.EROFS, "Read-only file system", str(self.path))
+
+    monkeypatch.setattr(runner.RunLock, "__enter__", read_only)
+    with pytest.raises(InputError, match=r"ds.flowkit-cache/.lock: Read-only file system; the file system is read-only: "
+                                         r"put the stage cache somewhere writable \(--cache FOLDER\)"):
+        runner.extract(runner.ExtractOptions(pipeline="stereo", input=episodes, out=tmp_path / "ds", until="rectify"))
