@@ -75,6 +75,31 @@ def sort_stats_json(root: str | Path) -> None:
         raise
 
 
+LEROBOT_JSON_FILES = ("meta/info.json", LEROBOT_STATS_PATH)
+
+
+def check_lerobot_meta(root: str | Path) -> None:
+    """Raise :class:`InputError` naming the file when LeRobot's JSON metadata under ``root`` is corrupt.
+
+    LeRobot parses ``meta/info.json`` and ``meta/stats.json`` with a bare ``json.load``: a truncated file
+    (a kill while someone else rewrote it, a full disk) surfaced as a ``JSONDecodeError`` traceback that
+    named no file. Call before handing ``root`` to LeRobot; missing files are left to the caller.
+    """
+    for rel in LEROBOT_JSON_FILES:
+        path = Path(root) / rel
+        if not path.is_file():
+            continue
+        try:
+            json.loads(path.read_text(encoding="utf-8"))
+        except (ValueError, RecursionError, UnicodeDecodeError) as exc:  # JSONDecodeError is a ValueError
+            raise InputError(
+                f"{path}: corrupt JSON ({exc}); the dataset's metadata is damaged: restore the file from a copy, "
+                "or delete the dataset and rerun flowkit extract (the stage cache makes that fast)"
+            ) from None
+        except OSError as exc:
+            raise InputError(f"{path}: cannot read ({exc.strerror}); check its permissions") from None
+
+
 def read_json(path: Path) -> dict[str, Any]:
     """Read a JSON object, raising :class:`InputError` naming the file when it is missing or broken."""
     try:

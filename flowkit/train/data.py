@@ -114,10 +114,13 @@ def open_lerobot(root: str | Path, repo_id: str = ""):
     """
     from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
 
+    from flowkit.dataset.meta import check_lerobot_meta
+
     root = Path(root)
     info = root / "meta" / "info.json"
     if not info.is_file():
         raise InputError(f"{root}: not a LeRobot dataset ({info} missing); pass the dataset root folder")
+    check_lerobot_meta(root)
     repo_id = repo_id or root.name
     meta = LeRobotDatasetMetadata(repo_id, root=root)
     missing = [k for k in REQUIRED_FEATURES if k not in meta.features]

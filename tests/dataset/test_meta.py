@@ -41,3 +41,24 @@ def test_sort_stats_json_keeps_values_and_skips_a_missing_file(tmp_path: Path) -
     sort_stats_json(tmp_path)
     assert path.read_text() == '{\n    "a": {\n        "mean": [\n            NaN\n        ]\n    },\n    "b": {\n' \
         '        "max": [\n            1.5\n        ],\n        "min": [\n            0.25\n        ]\n    }\n}'
+
+
+def test_corrupt_lerobot_json_is_an_input_error_naming_the_file(plain_dataset: Path, tmp_path: Path) -> None:
+    """A truncated meta/info.json used to reach LeRobot's json.load: a JSONDecodeError naming no file."""
+    import shutil
+
+    import pytest
+
+    from flowkit.dataset.meta import check_lerobot_meta
+    from flowkit.errors import InputError
+    from flowkit.train.data import load_frame_table
+
+    root = tmp_path / "ds"
+    shutil.copytree(plain_dataset, root)
+    check_lerobot_meta(root)  # intact: fine
+    info = root / "meta" / "info.json"
+    info.write_text(info.read_text()[:40])
+    with pytest.raises(InputError, match=rf"{info}: corrupt JSON .*restore the file from a copy"):
+        check_lerobot_meta(root)
+    with pytest.raises(InputError, match=rf"{info}: corrupt JSON"):
+        load_frame_table(root)  # flowkit train's reader checks first
