@@ -136,3 +136,47 @@ def test_read_only_file_system_is_an_input_error_naming_the_file(episodes: Path,
     with pytest.raises(InputError, match=r"ds.flowkit-cache/.lock: Read-only file system; the file system is read-only: "
                                          r"put the stage cache somewhere writable \(--cache FOLDER\)"):
         runner.extract(runner.ExtractOptions(pipeline="stereo", input=episodes, out=tmp_path / "ds", until="rectify"))
+
+
+def _children(pid: int) -> list[int]:
+    """Live processes whose parent is ``pid`` (from /proc)."""
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid and fields[0] not in ("Z", "X"):
+            out.append(int(stat.parent.name))
+    return out
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs /proc")
+def test_kill_9_of_flowkit_extract_leaves_no_worker(tmp_path: Path) -> None:
+    """The reported case: `kill -9` of `flowkit extract --workers 2` left 2-4 workers computing for minutes."""
+    from flowkit.testing.synthetic import SyntheticStereoSpec, write_frame_dir_episode
+
+    spec = SyntheticStereoSpec(width=320, height=240, num_frames=60, fx_px=250.0)
+    for i in range(3):
+        write_frame_dir_episode(tmp_path / "in" / f"ep{i}", SyntheticStereoSpec(**{**spec.__dict__, "seed": i}))
+    env = {**os.environ, "PYTHONPATH": str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    cmd = [sys.executable, "-c", "from flowkit.cli.main import app; app()", "extract", str(tmp_path / "in"),
+           "--out", str(tmp_path / "ds"), "--pipeline", "stereo", "--workers", "2", "--threads", "1"]
+    parent = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    workers: list[int] = []
+    try:
+        # the manager and two workers, all computing (a worker writes its first cache entry once it runs)
+        assert _wait_for(lambda: len(_children(parent.pid)) >= 3 and any((tmp_path / "ds.flowkit-cache" / "episodes").glob(
+            "*/rectify*")), 60), "the extraction never started its workers"
+        workers = _children(parent.pid)
+        parent.send_signal(signal.SIGKILL)
+        parent.wait(10)
+        assert _wait_for(lambda: not any(_alive(pid) for pid in workers), 5.0), (
+            f"still running 5 s after kill -9 of flowkit extract: {[pid for pid in workers if _alive(pid)]}")
+    finally:
+        parent.kill()
+        for pid in workers:
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
