@@ -205,9 +205,13 @@ def _read_meta(source) -> dict[str, Any]:
     p = d / "meta.json"
     if p.exists():
         try:
-            return json.loads(p.read_text())
-        except json.JSONDecodeError as exc:
-            raise InputError(f"{p}: not valid JSON ({exc}); fix or remove it") from exc
+            meta = json.loads(p.read_text(encoding="utf-8"))
+        except (ValueError, UnicodeDecodeError, RecursionError) as exc:  # JSONDecodeError is a ValueError
+            raise InputError(f"{p}: not valid JSON ({type(exc).__name__}: {str(exc)[:120]}); fix or remove it") from None
+        if not isinstance(meta, dict):
+            raise InputError(f"{p}: expected a JSON object such as {{\"task\": \"...\"}}, got {type(meta).__name__}; "
+                             "fix or remove it")
+        return meta
     return {}
 
 

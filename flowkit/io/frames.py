@@ -19,6 +19,8 @@ from flowkit.io.paths import FPS_NAME, IMAGE_SUFFIXES, is_image, natural_sorted
 from flowkit.io.source import EpisodeSpec, StereoFrame, StereoSource, register_source
 
 DEFAULT_FPS = 30.0
+MAX_FPS = 10000.0
+"""Highest frame rate ``fps.txt`` may give (high-speed cameras reach a few thousand; more is a typo)."""
 
 
 def list_frame_images(folder: Path) -> list[Path]:
@@ -52,15 +54,18 @@ def read_rgb_image(path: Path) -> np.ndarray:
 
 def read_fps_file(path: Path) -> float:
     """The frame rate written in ``path`` (one positive number); InputError when malformed."""
-    text = path.read_text().strip()
+    try:
+        text = path.read_text(encoding="utf-8").strip()
+    except UnicodeDecodeError:
+        raise InputError(f"{path}: not a text file; write the frame rate as one number, e.g. 30") from None
     try:
         fps = float(text)
     except ValueError:
         raise InputError(
             f"{path}: expected one number (frames per second), got {text[:40]!r}; fix the file"
         ) from None
-    if not math.isfinite(fps) or fps <= 0:
-        raise InputError(f"{path}: frame rate must be a positive number, got {fps}; fix the file")
+    if not math.isfinite(fps) or fps <= 0 or fps > MAX_FPS:
+        raise InputError(f"{path}: frame rate must be a positive number up to {MAX_FPS:g}, got {fps}; fix the file")
     return fps
 
 

@@ -29,6 +29,7 @@ from .test_loaders import ros_pair, write_opencv
 
 N_STRUCTURAL = 2000
 N_TEXTUAL = 1000
+N_SIDECAR = 200
 
 _BAD_NUMBERS: tuple[Any, ...] = (
     10**400, -(10**400), float("nan"), float("inf"), 0, -1, 1e-300, 1e300, 2**63, True, "12", None, [], {},
@@ -89,7 +90,7 @@ def _mutate_tree(tree: Any, rng: random.Random) -> Any:
 def _mutate_text(text: str, rng: random.Random) -> str:
     op = rng.random()
     if op < 0.35:
-        cut = rng.randrange(len(text))
+        cut = rng.randrange(len(text) + 1)
         return text[:cut]
     if op < 0.7:
         chars = list(text)
@@ -174,5 +175,21 @@ def test_fuzzed_loader_inputs_raise_only_flowkit_errors(tmp_path: Path, seeds: d
         p.write_bytes(_mutate_text(text, rng).encode("utf-8", errors="surrogateescape"))
         loader = (lambda p: load_prompts(p, episode="fuzz")) if name == "prompts.json" else load_calibration
         _check(loader, p, seen)
+    # the sidecar files of a recording: meta.json (task string) and fps.txt (frame folders)
+    from types import SimpleNamespace
+
+    from flowkit.etl.runner import _read_meta
+    from flowkit.io.frames import read_fps_file
+
+    for i in range(N_SIDECAR):
+        d = tmp_path / f"m{i}"
+        d.mkdir()
+        if i % 2:
+            (d / "meta.json").write_bytes(_mutate_text('{"task": "pick up the needle", "operator": 3}', rng).encode(
+                "utf-8", errors="surrogateescape"))
+            _check(lambda p: _read_meta(SimpleNamespace(spec=SimpleNamespace(path=p.parent))), d / "meta.json", seen)
+        else:
+            (d / "fps.txt").write_bytes(_mutate_text("29.97\n", rng).encode("utf-8", errors="surrogateescape"))
+            _check(read_fps_file, d / "fps.txt", seen)
     # the mutations reach both outcomes: most files are refused, some (harmless changes) still load
-    assert seen["refused"] > 0.5 * (N_STRUCTURAL + N_TEXTUAL) and seen["accepted"] > 50, seen
+    assert seen["refused"] > 0.5 * (N_STRUCTURAL + N_TEXTUAL + N_SIDECAR) and seen["accepted"] > 50, seen
