@@ -156,4 +156,9 @@ def _checked_sources(results: Iterable[Any], source, out: Path, cache_dir: Path,
             r.ok = False
             r.error = f"not written to the dataset: {exc}"
             continue
+        except (OSError, KeyError, ValueError) as exc:  # a damaged cache entry or episode.json
+            r.ok = False
+            r.error = (f"not written to the dataset: cannot read its stage cache under {Path(cache_dir) / 'episodes' / r.episode} "
+                       f"({type(exc).__name__}: {exc}); rerun flowkit extract with --force for this input")
+            continue
         yield LazyEpisode(name=r.episode, loader=lambda arrays=arrays: arrays)

@@ -88,12 +88,16 @@ def test_nan_outside_count_and_uncovered_queries_are_fine() -> None:
     check_episode(_with(e, points_obj_m=pts), image_hw=HW, include_actions=False)
 
 
+def _damaged():
+    raise OSError(5, "Input/output error", "cache/episodes/g_damaged_cache/pointclouds/points_obj_m.npy")
+
+
 def test_one_bad_episode_of_each_kind_beside_good_ones_is_skipped(tmp_path: Path, monkeypatch) -> None:
     """The dataset write refuses the bad ones before LeRobot, marks their results failed, writes the rest."""
     episodes = {"a_good": lambda: make_episode("a_good", seed=0), "b_one_frame": lambda: _sliced("b_one_frame", 1),
                 "c_nan_cloud": lambda: _nan_cloud("c_nan_cloud"), "d_no_tools": lambda: _no_tools("d_no_tools"),
                 "e_inf_contact": lambda: _contact("e_inf_contact", np.inf),
-                "f_good": lambda: make_episode("f_good", seed=1)}
+                "f_good": lambda: make_episode("f_good", seed=1), "g_damaged_cache": _damaged}
     cache = tmp_path / "cache"
     for name in episodes:
         (cache / "episodes" / name).mkdir(parents=True)
@@ -109,6 +113,6 @@ def test_one_bad_episode_of_each_kind_beside_good_ones_is_skipped(tmp_path: Path
     status = {r.episode: (r.ok, r.error) for r in results}
     assert status["a_good"] == (True, None) and status["f_good"] == (True, None)
     for name, words in (("b_one_frame", "1 frame(s)"), ("c_nan_cloud", "NaN or inf"), ("d_no_tools", "no tools"),
-                        ("e_inf_contact", "is inf")):
+                        ("e_inf_contact", "is inf"), ("g_damaged_cache", "cannot read its stage cache")):
         ok, error = status[name]
         assert not ok and error.startswith("not written to the dataset: ") and words in error, (name, error)
