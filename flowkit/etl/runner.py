@@ -430,7 +430,10 @@ def run_episode(spec, pipeline: Pipeline, opts: ExtractOptions, progress: Progre
     except FlowkitError as exc:
         result.error = str(exc) if stage_name is None or isinstance(exc, StageError) else f"stage {stage_name}: {exc}"
     except OSError as exc:  # a full disk, a read-only cache, an unreadable recording: say which file
-        result.error = f"stage {stage_name or '-'}: {os_error_message(exc, opts.cache_dir, 'the stage cache')}"
+        cache = Path(opts.cache_dir).absolute()
+        in_cache = not exc.filename or cache in Path(os.path.abspath(exc.filename)).parents
+        what = "the stage cache" if in_cache else "the recording"
+        result.error = f"stage {stage_name or '-'}: {os_error_message(exc, opts.cache_dir, what)}"
     except Exception as exc:  # an unexpected failure: report it with its traceback, keep going
         tb = traceback.format_exc(limit=6)
         result.error = f"stage {stage_name or '-'}: unexpected {type(exc).__name__}: {exc}\n{tb}"
@@ -558,7 +561,7 @@ def die_with_parent(parent_pid: int) -> None:
         libc = ctypes.CDLL(None, use_errno=True)
         PR_SET_PDEATHSIG = 1
         libc.prctl(PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
-    except (OSError, AttributeError):  # not Linux: the watchdog alone
+    except (OSError, AttributeError, TypeError):  # not Linux: the watchdog alone
         pass
     if os.getppid() != parent_pid:  # died between the first check and prctl
         os._exit(1)

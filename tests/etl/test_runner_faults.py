@@ -88,6 +88,10 @@ def test_os_errors_name_the_file_and_the_fix(tmp_path: Path) -> None:
     assert os_error_message(ro, tmp_path / "ds", "the dataset") == (
         f"cannot write or read {tmp_path / 'ds' / 'meta' / 'info.json'}: Read-only file system; the file system is "
         "read-only: put the dataset somewhere writable (--out FOLDER)")
+    gone = OSError(errno.EIO, "Input/output error", str(tmp_path / "ep" / "left.mp4"))
+    assert os_error_message(gone, tmp_path / "cache", "the recording") == (
+        f"cannot write or read {tmp_path / 'ep' / 'left.mp4'}: Input/output error; check the path, its permissions "
+        "and the free disk space")
 
 
 @pytest.mark.skipif(os.geteuid() == 0, reason="root writes into read-only folders")
@@ -180,3 +184,4 @@ def test_kill_9_of_flowkit_extract_leaves_no_worker(tmp_path: Path) -> None:
                 os.kill(pid, signal.SIGKILL)
             except ProcessLookupError:
                 pass
+
