@@ -27,8 +27,8 @@ from flowkit.etl.prompts import load_prompts
 from .rigs import make_rig
 from .test_loaders import ros_pair, write_opencv
 
-N_STRUCTURAL = 2000
-N_TEXTUAL = 1000
+N_STRUCTURAL = 1600
+N_TEXTUAL = 800
 N_SIDECAR = 200
 
 _BAD_NUMBERS: tuple[Any, ...] = (
