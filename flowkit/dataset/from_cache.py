@@ -129,7 +129,7 @@ def _checked_sources(results: Iterable[Any], source, out: Path, cache_dir: Path,
     before the writer gets it; a refused episode's result is marked failed with the reason and skipped,
     so the other episodes are still written. Episodes already in the dataset pass unloaded (the writer
     skips them)."""
-    from flowkit.dataset.meta import dataset_meta_path, read_layout, read_dataset_meta
+    from flowkit.dataset.meta import dataset_meta_path, read_dataset_meta, read_layout
     from flowkit.dataset.writer import written_sources
 
     known: set[str] = set()

@@ -16,7 +16,6 @@ import random
 from pathlib import Path
 from typing import Any
 
-import cv2
 import pytest
 import yaml
 
@@ -160,7 +159,7 @@ def test_fuzzed_loader_inputs_raise_only_flowkit_errors(tmp_path: Path, seeds: d
             lp.write_text(yaml.safe_dump(_mutate_tree(seeds["ros_left"], rng), sort_keys=False))
             rp.write_text(yaml.safe_dump(seeds["ros_right"] if rng.random() < 0.5 else
                                          _mutate_tree(seeds["ros_right"], rng), sort_keys=False))
-            _check(lambda p: load_ros_camera_info_pair(p, rp), lp, seen)
+            _check(lambda p, rp=rp: load_ros_camera_info_pair(p, rp), lp, seen)
         else:
             p = d / "prompts.json"
             p.write_text(json.dumps(_mutate_tree(seeds["prompts"], rng)))

@@ -405,8 +405,8 @@ def test_unknown_ros_keys_name_the_nearest(tmp_path: Path, rig: StereoCalibratio
     ("big.json", '{"format": "flowkit.stereo_calibration", "version": 1, "image_size": [1' + "0" * 5000 + ", 2]}",
      "<file>"),
     ("big_plain.yaml", "K1: [[1" + "0" * 5000 + ", 0, 1], [0, 1, 1], [0, 0, 1]]\n", "<file>"),
-    ("empty.xml", '<?xml version="1.0"?>\n<opencv_storage>\n<K1 type_id="opencv-matrix"><rows>0</rows><cols>0</cols>'
-     "<dt>d</dt><data></data></K1>\n</opencv_storage>\n", None),
+    ("empty.xml", ('<?xml version="1.0"?>\n<opencv_storage>\n<K1 type_id="opencv-matrix"><rows>0</rows><cols>0</cols>'
+                   "<dt>d</dt><data></data></K1>\n</opencv_storage>\n"), None),
 ])
 def test_out_of_range_values_and_empty_matrices_are_calibration_errors(tmp_path: Path, name: str, text: str,
                                                                       field: str | None) -> None:
