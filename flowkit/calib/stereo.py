@@ -109,9 +109,10 @@ def _as_distortion(value: Any, *, source: str, field_name: str) -> np.ndarray:
 
 def _check_rotation(R: np.ndarray, *, source: str, field_name: str, fix: str) -> None:
     """Raise unless ``R`` is orthonormal with determinant +1 (to ``ROTATION_TOL``)."""
-    orth_err = float(np.max(np.abs(R.T @ R - np.eye(3))))
-    det = float(np.linalg.det(R))
-    if orth_err > ROTATION_TOL or abs(det - 1.0) > ROTATION_TOL:
+    with np.errstate(over="ignore", invalid="ignore"):  # 1e300 entries: refused below, not warned about
+        orth_err = float(np.max(np.abs(R.T @ R - np.eye(3))))
+        det = float(np.linalg.det(R))
+    if not (orth_err <= ROTATION_TOL and abs(det - 1.0) <= ROTATION_TOL):  # NaN (inf - inf) is refused too
         problem = f"{field_name} is not a rotation matrix (max |R^T R - I| = {orth_err:.2e}, det = {det:.6f}"
         problem += ", a reflection)" if det < 0 else ")"
         raise calibration_error(source, field_name, problem, fix)

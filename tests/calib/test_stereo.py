@@ -199,3 +199,12 @@ def test_unknown_flowkit_json_keys_name_the_nearest(rig: StereoCalibration) -> N
     d["left"]["dist"] = d["left"].pop("D")
     with pytest.raises(CalibrationError, match=r"unknown key 'dist' \(valid keys: K, D\) \(c.json: left.dist\)"):
         StereoCalibration.from_dict(d, source="c.json")
+
+
+
+def test_rotation_check_refuses_nan() -> None:
+    """NaN compared False with the tolerance, so the check alone let a NaN matrix through."""
+    from flowkit.calib.stereo import _check_rotation
+
+    with pytest.raises(CalibrationError, match=r"R is not a rotation matrix .* \(calib.yaml: R\)"):
+        _check_rotation(np.full((3, 3), np.nan), source="calib.yaml", field_name="R", fix="recalibrate")
