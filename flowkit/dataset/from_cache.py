@@ -130,7 +130,7 @@ def _checked_sources(results: Iterable[Any], source, out: Path, cache_dir: Path,
     before the writer gets it; a refused episode's result is marked failed with the reason and skipped,
     so the other episodes are still written. Episodes already in the dataset pass unloaded (the writer
     skips them)."""
-    from flowkit.dataset.meta import dataset_meta_path, read_layout, read_dataset_meta
+    from flowkit.dataset.meta import dataset_meta_path, read_dataset_meta, read_layout
     from flowkit.dataset.writer import written_sources
 
     known: set[str] = set()
@@ -156,5 +156,10 @@ def _checked_sources(results: Iterable[Any], source, out: Path, cache_dir: Path,
         except FlowkitError as exc:
             r.ok = False
             r.error = f"not written to the dataset: {exc}"
+            continue
+        except (OSError, KeyError, ValueError) as exc:  # a damaged cache entry or episode.json
+            r.ok = False
+            r.error = (f"not written to the dataset: cannot read its stage cache under {Path(cache_dir) / 'episodes' / r.episode} "
+                       f"({type(exc).__name__}: {exc}); rerun flowkit extract with --force for this input")
             continue
         yield LazyEpisode(name=r.episode, loader=lambda arrays=arrays: arrays)

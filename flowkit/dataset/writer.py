@@ -570,6 +570,9 @@ class _StagedSession:
         folder complete and swap it in. A failed check raises :class:`FrameCountError` before the swap,
         so the dataset at ``root`` is untouched."""
         backend.finalize(self.dataset)
+        from flowkit.dataset.meta import sort_stats_json  # LeRobot's key order follows the hash seed
+
+        sort_stats_json(self.staging)
         self.dataset = None
         problems = self.verify()
         if problems:

@@ -71,8 +71,9 @@ def test_good_episode_gives_its_layout_and_fps() -> None:
 @pytest.mark.parametrize(("make", "message"), [
     (lambda: _sliced("one", 1), rf"'one': has 1 frame\(s\) but a dataset episode needs at least {MIN_FRAMES}"),
     (lambda: _nan_cloud("nan"), r"'nan': object cloud points_obj_m\[3, 5\] is NaN or inf .*--from pointclouds"),
-    (lambda: _contact("nanc", np.nan), r"'nanc': contact\[4, 1\] is nan .*--from contact"),
-    (lambda: _contact("infc", np.inf), r"'infc': contact\[4, 1\] is inf"),
+    # NaN/inf contact used to be written as 0/1; EpisodeArrays itself refuses it now
+    (lambda: _contact("nanc", np.nan), r"'nanc': contact\[4, 1\] is nan; contact must be a number in \[0, 1\]"),
+    (lambda: _contact("infc", np.inf), r"'infc': contact\[4, 1\] is inf; .*\(1 non-finite value\(s\)\)"),
     (lambda: _no_tools("bare"), r"'bare': has no tools, .*\"tools\" in its prompts.json"),
 ])
 def test_bad_episodes_are_refused_with_the_reason(make, message) -> None:
@@ -87,12 +88,16 @@ def test_nan_outside_count_and_uncovered_queries_are_fine() -> None:
     check_episode(_with(e, points_obj_m=pts), image_hw=HW, include_actions=False)
 
 
+def _damaged():
+    raise OSError(5, "Input/output error", "cache/episodes/g_damaged_cache/pointclouds/points_obj_m.npy")
+
+
 def test_one_bad_episode_of_each_kind_beside_good_ones_is_skipped(tmp_path: Path, monkeypatch) -> None:
     """The dataset write refuses the bad ones before LeRobot, marks their results failed, writes the rest."""
     episodes = {"a_good": lambda: make_episode("a_good", seed=0), "b_one_frame": lambda: _sliced("b_one_frame", 1),
                 "c_nan_cloud": lambda: _nan_cloud("c_nan_cloud"), "d_no_tools": lambda: _no_tools("d_no_tools"),
                 "e_inf_contact": lambda: _contact("e_inf_contact", np.inf),
-                "f_good": lambda: make_episode("f_good", seed=1)}
+                "f_good": lambda: make_episode("f_good", seed=1), "g_damaged_cache": _damaged}
     cache = tmp_path / "cache"
     for name in episodes:
         (cache / "episodes" / name).mkdir(parents=True)
@@ -108,6 +113,6 @@ def test_one_bad_episode_of_each_kind_beside_good_ones_is_skipped(tmp_path: Path
     status = {r.episode: (r.ok, r.error) for r in results}
     assert status["a_good"] == (True, None) and status["f_good"] == (True, None)
     for name, words in (("b_one_frame", "1 frame(s)"), ("c_nan_cloud", "NaN or inf"), ("d_no_tools", "no tools"),
-                        ("e_inf_contact", "is inf")):
+                        ("e_inf_contact", "is inf"), ("g_damaged_cache", "cannot read its stage cache")):
         ok, error = status[name]
         assert not ok and error.startswith("not written to the dataset: ") and words in error, (name, error)
