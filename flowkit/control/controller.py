@@ -207,6 +207,10 @@ class ArmDecision:
     """Track: some step of the chunk used the collinear / single-point fallback."""
     held_steps: int = 0
     """Track: steps whose weights were all zero (the pose was held)."""
+    engaged: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    """Approach: the queries the grasp engages (its cluster and every valid query within ``support_radius_m`` of
+    the grasp point at the onset); while holding, the arm's support never leaves them (Sec. III-D: an arm releases
+    when *that grasping cluster*'s contact falls, not when another grasp's contact reaches its neighbourhood)."""
     jaw_closed_observed: bool = False
 
 
@@ -226,6 +230,8 @@ class ControlChunk:
 @dataclass
 class _ArmState:
     mode: ArmMode = "free"
+    grasp_cluster: np.ndarray | None = None
+    """Query indices of the cluster this arm grasped (fixed at gating; its support never leaves it)."""
 
 
 class ContactFlowController:
@@ -297,6 +303,8 @@ class ContactFlowController:
         for n, (wps, dec) in self._gate(pred, [obs[n] for n in free], claimed, held_mids).items():
             waypoints[n], decisions[n] = wps, dec
             self._state[n].mode = dec.mode_after
+            if dec.action == "approach":
+                self._state[n].grasp_cluster = np.asarray(dec.engaged, dtype=np.int64)
 
         for n, wps in waypoints.items():  # invariant, not input validation
             for w in wps:
@@ -325,6 +333,11 @@ class ContactFlowController:
         nearest = np.argmin(dist, axis=1)
         for ai, a in enumerate(arms):
             cell = above[nearest == ai]
+            # Sec. III-D: the arm releases when *that grasping cluster*'s contact falls: its support stays within
+            # the queries it grasped (another grasp's contact reaching them does not hold this arm).
+            grasped = self._state[a.name].grasp_cluster
+            if grasped is not None:
+                cell = np.intersect1d(cell, grasped)
             best, best_d = None, np.inf
             for cl in clusters_of(cell, q, cfg.cluster_radius_m, 1):
                 d = float(np.min(np.linalg.norm(q[cl] - mids[ai], axis=1)))
@@ -389,9 +402,12 @@ class ContactFlowController:
     ) -> dict[str, tuple[list[Waypoint], ArmDecision]]:
         """Sec. III-D gating for the FREE ``arms`` over the unclaimed valid queries.
 
-        The onset is the first horizon step with a *new* cluster: a cluster that holds a claimed query (a holding
-        arm's support) or lies within ``support_radius_m`` of a holding arm's jaw midpoint is that grasp's contact
-        spreading as it rises, not a new engagement, and is skipped.
+        The onset is the first horizon step with a *new* cluster, clustered over the unclaimed valid
+        above-threshold queries farther than ``support_radius_m`` from every holding arm's jaw midpoint (the ones
+        nearer are that grasp's contact spreading as it rises; leaving them out before clustering also keeps them
+        from chaining a new region to the held one). A cluster whose grasp point lies within
+        ``support_radius_m + cluster_radius_m / 2`` of a held jaw (at t) is the rim of that held region and is
+        skipped too: two grasps need that much room.
         """
         cfg = self.cfg
         out = {a.name: self._idle(pred, a) for a in arms}
@@ -400,21 +416,21 @@ class ContactFlowController:
         eligible = pred.valid & ~claimed
         mids = np.zeros((0, 3)) if not held_mids else np.stack([np.asarray(m, dtype=np.float64) for m in held_mids])
         for j in range(pred.horizon):
-            above = pred.valid & (pred.contact[:, j] > cfg.tau_on)
-            if not np.any(above & eligible):
-                continue
             q_on = pred.queries_m + pred.flow_m[:, j]
             c_on = pred.contact[:, j]
-            clusters = []
-            for cl in clusters_of(np.flatnonzero(above), q_on, cfg.cluster_radius_m, cfg.min_cluster_size):
-                if claimed[cl].any():
-                    continue
-                if mids.size and float(np.min(np.linalg.norm(q_on[cl][:, None] - mids[None], axis=-1))) <= cfg.support_radius_m:
-                    continue
-                clusters.append(cl)
+            cand = eligible & (c_on > cfg.tau_on)
+            if mids.size:  # next to a held jaw: that grasp's contact spreading as it rises
+                # (distances at t: a held jaw moves with its queries, so compare where both are now)
+                cand &= np.min(np.linalg.norm(pred.queries_m[:, None] - mids[None], axis=-1), axis=1) > cfg.support_radius_m
+            clusters = clusters_of(np.flatnonzero(cand), q_on, cfg.cluster_radius_m, cfg.min_cluster_size)
+            g_idx = [grasp_point(cl, c_on, q_on) for cl in clusters]
+            if mids.size:  # the rim of a held region: its best query borders the held jaw
+                keep = [i for i, g in enumerate(g_idx)
+                        if float(np.min(np.linalg.norm(pred.queries_m[g] - mids, axis=1)))
+                        > cfg.support_radius_m + 0.5 * cfg.cluster_radius_m]
+                clusters, g_idx = [clusters[i] for i in keep], [g_idx[i] for i in keep]
             if not clusters:
                 continue
-            g_idx = [grasp_point(cl, c_on, q_on) for cl in clusters]
             # Proximity to each arm's port when every arm gives one (where an arm can reach from does not change
             # with where it was parked), else to its jaw midpoint.
             anchors = ([a.remote_center_obj_m for a in arms] if all(a.remote_center_obj_m is not None for a in arms)
@@ -458,8 +474,12 @@ class ContactFlowController:
             Waypoint(T_obj_tip=T_grasp, duration_s=cfg.descend_duration_s, jaw=None, label="descend"),
             Waypoint(T_obj_tip=T_grasp.copy(), duration_s=cfg.close_duration_s, jaw="close", label="grasp"),
         ]
+        q_on = pred.queries_m + pred.flow_m[:, j]
+        engaged = np.union1d(np.asarray(cluster, dtype=np.int64), np.flatnonzero(
+            pred.valid & (np.linalg.norm(q_on - np.asarray(point_m, dtype=np.float64), axis=1) <= cfg.support_radius_m)))
         dec = ArmDecision(
             arm=arm.name, action="approach", mode_after="holding", support=np.asarray(cluster, dtype=np.int64),
+            engaged=engaged,
             grasp_index=int(g), grasp_point_m=np.asarray(point_m, dtype=np.float64).copy(), onset_step=int(j),
             jaw_closed_observed=bool(arm.jaw_closed),
         )

@@ -9,7 +9,8 @@ queries Q_t, in exactly the representation the generator outputs: flow (K, H, 3)
 Alignment. A closed loop does not run on the demonstration's clock: its approach takes its own time, and an
 object-centric observation cannot tell how long the expert idled. The oracle keeps a demonstration clock tau:
 
-* it advances by the frames the rollout executed since the last prediction;
+* it advances by the frames the rollout executed since the last prediction (frames spent reaching a grasp do
+  not count: when the rollout has just grasped, the clock resumes at that grasp's onset);
 * it never passes the next grasp onset of the demonstration (the frame at which one more arm holds the object)
   until the rollout holds the object with as many arms: while it waits, the flow targets stay at the onset state
   (the object waits for the grasp) while the contact is read ahead, so the upcoming grasp stays visible;
@@ -86,10 +87,12 @@ class OracleContactFlow:
         self.idle_contact = idle_contact
         self._onsets = demo.onsets()
         self.tau = 0
+        self._holding = 0
 
     def reset(self) -> None:
         """Back to the demonstration's first frame."""
         self.tau = 0
+        self._holding = 0
 
     def _next_onset(self, holding: int) -> int | None:
         return self._onsets[holding] if holding < len(self._onsets) else None
@@ -105,7 +108,15 @@ class OracleContactFlow:
             self.tau = nxt
 
     def advance(self, frames: int, holding: int) -> None:
-        """Move the clock by ``frames`` executed frames, given how many arms hold the object in the rollout."""
+        """Move the clock by ``frames`` executed frames, given how many arms hold the object in the rollout.
+
+        When the rollout has just grasped (more arms hold than at the previous call), the frames it executed were
+        spent reaching the grasp while the clock waited at the onset: the clock resumes at that onset.
+        """
+        if holding > self._holding:
+            self.tau = max(self.tau, self._onsets[min(holding, len(self._onsets)) - 1]) if self._onsets else self.tau
+            frames = 0
+        self._holding = holding
         onset = self._next_onset(holding)
         cap = self.demo.num_frames - 1 if onset is None else onset
         self.tau = min(self.tau + int(frames), cap)

@@ -29,6 +29,8 @@ def test_clock_skips_idle_frames_then_waits_at_the_onset_until_the_grasp():
     flow, contact = o.predict(demo.points_world_m[20], demo.points_world_m[20], holding=0)
     assert np.allclose(flow, 0.0)  # the object waits for the grasp...
     assert contact[0, 0] == 0.9 and contact[1, 0] == 0.0  # ...while the contact ahead stays visible
+    o.advance(3, holding=1)  # the frames of the approach that ended in the grasp do not count
+    assert o.tau == 20
     o.advance(3, holding=1)
     assert o.tau == 23
     now = demo.points_world_m[23]
@@ -41,6 +43,8 @@ def test_flow_corrects_drift_and_clamps_at_the_end():
     demo = _demo()
     o = OracleContactFlow(demo, horizon=8)
     o.advance(0, 0)
+    o.advance(100, 1)  # just grasped: resumes at the onset
+    assert o.tau == 20
     o.advance(100, 1)
     assert o.tau == 39
     drifted = demo.points_world_m[39] + np.array([0.002, 0.0, 0.0])
