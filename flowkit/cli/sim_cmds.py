@@ -1,4 +1,5 @@
-"""``flowkit sim record`` and ``flowkit sim view``: the pybullet simulator's demonstrations and scenes."""
+"""``flowkit sim record``, ``flowkit sim view`` and ``flowkit sim dataset``: the pybullet simulator's
+demonstrations, scenes and true-label datasets."""
 
 from __future__ import annotations
 
@@ -54,6 +55,30 @@ def register(app: typer.Typer, friendly) -> None:
         cli_console().print(table)
         ok = sum(r.success for r in results)
         cli_console().print(f"{ok}/{len(results)} successful demonstrations in {out} (failures are kept with their outcome)")
+
+    @sim.command("dataset")
+    @friendly
+    def dataset_cmd(
+        videos: Path = typer.Argument(..., help="Output folder of flowkit sim record (one sub-folder per episode)."),
+        out: Path = typer.Option(..., "--out", "-o", help="LeRobot dataset folder to write (resumes when it exists)."),
+        num_queries: int = typer.Option(64, help="K, queries per episode (the extraction default)."),
+        num_points: int = typer.Option(1024, help="N, object cloud points per frame."),
+        horizon: int = typer.Option(16, help="H, future steps of the contact-flow targets."),
+        include_actions: bool = typer.Option(False, help="Also write gt/ action labels (observation.state, action)."),
+    ) -> None:
+        """Write the contact-flow dataset of recordings from their ground truth (gt/), beside an extracted one."""
+        from flowkit.cli.console import cli_console
+
+        from flowkit.dataset.config import DatasetWriterConfig
+        from flowkit.sim.truth_dataset import TruthDatasetConfig, write_truth_dataset
+
+        cfg = TruthDatasetConfig(num_queries=num_queries, num_points=num_points, horizon=horizon,
+                                 writer=DatasetWriterConfig(include_actions=include_actions))
+        result = write_truth_dataset(videos, out, cfg)
+        cli_console().print(
+            f"true-label dataset {result.root}: {len(result.written)} episode(s) written, {len(result.skipped)} "
+            f"already there, {result.num_episodes} in all (check it with: flowkit validate {result.root})"
+        )
 
     @sim.command("view")
     @friendly
