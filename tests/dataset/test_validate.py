@@ -93,3 +93,21 @@ def test_broken_video_is_reported(plain_copy):
     video.write_bytes(video.read_bytes()[:200])
     report = validate(plain_copy)
     assert any(i.episode is not None and "decode" in i.message for i in report.issues), report.render()
+
+
+def test_contact_and_displacement_are_checked_against_their_own_masks(plain_copy):
+    # Frame 6 of episode 0 (rec_a): query 0 is not covered at t+1 = 7, so its displacement target is
+    # invalid but its contact target is kept (Eq. 4 holds it while hidden).
+    from flowkit.dataset.writer import episode_frame_arrays
+    from tests.dataset.synthetic import make_episode
+
+    arr = episode_frame_arrays(make_episode("rec_a", seed=0))
+    assert arr[keys.CONTACT_FLOW_VALID][6, 0, 0] == 0 and arr[keys.CONTACT_VALID][6, 0, 0] == 1
+    cf = arr[keys.CONTACT_FLOW][6].copy()
+    cf[0, 0, 3] = 0.5  # a contact where only the contact is valid: fine
+    _set_cell(plain_copy, keys.CONTACT_FLOW, 6, cf.tolist())
+    assert validate(plain_copy, decode_videos=False).ok
+    cf[0, 0, 1] = 0.001  # a displacement where the displacement is invalid: reported, naming its channel
+    _set_cell(plain_copy, keys.CONTACT_FLOW, 6, cf.tolist())
+    [issue] = validate(plain_copy, decode_videos=False).issues
+    assert issue.feature == keys.CONTACT_FLOW and "in channel 1 where contact_flow_valid is 0" in issue.message
