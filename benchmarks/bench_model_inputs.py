@@ -4,8 +4,8 @@ The dataset is :mod:`flowkit.train.synthetic`'s rigid object (grasped, then tran
 in a random direction per episode, so the direction is only observable from P_{t-1} -> P_t), written
 through the dataset writer with what extraction gives on a needle:
 
-- sparse clouds: 30-45 real surface points per frame, freshly sampled every frame (resampling noise),
-  padded cyclically to N like the ``pointclouds`` stage;
+- sparse clouds (``--cloud``, see :func:`sparse_episode`), padded cyclically to N like the ``pointclouds``
+  stage;
 - queries within ``--hide-mm`` of the grasp point lose their track 4 frames into the grasp (the jaw hides them):
   their displacement is unknown, their contact is held by Eq. (4) and kept as a target;
 - ``--unseen`` queries per episode are not seen before frame T/3 (``query_known`` 0 there).
@@ -15,7 +15,7 @@ Each variant trains ``--steps`` steps (same seed, data, split) and is evaluated 
 visible ones, and ``ade_mm`` again with P_{t-1} replaced by P_t (the ablation: the error grows iff the
 model uses P_{t-1}).
 
-    PYTHONPATH=. python benchmarks/bench_model_inputs.py --out /tmp/bench_inputs --steps 400
+    PYTHONPATH=. python benchmarks/bench_model_inputs.py --out /tmp/bench_inputs --steps 1000 [--cloud random]
 """
 
 from __future__ import annotations
@@ -49,8 +49,25 @@ VARIANTS = {
 }
 
 
-def sparse_episode(cfg: SyntheticConfig, e: int, *, n_points: int, hide_mm: float, unseen: int) -> EpisodeArrays:
-    """One synthetic episode as the writer's arrays, with sparse clouds, hidden and late queries."""
+def _kabsch(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rigid (R, t) with b ~ a @ R.T + t (least squares)."""
+    ca, cb = a.mean(0), b.mean(0)
+    u, _, vt = np.linalg.svd((a - ca).T @ (b - cb))
+    d = np.sign(np.linalg.det(vt.T @ u.T))
+    R = vt.T @ np.diag([1.0, 1.0, d]) @ u.T
+    return R, cb - ca @ R.T
+
+
+def sparse_episode(
+    cfg: SyntheticConfig, e: int, *, n_points: int, hide_mm: float, unseen: int, cloud: str = "consistent"
+) -> EpisodeArrays:
+    """One synthetic episode as the writer's arrays, with sparse clouds, hidden and late queries.
+
+    ``cloud``: ``random``: 30-45 points drawn afresh on the whole surface every frame (independent
+    subsets: no per-point correspondence survives); ``consistent``: one fixed surface sample moved with
+    the object, its upper half (as a camera above sees it) with 10 % of the points dropped at random and
+    0.1 mm jitter per frame (what voxelised masked depth gives).
+    """
     rng = np.random.default_rng([cfg.seed, e, 7])
     frames = synthetic_episode(cfg, e)
     T, K = len(frames), cfg.num_queries
@@ -67,9 +84,16 @@ def sparse_episode(cfg: SyntheticConfig, e: int, *, n_points: int, hide_mm: floa
     contact = filtered_contact(q, vis, jaw, closed, CONTACT)
     points = np.empty((T, n_points, 3), np.float32)
     count = np.zeros(T, np.int64)
+    surface = frames[0][keys.POINTCLOUD].astype(np.float64)
+    surface = surface[surface[:, 2] >= np.median(surface[:, 2])]  # the half a camera above sees
     for t in range(T):
-        real = frames[t][keys.POINTCLOUD][: rng.integers(30, 46)]
-        points[t], count[t] = resample_exact(real.astype(np.float64), n_points)
+        if cloud == "random":
+            real = frames[t][keys.POINTCLOUD][: rng.integers(30, 46)].astype(np.float64)
+        else:
+            R, u = _kabsch(q[0], q[t])
+            keep = rng.uniform(size=len(surface)) > 0.1
+            real = surface[keep] @ R.T + u + rng.normal(scale=1e-4, size=(int(keep.sum()), 3))
+        points[t], count[t] = resample_exact(real, n_points)
     black = np.zeros((16, 16, 3), np.uint8)
     return EpisodeArrays(
         name=f"ep{e:03d}", task="synthetic pickup", fps=float(cfg.fps), horizon=cfg.horizon,
@@ -78,6 +102,26 @@ def sparse_episode(cfg: SyntheticConfig, e: int, *, n_points: int, hide_mm: floa
         visibility=vis, contact=contact.astype(np.float32), jaw_midpoint_obj_m=jaw.astype(np.float32),
         jaw_closed=closed[:, None] if closed.ndim == 1 else closed, origin_world_m=np.zeros(3),
     )
+
+
+def cue_error(table) -> dict[str, float]:
+    """|mean motion cue over real points - true object motion t-1 -> t|, mm, moving and static frames."""
+    from flowkit.model.encoder import cloud_motion
+
+    rows = np.flatnonzero(table.prev_row != np.arange(len(table)))
+    b = table.batch(rows)
+    prev = table.prev_row[rows]
+    v, ok = table.target[prev][:, :, 0, :3], table.valid[prev][:, :, 0] > 0
+    v_true = (v * ok[..., None]).sum(1) / np.maximum(ok.sum(1, keepdims=True), 1)
+    has, moving = ok.any(1), np.linalg.norm(v_true, axis=1) > 2e-4
+    out = {"true_motion_mm": float(np.linalg.norm(v_true[has & moving], axis=1).mean() * 1e3)}
+    for name, kw in (("nearest", {}), ("aligned", dict(real_prev=b.real_prev, real_now=b.real_now, align=True))):
+        cue = cloud_motion(b.cloud_prev, b.cloud_now, **kw)
+        w = b.real_prev.float()[..., None]
+        err = np.linalg.norm(((cue * w).sum(1) / w.sum(1)).numpy() - v_true, axis=1) * 1e3
+        out[f"{name}_moving_mm"] = float(err[has & moving].mean())
+        out[f"{name}_static_mm"] = float(err[has & ~moving].mean())
+    return out
 
 
 @torch.no_grad()
@@ -121,6 +165,7 @@ def main() -> None:
     ap.add_argument("--unseen", type=int, default=2)
     ap.add_argument("--variants", default=",".join(VARIANTS))
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--cloud", choices=("consistent", "random"), default="consistent")
     args = ap.parse_args()
     torch.set_num_threads(1)
     from flowkit.model.checkpoint import load_generator
@@ -130,11 +175,14 @@ def main() -> None:
     cfg = SyntheticConfig(episodes=args.episodes, frames=24, num_points=args.points, num_queries=16, horizon=4)
     ds = args.out / "ds"
     if not (ds / "meta" / "info.json").is_file():
-        eps = [sparse_episode(cfg, e, n_points=args.points, hide_mm=args.hide_mm, unseen=args.unseen)
-               for e in range(args.episodes)]
+        eps = [sparse_episode(cfg, e, n_points=args.points, hide_mm=args.hide_mm, unseen=args.unseen,
+                              cloud=args.cloud) for e in range(args.episodes)]
         write_dataset(ds, "flowkit/bench_inputs", eps, DatasetWriterConfig(parallel_encoding=False))
     table = load_frame_table(ds)
-    results = {}
+    split = split_episodes(table, 0.25, args.seed)
+    v, d = table.valid[split.val_rows], np.linalg.norm(table.target[split.val_rows][..., :3], axis=-1) * 1e3
+    results = {"motion_cue": cue_error(table), "zero_motion_ade_mm": float((d * v).sum() / v.sum())}
+    print(json.dumps(results), flush=True)
     for name in args.variants.split(","):
         model_cfg = tiny_model_config(horizon=4, motion_scale_m=0.001, **VARIANTS[name])
         tc = TrainConfig(
@@ -147,7 +195,6 @@ def main() -> None:
         t0 = time.perf_counter()
         res = train(tc)
         model = load_generator(res.checkpoint)
-        split = split_episodes(table, 0.25, args.seed)
         out = evaluate(model, table, split.val_rows, same_prev=False)
         out["ade_mm_prev_replaced_by_now"] = evaluate(model, table, split.val_rows, same_prev=True)["ade_mm"]
         out["train_s"] = time.perf_counter() - t0

@@ -73,8 +73,10 @@ def cloud_motion(
             p - NN_{P_{t-1}}(p - s).
         real_prev, real_now: (B, N) bool, the real rows of each cloud (:func:`real_mask`); only they are
             neighbours and enter the centroids. None: every row.
-        align: True: s is the shift between the centroids of the real points (so a translation larger than
-            the point spacing is matched to the right points); False: s = 0 (plain nearest neighbour).
+        align: True: s starts as the shift between the centroids of the real points (so a translation
+            larger than the point spacing is matched to the right points) and is refined twice to the
+            median offset of the matches (robust to points entering or leaving the cloud); False: s = 0
+            (plain nearest neighbour).
 
     Returns:
         (B, N, 3) forward displacements: exactly 0 for a static cloud (same real points, any order) and
@@ -88,14 +90,26 @@ def cloud_motion(
         s = s[:, None, :]
     else:
         s = torch.zeros_like(cloud_prev[:, :1])
-    src, dst, dst_real, shift = (
-        (cloud_prev, cloud_now, real_now, s) if at_prev else (cloud_now, cloud_prev, real_prev, -s)
+    src, src_real, dst, dst_real, shift = (
+        (cloud_prev, real_prev, cloud_now, real_now, s) if at_prev else (cloud_now, real_now, cloud_prev, real_prev, -s)
     )
-    dist = torch.cdist(src + shift, dst)
-    if dst_real is not None:
-        dist = dist.masked_fill(~dst_real[:, None, :], float("inf"))
-    nn_idx = dist.argmin(dim=-1, keepdim=True)  # (B, N, 1)
-    offset = gather_points(dst, nn_idx)[:, :, 0] - src
+
+    def matched_offset(shift: Tensor) -> Tensor:
+        dist = torch.cdist(src + shift, dst)
+        if dst_real is not None:
+            dist = dist.masked_fill(~dst_real[:, None, :], float("inf"))
+        nn_idx = dist.argmin(dim=-1, keepdim=True)  # (B, N, 1)
+        return gather_points(dst, nn_idx)[:, :, 0] - src
+
+    if align:
+        # The centroids move when points drop in or out (occlusion, resampling); the median of the
+        # matched offsets does not, so refine the shift with it (twice: matches settle at once).
+        for _ in range(2):
+            off = matched_offset(shift)
+            if src_real is not None:
+                off = off.masked_fill(~src_real[..., None], float("nan"))
+            shift = off.nanmedian(dim=1, keepdim=True).values
+    offset = matched_offset(shift)
     return offset if at_prev else -offset
 
 
