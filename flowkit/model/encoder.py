@@ -73,44 +73,55 @@ def cloud_motion(
             p - NN_{P_{t-1}}(p - s).
         real_prev, real_now: (B, N) bool, the real rows of each cloud (:func:`real_mask`); only they are
             neighbours and enter the centroids. None: every row.
-        align: True: s starts as the shift between the centroids of the real points (so a translation
-            larger than the point spacing is matched to the right points) and is refined twice to the
-            median offset of the matches (robust to points entering or leaving the cloud); False: s = 0
-            (plain nearest neighbour).
+        align: True: s is estimated from two starts, 0 and the shift between the centroids of the real
+            points (so a translation larger than the point spacing is matched to the right points), each
+            refined twice to the median offset of its matches, keeping per sample the one whose matches
+            fit best (robust to points entering or leaving the cloud); False: s = 0 (plain nearest
+            neighbour).
 
     Returns:
         (B, N, 3) forward displacements: exactly 0 for a static cloud (same real points, any order) and
         exactly the shift for a translated one when ``align`` (up to float rounding).
     """
-    if align:
-        s = _masked_centroid(cloud_now, real_now if real_now is not None else torch.ones_like(cloud_now[..., 0], dtype=torch.bool))
-        s = s - _masked_centroid(
-            cloud_prev, real_prev if real_prev is not None else torch.ones_like(cloud_prev[..., 0], dtype=torch.bool)
-        )
-        s = s[:, None, :]
-    else:
-        s = torch.zeros_like(cloud_prev[:, :1])
-    src, src_real, dst, dst_real, shift = (
-        (cloud_prev, real_prev, cloud_now, real_now, s) if at_prev else (cloud_now, real_now, cloud_prev, real_prev, -s)
+    src, src_real, dst, dst_real = (
+        (cloud_prev, real_prev, cloud_now, real_now) if at_prev else (cloud_now, real_now, cloud_prev, real_prev)
     )
 
-    def matched_offset(shift: Tensor) -> Tensor:
+    def match(shift: Tensor) -> tuple[Tensor, Tensor]:
+        """Matched offsets NN(p + shift) - p (B, N, 3) and the median match distance (B, 1, 1)."""
         dist = torch.cdist(src + shift, dst)
         if dst_real is not None:
             dist = dist.masked_fill(~dst_real[:, None, :], float("inf"))
-        nn_idx = dist.argmin(dim=-1, keepdim=True)  # (B, N, 1)
-        return gather_points(dst, nn_idx)[:, :, 0] - src
+        d_min, nn_idx = dist.min(dim=-1, keepdim=True)  # (B, N, 1)
+        if src_real is not None:
+            d_min = d_min.masked_fill(~src_real[..., None], float("nan"))
+        return gather_points(dst, nn_idx)[:, :, 0] - src, d_min.nanmedian(dim=1, keepdim=True).values
 
-    if align:
-        # The centroids move when points drop in or out (occlusion, resampling); the median of the
-        # matched offsets does not, so refine the shift with it (twice: matches settle at once).
+    if not align:
+        offset, _ = match(torch.zeros_like(src[:, :1]))
+        return offset if at_prev else -offset
+    ones = torch.ones_like(src[..., 0], dtype=torch.bool)
+    centroid = _masked_centroid(dst, ones if dst_real is None else dst_real) - _masked_centroid(
+        src, ones if src_real is None else src_real
+    )
+    # Two starts, no shift and the centroid shift (right for a translation beyond the point spacing, but
+    # moved when points enter or leave the cloud, and a needle's points slide along it); each refined
+    # twice to the median matched offset; per sample the start whose matches fit best (median distance).
+    best_off, best_fit = None, None
+    for shift in (torch.zeros_like(src[:, :1]), centroid[:, None, :]):
         for _ in range(2):
-            off = matched_offset(shift)
+            off, _ = match(shift)
             if src_real is not None:
                 off = off.masked_fill(~src_real[..., None], float("nan"))
             shift = off.nanmedian(dim=1, keepdim=True).values
-    offset = matched_offset(shift)
-    return offset if at_prev else -offset
+        off, fit = match(shift)
+        if best_off is None:
+            best_off, best_fit = off, fit
+        else:
+            better = fit < best_fit
+            best_off = torch.where(better, off, best_off)
+            best_fit = torch.where(better, fit, best_fit)
+    return best_off if at_prev else -best_off
 
 
 class ObservationEncoder(nn.Module):

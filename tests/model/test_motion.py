@@ -118,3 +118,22 @@ def test_aligned_cue_ignores_rows_that_are_not_real_points():
 def test_motion_cue_must_be_a_known_name():
     with pytest.raises(ConfigError, match="motion_cue"):
         ModelConfig(motion_cue="icp")
+
+
+def test_aligned_cue_is_not_moved_by_points_leaving_the_cloud():
+    # P_t lost 3 of its 13 real points (occluded): its centroid moves by ~1 mm, the object does not.
+    # Refined to the median matched offset, the cue is exactly 0 at every point still seen, and a
+    # translation across the needle gives exactly the shift there. (Along its axis by about one point
+    # spacing a sparse needle is self-similar: no nearest-neighbour cue tells that from a smaller shift.)
+    from flowkit.model.encoder import real_mask
+
+    real, n = _sparse_cloud(), 40
+    prev, c_prev = _pad(real, n, torch.arange(13))
+    now, c_now = _pad(real, n, torch.arange(3, 13))
+    assert (real[3:].mean(0) - real.mean(0)).norm() > 5e-4
+    kw = dict(real_prev=real_mask(c_prev, n), real_now=real_mask(c_now, n), align=True)
+    cue = cloud_motion(prev, now, at_prev=False, **kw)  # at the points of P_t: all still seen
+    assert torch.count_nonzero(cue) == 0
+    d = torch.tensor([0.0002, 0.0012, 0.0004])  # the needle lies along x
+    cue = cloud_motion(prev, now + d, at_prev=False, **kw)
+    assert torch.allclose(cue, d.expand(1, n, 3), atol=1e-8)
