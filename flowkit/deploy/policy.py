@@ -27,6 +27,10 @@ class Observation:
     queries_obj_m: np.ndarray  # (K, 3) Q_t
     query_valid: np.ndarray  # (K,) bool, real (not padding) and with a known position
     origin_world_m: np.ndarray  # (3,) origin of the object frame in the world
+    query_visible: np.ndarray | None = None  # (K,) bool v_t (None: all visible)
+    query_known: np.ndarray | None = None  # (K,) bool: seen at or before t (None: all known)
+    cloud_count: int | None = None  # real points of P_t (rows beyond repeat them; None: all real)
+    cloud_prev_count: int | None = None  # real points of P_{t-1}
 
 
 @dataclass
@@ -74,8 +78,11 @@ class ModelPolicy:
 
     def predict(self, obs: Observation, state: RolloutState) -> ContactFlowPrediction:
         """One generator sample; a NaN anywhere raises :class:`InputError` (the rollout records the failure)."""
-        flow, contact = self.predictor.predict(obs.cloud_prev_obj_m, obs.cloud_obj_m, obs.queries_obj_m,
-                                               steps=self.euler_steps, seed=self.seed * 100_003 + self._calls)
+        f = (lambda a: None if a is None else np.asarray(a, dtype=np.float32))
+        flow, contact = self.predictor.predict(
+            obs.cloud_prev_obj_m, obs.cloud_obj_m, obs.queries_obj_m, steps=self.euler_steps,
+            seed=self.seed * 100_003 + self._calls, count_prev=obs.cloud_prev_count, count_now=obs.cloud_count,
+            query_visible=f(obs.query_visible), query_known=f(obs.query_known))
         self._calls += 1
         if not (np.isfinite(flow).all() and np.isfinite(contact).all()):
             raise InputError("model prediction holds NaN or inf (flow or contact); the checkpoint is unusable here")

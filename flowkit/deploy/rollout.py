@@ -135,6 +135,8 @@ class _OnlinePerception:
                                        episode=f"{cfg.task}_{cfg.robot}_live")
         self.fed = 0
         self.last = None
+        self.known: np.ndarray | None = None
+        self.counts: list[int] = []
         self.frame_ms: list[float] = []
 
     def observe(self, ctx) -> Observation:
@@ -144,11 +146,17 @@ class _OnlinePerception:
             self.last = self.driver.step(ctx.rgb_left_frames[self.fed], ctx.rgb_right_frames[self.fed])
             self.frame_ms.append(1000 * (time.perf_counter() - t0))
             self.fed += 1
+            vis = np.asarray(self.last.query_visible, bool)
+            self.known = vis if self.known is None else (self.known | vis)
+            self.counts.append(int(self.last.cloud_count))
         o = self.last
         valid = np.asarray(o.query_valid, bool) & np.all(np.isfinite(o.queries_obj_m), axis=1)
         return Observation(cloud_prev_obj_m=o.cloud_prev_obj_m, cloud_obj_m=o.cloud_obj_m,
                            queries_obj_m=np.nan_to_num(o.queries_obj_m), query_valid=valid,
-                           origin_world_m=np.asarray(o.origin_world_m, float))
+                           origin_world_m=np.asarray(o.origin_world_m, float),
+                           query_visible=np.asarray(o.query_visible, bool), query_known=self.known.copy(),
+                           cloud_count=self.counts[-1], cloud_prev_count=self.counts[-2] if len(self.counts) > 1
+                           else self.counts[-1])
 
 
 def _annotate_live(ctx, cfg: DeployConfig) -> dict:

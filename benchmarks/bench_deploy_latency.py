@@ -1,0 +1,85 @@
+"""Latency of one replanning step on the CPU, perception excluded: prediction + gating + Eqs. 10-11 fit.
+
+A generator of the given preset (random weights: the latency does not depend on training) predicts K = 64 queries
+over H = 16 steps from N = 1024-point clouds with 10 Euler steps at batch 1; the controller then gates (one arm
+free, approaching) and tracks (one arm holding, replan_steps fits). All in this process, medians over --repeats.
+
+    .venv/bin/python benchmarks/bench_deploy_latency.py [--config cpu_real] [--threads 2] [--repeats 30]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+import torch
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--config", default="cpu_real", help="train preset whose model section is timed")
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--repeats", type=int, default=30)
+    ap.add_argument("--K", type=int, default=64)
+    ap.add_argument("--N", type=int, default=1024)
+    ap.add_argument("--steps", type=int, default=10)
+    a = ap.parse_args()
+    torch.set_num_threads(a.threads)
+
+    from flowkit.control.config import ControllerConfig
+    from flowkit.control.controller import ArmObservation, ContactFlowController, ContactFlowPrediction
+    from flowkit.model import ContactFlowGenerator, Normalization, Predictor
+    from flowkit.train.config import load_preset
+
+    mcfg = load_preset(a.config).model
+    torch.manual_seed(0)
+    pred = Predictor(ContactFlowGenerator(mcfg, Normalization()).eval())
+    H = mcfg.horizon
+    rng = np.random.default_rng(0)
+    cloud = (rng.normal(size=(a.N, 3)) * 0.01).astype(np.float32)
+    queries = cloud[: a.K].copy()
+    for _ in range(3):
+        pred.predict(cloud, cloud, queries, steps=a.steps, seed=0)
+    t_pred = []
+    for i in range(a.repeats):
+        t0 = time.perf_counter()
+        pred.predict(cloud, cloud + 1e-4, queries, steps=a.steps, seed=i)
+        t_pred.append(1000 * (time.perf_counter() - t0))
+
+    cfg = ControllerConfig()
+    contact = np.zeros((a.K, H), np.float32)
+    contact[:8] = 0.9
+    flow = np.zeros((a.K, H, 3), np.float32)
+    flow[:, :, 2] = 1e-3 * np.arange(1, H + 1)
+    p = ContactFlowPrediction(queries_m=queries.astype(np.float64), flow_m=flow, contact=contact,
+                              valid=np.ones(a.K, bool), cloud_m=cloud, object_kind="tissue")
+    T = np.eye(4)
+    T[:3, 3] = queries[0] + [0, 0, 0.02]
+    T[:3, :3] = np.diag([1.0, -1.0, -1.0])
+    arm = ArmObservation(name="psm1", T_obj_tip=T, jaw_closed=False, jaw_length_m=0.01,
+                         remote_center_obj_m=np.array([0.1, -0.06, 0.14]))
+    t_gate, t_track = [], []
+    for _ in range(a.repeats):
+        ctl = ContactFlowController(cfg, ("psm1",))
+        t0 = time.perf_counter()
+        chunk = ctl.step(p, [arm])  # free: gating, clustering, orientation, approach
+        t1 = time.perf_counter()
+        grasp = chunk.waypoints["psm1"][-1].T_obj_tip
+        held = ArmObservation(name="psm1", T_obj_tip=grasp, jaw_closed=True, jaw_length_m=0.01)
+        t2 = time.perf_counter()
+        ctl.step(p, [held])  # holding: support set and replan_steps weighted fits
+        t3 = time.perf_counter()
+        t_gate.append(1000 * (t1 - t0))
+        t_track.append(1000 * (t3 - t2))
+    med = lambda v: float(np.median(v))  # noqa: E731
+    print(f"preset {a.config}: width {mcfg.width}, depth {mcfg.depth}; K={a.K} N={a.N} H={H} euler={a.steps} "
+          f"batch 1, {a.threads} threads, median of {a.repeats}")
+    print(f"  predict            {med(t_pred):7.1f} ms  (p90 {np.percentile(t_pred, 90):.1f})")
+    print(f"  gate + approach    {med(t_gate):7.1f} ms")
+    print(f"  track (fits)       {med(t_track):7.1f} ms")
+    print(f"  replanning step    {med(t_pred) + max(med(t_gate), med(t_track)):7.1f} ms  (predict + the slower controller step)")
+
+
+if __name__ == "__main__":
+    main()

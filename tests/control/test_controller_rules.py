@@ -1,0 +1,112 @@
+"""The controller rules added for closed-loop bimanual execution, on hand-made cases with known answers:
+the grasp point at the middle of a contact plateau, assignment by proximity to the arms' ports, new-cluster gating
+beside a held grasp, and a support set that never leaves the grasped region."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from flowkit.control import ArmObservation, ContactFlowController, ContactFlowPrediction, ControllerConfig
+from flowkit.control.gating import grasp_point
+
+MM = 1e-3
+H = 6
+JAW = 0.01
+DOWN_R = np.column_stack([[1.0, 0, 0], [0, -1.0, 0], [0, 0, -1.0]])
+
+
+def _arm(name, tip_m, *, closed=False, port=None, T=None):
+    if T is None:
+        T = np.eye(4)
+        T[:3, :3] = DOWN_R
+        T[:3, 3] = tip_m
+    return ArmObservation(name=name, T_obj_tip=T, jaw_closed=closed, jaw_length_m=JAW,
+                          remote_center_obj_m=None if port is None else np.asarray(port, float))
+
+
+def _line(x0_mm, n, step_mm=1.0):
+    return np.array([[(x0_mm + i * step_mm) * MM, 0.0, 0.0] for i in range(n)])
+
+
+def _pred(q, contact, flow=None):
+    K = q.shape[0]
+    return ContactFlowPrediction(queries_m=q, flow_m=np.zeros((K, H, 3)) if flow is None else flow, contact=contact,
+                                 valid=np.ones(K, bool), cloud_m=q, object_kind="tissue")
+
+
+def test_grasp_point_is_the_middle_of_a_contact_plateau():
+    q = _line(0, 7)
+    c = np.array([0.2, 1.0, 1.0, 1.0, 1.0, 1.0, 0.3])  # plateau over queries 1..5 (Eq. 3's d_prox)
+    assert grasp_point(np.arange(7), c) == 1  # without positions: the first of the tie
+    assert grasp_point(np.arange(7), c, q) == 3  # with positions: the plateau's middle
+    c2 = c.copy()
+    c2[5] = 1.01
+    assert grasp_point(np.arange(7), c2, q) == 5  # a clear maximum wins over the plateau
+
+
+def test_a_cluster_goes_to_the_arm_whose_port_is_nearest_not_whose_jaw_is():
+    q = _line(-2, 5)  # one cluster around x = 0
+    c = np.zeros((5, H))
+    c[:, 1:] = 0.9
+    # psm2's jaw is parked nearer the cluster, but its port is on the far side.
+    a1 = _arm("psm1", [0.03, 0.0, 0.02], port=[0.11, -0.06, 0.14])
+    a2 = _arm("psm2", [-0.005, 0.0, 0.02], port=[-0.13, -0.06, 0.14])
+    chunk = ContactFlowController(ControllerConfig(), ("psm1", "psm2")).step(_pred(q, c), [a1, a2])
+    assert chunk.decisions["psm1"].action == "approach" and chunk.decisions["psm2"].action == "idle"
+    # Without ports, proximity falls back to the jaw midpoints.
+    a1n, a2n = (_arm(a.name, a.T_obj_tip[:3, 3]) for a in (a1, a2))
+    chunk = ContactFlowController(ControllerConfig(), ("psm1", "psm2")).step(_pred(q, c), [a1n, a2n])
+    assert chunk.decisions["psm2"].action == "approach"
+
+
+def _holding_controller(q, c_grasp):
+    """psm1 grasps the region around x = 0 (queries 0..4); returns the controller and psm1's grasp pose."""
+    ctl = ContactFlowController(ControllerConfig(), ("psm1", "psm2"))
+    a1 = _arm("psm1", [0.0, 0.0, 0.03], port=[0.11, -0.06, 0.14])
+    a2 = _arm("psm2", [-0.06, 0.0, 0.03], port=[-0.11, -0.06, 0.14])
+    chunk = ctl.step(_pred(q, c_grasp), [a1, a2])
+    assert chunk.decisions["psm1"].action == "approach"
+    return ctl, chunk.waypoints["psm1"][-1].T_obj_tip, a2
+
+
+def test_the_rim_of_a_held_grasp_is_not_a_new_cluster_but_a_second_region_is():
+    q = np.concatenate([_line(-2, 5), _line(6, 3), _line(-22, 5)])  # held 0..4, rim 5..7 (6-8 mm), far 8..12
+    c0 = np.zeros((13, H))
+    c0[:5, 1:] = 0.9
+    ctl, T1, a2 = _holding_controller(q, c0)
+    held = _arm("psm1", None, closed=True, port=[0.11, -0.06, 0.14], T=T1)
+    # The held grasp's contact spreads to its rim over the horizon: psm2 must not go for it.
+    c1 = c0.copy()
+    c1[:5, :] = 0.9  # held: its region in contact now and ahead
+    c1[5:8, 3:] = 0.8
+    chunk = ctl.step(_pred(q, c1), [held, a2])
+    assert chunk.decisions["psm1"].action == "track" and chunk.decisions["psm2"].action == "idle"
+    # A region 20 mm away rises: psm2 (whose port is on that side) approaches it while psm1 keeps holding.
+    c2 = c0.copy()
+    c2[:5, :] = 0.9
+    c2[8:13, 2:] = 0.9
+    chunk = ctl.step(_pred(q, c2), [held, a2])
+    assert chunk.decisions["psm1"].action == "track"
+    assert chunk.decisions["psm2"].action == "approach"
+    assert set(chunk.decisions["psm2"].support.tolist()) <= set(range(8, 13))
+
+
+def test_a_holding_arm_releases_when_its_own_region_fades_even_if_another_grasp_reaches_nearby():
+    q = np.concatenate([_line(-2, 5), _line(7, 2)])  # grasped 0..4 around x = 0; queries 5, 6 at 7-8 mm
+    c0 = np.zeros((7, H))
+    c0[:5, 1:] = 0.9
+    ctl, T1, a2 = _holding_controller(q, c0)
+    T_drift = T1.copy()
+    T_drift[0, 3] += 3 * MM  # the jaw sits 3 mm off its grasp point: queries 5, 6 are within 6.5 mm of it
+    held = _arm("psm1", None, closed=True, port=[0.11, -0.06, 0.14], T=T_drift)
+    c = np.zeros((7, H))
+    c[5:7] = 0.8  # another jaw's contact reaches them; psm1's own region has faded
+    chunk = ctl.step(_pred(q, c), [held, a2])
+    assert chunk.decisions["psm1"].action == "release"
+    assert [w.jaw for w in chunk.waypoints["psm1"]][0] == "open"
+    # The same contact on psm1's own region keeps it holding.
+    ctl2, T2, a2 = _holding_controller(q, c0)
+    c_own = c.copy()
+    c_own[:5] = 0.8
+    chunk = ctl2.step(_pred(q, c_own), [_arm("psm1", None, closed=True, port=[0.11, -0.06, 0.14], T=T_drift), a2])
+    assert chunk.decisions["psm1"].action == "track"
