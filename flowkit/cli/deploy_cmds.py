@@ -97,6 +97,7 @@ def register(app: typer.Typer, friendly) -> None:
         """Run a policy closed-loop in simulation and report task success (Wilson 95 % intervals)."""
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
         from rich.table import Table
+        from rich.text import Text
 
         from flowkit.cli.console import cli_console
         from flowkit.deploy.run import LOG_FILE, deploy, summarize
@@ -111,7 +112,9 @@ def register(app: typer.Typer, friendly) -> None:
             bar = prog.add_task("", total=episodes)
 
             def on_result(res, done, total):
-                mark = "[green]ok[/]" if res.success else f"[red]{res.reason}[/]"
+                from rich.markup import escape
+
+                mark = "[green]ok[/]" if res.success else f"[red]{escape(res.reason)}[/]"
                 prog.update(bar, completed=done, description=f"seed {res.seed}: {mark}")
 
             records = deploy(cfg, on_result=on_result)
@@ -120,8 +123,8 @@ def register(app: typer.Typer, friendly) -> None:
         for col in ("seed", "outcome", "reason", "detail", "frames", "replans", "predict ms", "wall s"):
             table.add_column(col)
         for r in records:
-            table.add_row(str(r["seed"]), "[green]success" if r["success"] else "[red]failure", r["reason"],
-                          str(r["detail"])[:80], str(r["num_frames"]), str(r["replans"]),
+            table.add_row(str(r["seed"]), "[green]success" if r["success"] else "[red]failure", Text(r["reason"]),
+                          Text(str(r["detail"])[:80]), str(r["num_frames"]), str(r["replans"]),
                           f"{r['latency_ms'].get('predict', float('nan')):.1f}", f"{r['wall_s']:.1f}")
         con.print(table)
         s = summarize(records)

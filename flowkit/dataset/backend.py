@@ -187,6 +187,9 @@ def open_dataset(
     (:func:`check_local_dataset`), and the load runs under :func:`local_lerobot`.
     """
     root = check_local_dataset(root)
+    from flowkit.dataset.meta import check_lerobot_meta
+
+    check_lerobot_meta(root)  # a corrupt meta/info.json or stats.json is named, not a JSONDecodeError
     cls = lerobot_dataset_class()
     kwargs = supported_kwargs("init", {"video_backend": resolve_video_backend(video_backend), **kwargs})
     with local_lerobot():

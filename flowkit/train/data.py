@@ -165,7 +165,10 @@ def open_lerobot(root: str | Path, repo_id: str = ""):
             "Re-export the dataset with flowkit's dataset writer (it writes contact_flow and its masks)"
         )
     fps = float(meta.fps)
-    return LeRobotDataset(repo_id, root=root, delta_timestamps={keys.POINTCLOUD: [-1.0 / fps, 0.0]})
+    from flowkit.dataset.backend import local_lerobot
+
+    with local_lerobot():  # offline, and the HF datasets cache in a temporary folder, not the user's home
+        return LeRobotDataset(repo_id, root=root, delta_timestamps={keys.POINTCLOUD: [-1.0 / fps, 0.0]})
 
 
 def _check_shapes(arrays: dict[str, np.ndarray], info: Path) -> None:

@@ -333,8 +333,7 @@ def train(cfg: TrainConfig) -> TrainResult:
     try:
         return _train(cfg, dist)
     except KeyboardInterrupt:
-        log.error("interrupted; resume with: flowkit train %s --name %s --output-dir %s --resume",
-                  cfg.dataset, cfg.name, cfg.output_dir)
+        log.error("interrupted; resume with: flowkit train %s --out %s --resume", cfg.dataset, cfg.run_dir)
         raise
     finally:
         cleanup(dist)
