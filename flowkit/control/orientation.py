@@ -163,7 +163,12 @@ def needle_grasp_rotation(
     """(3, 3) tip rotation for grasping a needle at ``point_m``: hinge along the local tangent, approach from
     above perpendicular to it (``up`` with its tangent component removed; the needle-plane normal only when the
     tangent is vertical), tilted toward the shaft (module docstring)."""
-    t = needle_tangent(cloud_m, point_m, radius_m=radius_m)
+    try:
+        t = needle_tangent(cloud_m, point_m, radius_m=radius_m)
+    except ValueError:
+        # A degenerate cloud around the point (a thin needle seen at low resolution): no tangent can be read, so
+        # the hinge keeps the arm's current x axis (the least wrist turn) and the approach comes from above.
+        t = _unit(np.asarray(R_current, dtype=np.float64)[:, 0])
     # Approach from above, perpendicular to the local tangent ("relative to the local needle tangent", Sec. III-D),
     # not opposite the needle's plane normal: a needle resting on its edge (the simulator's, and a needle held by
     # the other arm) has a horizontal plane normal, and approaching along it drives the wrist out of range.

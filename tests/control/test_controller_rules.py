@@ -110,3 +110,13 @@ def test_a_holding_arm_releases_when_its_own_region_fades_even_if_another_grasp_
     c_own[:5] = 0.8
     chunk = ctl2.step(_pred(q, c_own), [_arm("psm1", None, closed=True, port=[0.11, -0.06, 0.14], T=T_drift), a2])
     assert chunk.decisions["psm1"].action == "track"
+
+
+def test_a_needle_cloud_without_a_readable_tangent_keeps_the_arm_hinge():
+    from flowkit.control.orientation import needle_grasp_rotation
+
+    cloud = np.zeros((8, 3))  # every point coincides: no tangent
+    R_cur = np.column_stack([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+    R = needle_grasp_rotation(cloud, np.zeros(3), up_dir=np.array([0.0, 0.0, 1.0]), R_current=R_cur)
+    assert np.allclose(R[:, 2], [0, 0, -1]) and np.allclose(R[:, 0], [0, 1, 0])
+    assert np.allclose(R.T @ R, np.eye(3)) and np.isclose(np.linalg.det(R), 1.0)

@@ -21,6 +21,15 @@ def test_oracle_rollout_picks_up_the_needle(robot):
     assert r.replans >= 2 and r.latency_ms["control"] > 0
 
 
+def test_oracle_rollout_with_online_perception_closes_the_loop():
+    """The whole loop: rendered stereo video -> the extraction's stages frame by frame -> oracle contact flow ->
+    controller -> dVRK IK; 320x240 is the lowest resolution at which the needle stays resolvable."""
+    r = run_rollout(DeployConfig(task="needle_pickup", robot="dvrk", policy="oracle", perception="online",
+                                 resolution=(320, 240)), 900000)
+    assert r.success, r.detail
+    assert r.latency_ms["perception_per_frame"] > 0 and r.num_frames > 20
+
+
 @pytest.fixture(scope="module")
 def tiny_checkpoint(tmp_path_factory):
     from flowkit.model import ContactFlowGenerator, Normalization
