@@ -50,6 +50,11 @@ class ControllerConfig:
     Contact farther away is another jaw's (a handover's receiver), not this grasp's. A FREE arm's gating also
     ignores clusters within this distance of a holding arm's jaw (they are that grasp, spreading over the
     horizon as its contact rises)."""
+    hold_radius_m: float = 0.005
+    """A HOLDING arm keeps holding only while its support cluster has a query within this distance of its jaw
+    midpoint, metres (checked after ``support_radius_m``). The default is the extraction's d_prox, the plateau of
+    Eq. 3: a jaw that holds the object has queries at full evidence around it, while another jaw's contact reaching
+    into this one's region stays beyond it."""
     approach_standoff_m: float = 0.01
     """Pre-grasp offset of the tip backwards along the approach axis, metres."""
     approach_duration_s: float = 1.0
@@ -94,7 +99,7 @@ class ControllerConfig:
                 f"got {self.tau_off!r}"
             )
         for name in (
-            "cluster_radius_m", "support_radius_m", "approach_duration_s", "descend_duration_s",
+            "cluster_radius_m", "support_radius_m", "hold_radius_m", "approach_duration_s", "descend_duration_s",
             "close_duration_s", "release_duration_s", "retreat_duration_s", "step_duration_s",
             "tangent_radius_m",
         ):

@@ -343,7 +343,7 @@ class ContactFlowController:
                 d = float(np.min(np.linalg.norm(q[cl] - mids[ai], axis=1)))
                 if d < best_d:
                     best, best_d = cl, d
-            if best is not None and best_d <= cfg.support_radius_m:
+            if best is not None and best_d <= min(cfg.support_radius_m, cfg.hold_radius_m):
                 out[a.name] = best
         return out
 

@@ -120,3 +120,16 @@ def test_a_needle_cloud_without_a_readable_tangent_keeps_the_arm_hinge():
     R = needle_grasp_rotation(cloud, np.zeros(3), up_dir=np.array([0.0, 0.0, 1.0]), R_current=R_cur)
     assert np.allclose(R[:, 2], [0, 0, -1]) and np.allclose(R[:, 0], [0, 1, 0])
     assert np.allclose(R.T @ R, np.eye(3)) and np.isclose(np.linalg.det(R), 1.0)
+
+
+def test_contact_from_another_jaw_at_the_edge_of_the_grasped_region_does_not_hold_the_arm():
+    """Jaws 11 mm apart during a handover: the receiver's contact keeps one query of the provider's grasped
+    region at 0.5, 5.7 mm from the provider's jaw; beyond d_prox (hold_radius_m) that does not hold it."""
+    q = np.concatenate([_line(-2, 5), _line(5.7, 1)])  # grasped 0..4 around x = 0, query 5 at 5.7 mm
+    c0 = np.zeros((6, H))
+    c0[:6, 1:] = 0.9
+    ctl, T1, a2 = _holding_controller(q, c0)
+    held = _arm("psm1", None, closed=True, port=[0.11, -0.06, 0.14], T=T1)
+    c = np.zeros((6, H))
+    c[5] = 0.5
+    assert ctl.step(_pred(q, c), [held, a2]).decisions["psm1"].action == "release"

@@ -88,7 +88,7 @@ class NeedleHandover(NeedlePickup):
 
 
 #: How far right of the scene centre (world +x) arm 1's whole grasp region (s up to 0.3) must lie, metres.
-GIVER_MIN_X_M = 0.005
+GIVER_MIN_X_M = 0.010
 #: Arc parameters sampled over arm 1's grasp region (the expert picks up at s in [0.15, 0.3]).
 GIVER_REGION_S = tuple(np.linspace(0.1, 0.35, 6))
 
