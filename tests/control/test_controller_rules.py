@@ -127,7 +127,7 @@ def test_contact_from_another_jaw_at_the_edge_of_the_grasped_region_does_not_hol
     region at 0.5, 5.7 mm from the provider's jaw; beyond d_prox (hold_radius_m) that does not hold it."""
     q = np.concatenate([_line(-2, 5), _line(5.7, 1)])  # grasped 0..4 around x = 0, query 5 at 5.7 mm
     c0 = np.zeros((6, H))
-    c0[:6, 1:] = 0.9
+    c0[:5, 1:] = 0.9
     ctl, T1, a2 = _holding_controller(q, c0)
     held = _arm("psm1", None, closed=True, port=[0.11, -0.06, 0.14], T=T1)
     c = np.zeros((6, H))
