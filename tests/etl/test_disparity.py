@@ -158,3 +158,16 @@ def test_depth_from_disparity_edge_values():
     assert z.dtype == np.float32 and z[0, 5] == np.float32(1.0) / np.float32(8.0)
     assert np.isnan(z[0, 6])  # 0.005 m: nearer than min_depth_m
     assert z[0, 7] == np.float32(1.0) / np.float32(2.5)  # 0.4 m: inside the range
+
+
+def test_a_box_at_the_left_border_narrower_than_the_search_range_is_matched_not_crashed():
+    """A tiny needle box at x < num_disparities made SGBM allocate a negative size (OpenCV -4)."""
+    rng = np.random.default_rng(0)
+    left = rng.integers(0, 255, (120, 160, 3), dtype=np.uint8)
+    right = np.roll(left, -8, axis=1)
+    cfg = SGBMConfig(num_disparities=64)
+    disp, valid = compute_disparity(left, right, cfg, roi=(2, 40, 14, 60))
+    assert disp.shape == (120, 160) and not np.isfinite(disp[:, 20:]).any()
+    # An image narrower than the search range: the box is left unmatched, never an error.
+    disp, valid = compute_disparity(np.ascontiguousarray(left[:, :40]), np.ascontiguousarray(right[:, :40]), cfg, roi=(0, 0, 30, 30))
+    assert not valid.any()

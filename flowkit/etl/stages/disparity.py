@@ -170,8 +170,14 @@ def _match_box(left: np.ndarray, right: RightCrop, cfg: SGBMConfig, matcher: cv2
     pad = cfg.num_disparities + cfg.min_disparity + cfg.block_size
     cx0 = max(0, x0 - pad)
     cy0, cy1 = max(0, y0 - cfg.block_size), min(h, y1 + cfg.block_size)
-    l_crop = _grey(left[cy0:cy1, cx0:x1], cfg)
-    r_crop = _grey(right(cx0, cy0, x1, cy1), cfg)
+    # SGBM needs a crop wider than its search range and block: a box at the left border narrower than that made
+    # OpenCV allocate a negative size (needle_pickup seed 35 at 320x240); widen such a crop to the right (only
+    # the box is kept), or leave the box unmatched when the image itself is too narrow.
+    cx1 = max(x1, min(w, cx0 + cfg.num_disparities + cfg.block_size + 1))
+    if cx1 - cx0 <= cfg.num_disparities + cfg.block_size:
+        return
+    l_crop = _grey(left[cy0:cy1, cx0:cx1], cfg)
+    r_crop = _grey(right(cx0, cy0, cx1, cy1), cfg)
     raw = matcher.compute(l_crop, r_crop)  # int16, 1/16 px
     if cfg.lr_check_px is None:
         # Only the box (not the left padding, whose leftmost columns SGBM cannot match) is kept.
