@@ -63,7 +63,7 @@ import numpy as np
 
 from flowkit.control.config import ControllerConfig
 from flowkit.control.fit import weighted_rigid_fit
-from flowkit.control.gating import assign_clusters_to_arms, clusters_of, first_onset_step, grasp_point
+from flowkit.control.gating import assign_clusters_to_arms, clusters_of, grasp_point
 from flowkit.control.orientation import grasp_tip_pose, needle_grasp_rotation, tissue_grasp_rotation
 from flowkit.errors import ConfigError, InputError
 

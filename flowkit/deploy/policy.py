@@ -8,9 +8,10 @@ contact flow of the seed's scripted demonstration, :mod:`flowkit.deploy.oracle`)
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Protocol
+from typing import Protocol
 
 import numpy as np
 

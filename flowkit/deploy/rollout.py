@@ -19,6 +19,7 @@ NaN), which is recorded with its reason; nothing is raised for a failed rollout.
 
 from __future__ import annotations
 
+import itertools
 import json
 import time
 from dataclasses import asdict, dataclass, field
@@ -255,7 +256,7 @@ def _segments(chunk, arms: dict, origin: np.ndarray) -> list:
         plans[name] = (wps, [np.array(arms[name].tip_pose(), dtype=np.float64)] + world, starts)
     bounds = sorted({round(float(t), 9) for _, _, st in plans.values() for t in st})
     segs = []
-    for a, b in zip(bounds[:-1], bounds[1:]):
+    for a, b in itertools.pairwise(bounds):
         targets, jaw, label = {}, {}, ""
         for name, (wps, poses, starts) in plans.items():
             if a >= starts[-1] - 1e-9:
@@ -310,7 +311,7 @@ def run_rollout(cfg: DeployConfig, seed: int, *, keep_steps: bool = False) -> Ro
                 pred = policy.predict(obs, state)
                 t1 = time.perf_counter()
                 chunk = controller.step(pred, [_arm_observation(arms[n], obs.origin_world_m) for n in names])
-            except Exception as e:  # a failed prediction or decision ends this rollout only
+            except Exception as e:  # noqa: BLE001  (a failed prediction or decision ends this rollout only)
                 info["failure"] = ("prediction", f"{type(e).__name__}: {e}")
                 return
             t2 = time.perf_counter()

@@ -32,7 +32,7 @@ def save_rollouts(results: list, path: Path) -> Path:
             c = np.asarray(step.contact)
             rec.log(f"{base}/object/queries", rec.Points3D(q + origin, colors=contact_colors(c[:, 0]), radii=0.0006))
             flow = np.asarray(step.flow_obj_m)
-            K, H = c.shape
+            H = c.shape[1]
             starts = np.repeat(q[:, None], H, axis=1) + origin
             rec.log(f"{base}/object/flow", rec.Arrows3D(origins=starts.reshape(-1, 3), vectors=flow.reshape(-1, 3),
                                                        colors=contact_colors(c).reshape(-1, 3), radii=0.0002))

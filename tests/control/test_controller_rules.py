@@ -103,9 +103,9 @@ def test_a_holding_arm_releases_when_its_own_region_fades_even_if_another_grasp_
     c[5:7] = 0.8  # another jaw's contact reaches them; psm1's own region has faded
     chunk = ctl.step(_pred(q, c), [held, a2])
     assert chunk.decisions["psm1"].action == "release"
-    assert [w.jaw for w in chunk.waypoints["psm1"]][0] == "open"
+    assert chunk.waypoints["psm1"][0].jaw == "open"
     # The same contact on psm1's own region keeps it holding.
-    ctl2, T2, a2 = _holding_controller(q, c0)
+    ctl2, _, a2 = _holding_controller(q, c0)
     c_own = c.copy()
     c_own[:5] = 0.8
     chunk = ctl2.step(_pred(q, c_own), [_arm("psm1", None, closed=True, port=[0.11, -0.06, 0.14], T=T_drift), a2])

@@ -35,7 +35,7 @@ def _wp(x, d, jaw=None, label=""):
 
 
 def test_segments_cut_at_every_arm_boundary_and_interpolate(monkeypatch):
-    import flowkit.deploy.rollout as rollout
+    from flowkit.deploy import rollout
 
     monkeypatch.setattr(rollout, "reachable_approach", lambda arm, poses: poses)  # no IK in this test
     arms = {"a": _Arm(0.0), "b": _Arm(1.0)}
