@@ -32,7 +32,7 @@ def _number(text: str, what: str):
 def build_config(*, robot, task, checkpoint, policy, episodes, seed, viewpoint, robot_option, controller, out, save,
                  workers, perception, resolution, max_duration, set_) -> object:
     """The :class:`DeployConfig` of the command's options (raises ConfigError naming the bad option)."""
-    from dataclasses import fields, replace
+    from dataclasses import fields
 
     from flowkit.control.config import ControllerConfig
     from flowkit.deploy.config import DeployConfig
@@ -59,7 +59,7 @@ def build_config(*, robot, task, checkpoint, policy, episodes, seed, viewpoint, 
             raise ConfigError(f"--controller {k}: unknown field" + (f"; did you mean {near[0]!r}?" if near else
                                                                     f"; fields: {sorted(known)}"))
         cvals[k] = _number(v, f"--controller {k}")
-    ccfg = replace(ControllerConfig(), **cvals) if cvals else ControllerConfig()
+    ccfg = ControllerConfig(**cvals)  # not replace(): a default tau_off resolved from the default tau_on must follow
     try:
         w, h = (int(x) for x in resolution.lower().split("x"))
     except ValueError:

@@ -78,6 +78,15 @@ def test_bad_input_exits_2_with_a_message(extra, message, tmp_path):
     assert message in res.output
 
 
+def test_controller_overrides_build_a_consistent_config():
+    from flowkit.cli.deploy_cmds import build_config
+
+    cfg = build_config(robot="dvrk", task="needle_pickup", checkpoint=None, policy="oracle", episodes=1, seed=0,
+                       viewpoint="default", robot_option=[], controller=["tau_on=0.3"], out=None, save=None,
+                       workers=1, perception="true", resolution="320x240", max_duration=None, set_=[])
+    assert cfg.controller.tau_on == 0.3 and cfg.controller.tau_off == 0.3  # tau_off follows tau_on by default
+
+
 def test_a_dataset_passed_as_checkpoint_exits_2(tmp_path):
     ds = tmp_path / "ds"
     (ds / "meta").mkdir(parents=True)
