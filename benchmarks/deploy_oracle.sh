@@ -1,17 +1,21 @@
 #!/usr/bin/env bash
-# Oracle closed-loop success (docs/benchmarks.md, "Closed loop"): the top rung of the ladder (true perception)
-# on every task and robot, then the oracle with the online perception at 320x240 on the dVRK.
-# Usage: bash benchmarks/deploy_oracle.sh OUT [EPISODES] [ONLINE_EPISODES]
+# Oracle closed-loop success (docs/benchmarks.md, "Closed loop"): oracle contact flow with true perception (the
+# ladder's top rung) and with the online perception at 320x240. Every run resumes: rerun it to add seeds.
+# Usage: bash benchmarks/deploy_oracle.sh OUT QUEUE   (QUEUE: needles | soft | all)
 set -euo pipefail
-OUT="${1:-deploy-bench}"; N="${2:-30}"; NO="${3:-10}"
+OUT="${1:-deploy-bench}"; Q="${2:-all}"
 FK="${FLOWKIT:-.venv/bin/flowkit}"
-for robot in dvrk lapsurgie; do
-  for task in needle_pickup needle_handover single_reveal bimanual_reveal; do
-    "$FK" deploy --robot "$robot" --task "$task" --policy oracle --perception true --episodes "$N" \
-      --out "$OUT/oracle-true-$task-$robot" || true
-  done
-done
-for task in needle_pickup needle_handover single_reveal bimanual_reveal; do
-  "$FK" deploy --robot dvrk --task "$task" --policy oracle --perception online --resolution 320x240 \
-    --episodes "$NO" --out "$OUT/oracle-online-$task-dvrk" || true
-done
+run() {  # robot task perception episodes
+  local extra=(); [ "$3" = online ] && extra=(--resolution 320x240)
+  "$FK" deploy --robot "$1" --task "$2" --policy oracle --perception "$3" --episodes "$4" "${extra[@]}" \
+    --out "$OUT/oracle-$3-$2-$1" > /dev/null || true
+}
+if [ "$Q" = needles ] || [ "$Q" = all ]; then
+  for robot in dvrk lapsurgie; do for task in needle_pickup needle_handover; do run $robot $task true 30; done; done
+  for task in needle_pickup needle_handover; do run dvrk $task online 10; done
+fi
+if [ "$Q" = soft ] || [ "$Q" = all ]; then
+  run dvrk single_reveal true 30; run dvrk bimanual_reveal true 30
+  run lapsurgie single_reveal true 30; run lapsurgie bimanual_reveal true 30
+  for task in single_reveal bimanual_reveal; do run dvrk $task online 10; done
+fi
