@@ -44,15 +44,16 @@ class ControllerConfig:
     min_cluster_size: int = 1
     """Clusters with fewer queries are ignored by the gating (1: a single query can trigger a grasp)."""
     support_radius_m: float = 0.0065
-    """A HOLDING arm's support cluster must have a query within this distance of its jaw midpoint,
-    metres; otherwise the arm has no support and releases. The default is the radius inside which one jaw's
+    """When two or more arms hold, an arm's support cluster must have a query within this distance of its jaw
+    midpoint, metres; otherwise the arm has no support and releases (a single holding arm releases only when its
+    grasped region's contact falls). The default is the radius inside which one jaw's
     evidence (Eq. 3, with the extraction's d_prox = 5 mm and lambda = 2 mm) can exceed 0.5: d_prox + lambda ln 2.
     Contact farther away is another jaw's (a handover's receiver), not this grasp's. A FREE arm's gating also
     ignores clusters within this distance of a holding arm's jaw (they are that grasp, spreading over the
     horizon as its contact rises)."""
     hold_radius_m: float = 0.005
-    """A HOLDING arm keeps holding only while its support cluster has a query within this distance of its jaw
-    midpoint, metres (checked after ``support_radius_m``). The default is the extraction's d_prox, the plateau of
+    """When two or more arms hold, an arm keeps holding only while its support cluster has a query within this
+    distance of its jaw midpoint, metres (checked after ``support_radius_m``). The default is the extraction's d_prox, the plateau of
     Eq. 3: a jaw that holds the object has queries at full evidence around it, while another jaw's contact reaching
     into this one's region stays beyond it."""
     approach_standoff_m: float = 0.01

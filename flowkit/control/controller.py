@@ -343,7 +343,9 @@ class ContactFlowController:
                 d = float(np.min(np.linalg.norm(q[cl] - mids[ai], axis=1)))
                 if d < best_d:
                     best, best_d = cl, d
-            if best is not None and best_d <= min(cfg.support_radius_m, cfg.hold_radius_m):
+            # The radii tell this jaw's contact from another holding jaw's; with one arm holding, all contact is its
+            # own and it holds while its grasped region's contact lasts (perceived queries can sit mm off its jaw).
+            if best is not None and (len(arms) == 1 or best_d <= min(cfg.support_radius_m, cfg.hold_radius_m)):
                 out[a.name] = best
         return out
 

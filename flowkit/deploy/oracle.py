@@ -19,7 +19,8 @@ object-centric observation cannot tell how long the expert idled. The oracle kee
   expert's approach from its home pose is not part of the object's contact flow).
 
 Flow of query i at step h: ``X_demo[tau + h, j] - X_now[j]``, with j the simulator point nearest to the perceived
-query (true correspondence) and X_now the true current positions: the true displacement to where the
+query when it was first valid (true correspondence, kept: a query is a tracked point) and X_now the true current
+positions: the true displacement to where the
 demonstration has that point, so the oracle also corrects drift. Contact: the demonstration's filtered contact of
 point j at ``tau + h``.
 """
@@ -88,11 +89,13 @@ class OracleContactFlow:
         self._onsets = demo.onsets()
         self.tau = 0
         self._holding = 0
+        self._idx: np.ndarray | None = None
 
     def reset(self) -> None:
         """Back to the demonstration's first frame."""
         self.tau = 0
         self._holding = 0
+        self._idx = None
 
     def _next_onset(self, holding: int) -> int | None:
         return self._onsets[holding] if holding < len(self._onsets) else None
@@ -123,13 +126,33 @@ class OracleContactFlow:
         if onset is not None:
             self._skip_idle(max(onset - self.horizon // 2, 0))
 
-    def predict(self, queries_world_m: np.ndarray, points_now_world_m: np.ndarray, holding: int
-                ) -> tuple[np.ndarray, np.ndarray]:
+    def correspondence(self, queries_world_m: np.ndarray, points_now_world_m: np.ndarray,
+                       valid: np.ndarray | None = None) -> np.ndarray:
+        """(K,) simulator point of each query: the one nearest it when it is first valid, then kept.
+
+        A query is a tracked point: its identity is fixed where it was sampled, while its perceived position may
+        later drift or be held at a stale value while hidden; the truth of *that* point is what the oracle answers.
+        """
+        q = np.asarray(queries_world_m, float)
+        ok = np.ones(len(q), bool) if valid is None else np.asarray(valid, bool)
+        if self._idx is None or len(self._idx) != len(q):
+            self._idx = np.full(len(q), -1, dtype=np.int64)
+        new = ok & (self._idx < 0)
+        if new.any():
+            self._idx[new] = cKDTree(points_now_world_m).query(q[new])[1]
+        out = self._idx.copy()
+        unset = out < 0
+        if unset.any():  # never valid yet (padding): nearest now, not kept
+            out[unset] = cKDTree(points_now_world_m).query(q[unset])[1]
+        return out
+
+    def predict(self, queries_world_m: np.ndarray, points_now_world_m: np.ndarray, holding: int,
+                valid: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """flow (K, H, 3) metres (world axes = object-frame axes) and contact (K, H) for the perceived queries."""
         d = self.demo
         onset = self._next_onset(holding)
         last = d.num_frames - 1
-        idx = cKDTree(points_now_world_m).query(np.asarray(queries_world_m, float))[1]
+        idx = self.correspondence(queries_world_m, points_now_world_m, valid)
         steps = self.tau + np.arange(1, self.horizon + 1)
         pos_t = np.minimum(steps, last if onset is None else onset)
         con_t = np.minimum(steps, last)

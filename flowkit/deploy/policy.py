@@ -113,7 +113,7 @@ class OraclePolicy:
         """Advance the demonstration clock by the executed frames, then read the truth ahead."""
         self.oracle.advance(state.frames_elapsed, state.holding)
         q_world = obs.queries_obj_m + obs.origin_world_m
-        flow, contact = self.oracle.predict(q_world, state.points_world_m, state.holding)
+        flow, contact = self.oracle.predict(q_world, state.points_world_m, state.holding, obs.query_valid)
         return ContactFlowPrediction(queries_m=obs.queries_obj_m, flow_m=flow, contact=contact,
                                      valid=obs.query_valid, cloud_m=obs.cloud_obj_m, object_kind=self.object_kind)
 

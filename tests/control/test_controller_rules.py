@@ -123,13 +123,28 @@ def test_a_needle_cloud_without_a_readable_tangent_keeps_the_arm_hinge():
 
 
 def test_contact_from_another_jaw_at_the_edge_of_the_grasped_region_does_not_hold_the_arm():
-    """Jaws 11 mm apart during a handover: the receiver's contact keeps one query of the provider's grasped
-    region at 0.5, 5.7 mm from the provider's jaw; beyond d_prox (hold_radius_m) that does not hold it."""
-    q = np.concatenate([_line(-2, 5), _line(5.7, 1)])  # grasped 0..4 around x = 0, query 5 at 5.7 mm
-    c0 = np.zeros((6, H))
+    """Both arms hold during a handover: the receiver's contact keeps one query of the provider's grasped region at
+    0.5, 5.7 mm from the provider's jaw; beyond d_prox (hold_radius_m) that does not hold the provider. With the
+    provider holding alone, all contact is its own and the same query keeps it holding."""
+    q = np.concatenate([_line(-2, 5), _line(5.7, 1), _line(-22, 5)])  # A: 0..4 around 0, query 5, B: 6..10
+    c0 = np.zeros((11, H))
     c0[:5, 1:] = 0.9
     ctl, T1, a2 = _holding_controller(q, c0)
-    held = _arm("psm1", None, closed=True, port=[0.11, -0.06, 0.14], T=T1)
-    c = np.zeros((6, H))
-    c[5] = 0.5
-    assert ctl.step(_pred(q, c), [held, a2]).decisions["psm1"].action == "release"
+    held1 = _arm("psm1", None, closed=True, port=[0.11, -0.06, 0.14], T=T1)
+    alone = np.zeros((11, H))
+    alone[5] = 0.5
+    import copy
+
+    ctl_alone = copy.deepcopy(ctl)
+    assert ctl_alone.step(_pred(q, alone), [held1, a2]).decisions["psm1"].action == "track"
+    c1 = c0.copy()
+    c1[:5, :] = 0.9
+    c1[6:11, 2:] = 0.9  # region B rises: psm2 approaches it
+    chunk = ctl.step(_pred(q, c1), [held1, a2])
+    assert chunk.decisions["psm2"].action == "approach"
+    held2 = _arm("psm2", None, closed=True, port=[-0.11, -0.06, 0.14], T=chunk.waypoints["psm2"][-1].T_obj_tip)
+    c2 = np.zeros((11, H))
+    c2[5] = 0.5
+    c2[6:11] = 0.9
+    chunk = ctl.step(_pred(q, c2), [held1, held2])
+    assert chunk.decisions["psm1"].action == "release" and chunk.decisions["psm2"].action == "track"
