@@ -325,7 +325,10 @@ class ContactFlowController:
         if not arms:
             return out
         q = pred.queries_m
-        above = np.flatnonzero(pred.valid & (pred.contact[:, 0] >= cfg.tau_off))
+        # Over the chunk about to run: an arm releases when its region's contact stays below tau_off for the whole
+        # chunk, not when it has not yet risen at the first step (a grasp just closed: Eq. 4 rises by alpha a frame).
+        window = pred.contact[:, : max(1, min(cfg.replan_steps, pred.horizon))].max(axis=1)
+        above = np.flatnonzero(pred.valid & (window >= cfg.tau_off))
         if above.size == 0:
             return out
         mids = np.stack([a.jaw_midpoint_m for a in arms])
