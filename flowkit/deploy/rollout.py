@@ -32,7 +32,8 @@ from flowkit.deploy.policy import Observation, RolloutState, build_policy
 from flowkit.geometry.fps import farthest_point_sampling
 
 #: Failure reasons of a rollout, in the order they are tested.
-FAILURE_REASONS = ("unreachable", "prediction", "grasp missed", "slip", "early release", "timeout")
+FAILURE_REASONS = ("unreachable", "prediction", "grasp missed", "slip", "early release", "unstable", "timeout",
+                   "error")
 
 
 @dataclass
@@ -273,7 +274,26 @@ def _segments(chunk, arms: dict, origin: np.ndarray) -> list:
 
 
 def run_rollout(cfg: DeployConfig, seed: int, *, keep_steps: bool = False) -> RolloutResult:
-    """One seeded closed-loop rollout of ``cfg.policy`` on ``cfg.task`` / ``cfg.robot`` (module docstring)."""
+    """One seeded closed-loop rollout of ``cfg.policy`` on ``cfg.task`` / ``cfg.robot`` (module docstring).
+
+    Never raises for a rollout that goes wrong: anything but bad configuration (``FlowkitError`` raised before the
+    rollout starts) is recorded as a failed rollout with reason ``error`` and the exception in ``detail``.
+    """
+    from flowkit.errors import ConfigError
+
+    t_wall = time.perf_counter()
+    try:
+        return _run_rollout(cfg, seed, keep_steps=keep_steps)
+    except ConfigError:
+        raise
+    except Exception as e:  # noqa: BLE001  (one broken rollout must not stop the batch)
+        return RolloutResult(task=cfg.task, robot=cfg.robot, policy=cfg.policy, seed=seed, viewpoint=cfg.viewpoint,
+                             perception=cfg.perception, success=False, reason="error",
+                             detail=f"{type(e).__name__}: {e}", num_frames=0, sim_time_s=0.0,
+                             wall_s=time.perf_counter() - t_wall, replans=0)
+
+
+def _run_rollout(cfg: DeployConfig, seed: int, *, keep_steps: bool) -> RolloutResult:
     from flowkit.sim.episode import run_episode
     from flowkit.sim.tasks.base import Segment
 

@@ -78,3 +78,15 @@ def test_a_dataset_or_an_empty_folder_is_not_a_checkpoint(tmp_path):
         check_checkpoint(DeployConfig(task="needle_pickup", checkpoint=tmp_path / "empty"))
     with pytest.raises(InputError, match="needs --checkpoint"):
         check_checkpoint(DeployConfig(task="needle_pickup"))
+
+
+def test_a_rollout_that_breaks_is_recorded_as_a_failure_not_raised(monkeypatch):
+    import flowkit.deploy.rollout as rollout
+
+    def boom(*a, **k):
+        raise RuntimeError("scene exploded")
+
+    monkeypatch.setattr(rollout, "_run_rollout", boom)
+    r = rollout.run_rollout(DeployConfig(task="needle_pickup", policy="oracle", perception="true"), 3)
+    assert (r.success, r.reason, r.seed) == (False, "error", 3) and "scene exploded" in r.detail
+    assert r.record()["reason"] == "error"
