@@ -30,7 +30,7 @@ def _number(text: str, what: str):
 
 
 def build_config(*, robot, task, checkpoint, policy, episodes, seed, viewpoint, robot_option, controller, out, save,
-                 workers, perception, resolution, max_duration, set_) -> object:
+                 workers, perception, resolution, max_duration, set_, model_samples: int = 1) -> object:
     """The :class:`DeployConfig` of the command's options (raises ConfigError naming the bad option)."""
     from dataclasses import fields
 
@@ -67,7 +67,7 @@ def build_config(*, robot, task, checkpoint, policy, episodes, seed, viewpoint, 
     return DeployConfig(task=task, robot=robot, policy=policy, checkpoint=checkpoint, episodes=episodes, seed=seed,
                         viewpoint=viewpoint, robot_options=tuple(sorted(ropts.items())), out=out, save=save,
                         workers=workers, perception=perception, resolution=(w, h), controller=ccfg,
-                        max_duration_s=max_duration, pipeline_overrides=tuple(set_))
+                        max_duration_s=max_duration, pipeline_overrides=tuple(set_), model_samples=model_samples)
 
 
 def register(app: typer.Typer, friendly) -> None:
@@ -93,6 +93,7 @@ def register(app: typer.Typer, friendly) -> None:
         resolution: str = typer.Option("320x240", help="Endoscope resolution per eye, WIDTHxHEIGHT."),
         max_duration: Optional[float] = typer.Option(None, help="Rollout time limit, simulated seconds (default per task)."),
         set_: list[str] = typer.Option([], "--set", help="Perception pipeline override, e.g. --set disparity.num_disparities=96."),
+        model_samples: int = typer.Option(1, "--model-samples", help="Generator samples per replanning, averaged (--policy model)."),
     ) -> None:
         """Run a policy closed-loop in simulation and report task success (Wilson 95 % intervals)."""
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
@@ -105,7 +106,7 @@ def register(app: typer.Typer, friendly) -> None:
         cfg = build_config(robot=robot, task=task, checkpoint=checkpoint, policy=policy, episodes=episodes, seed=seed,
                            viewpoint=viewpoint, robot_option=robot_option, controller=controller, out=out, save=save,
                            workers=workers, perception=perception, resolution=resolution, max_duration=max_duration,
-                           set_=set_)
+                           set_=set_, model_samples=model_samples)
         con = cli_console()
         with Progress(TextColumn("[bold]deploy"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.description}"),
                       TimeElapsedColumn(), console=con, transient=False) as prog:

@@ -51,6 +51,8 @@ class DeployConfig:
     """K queries (true perception; online perception takes the pipeline's)."""
     num_points: int = 1024
     """N cloud points (true perception; online perception takes the pipeline's)."""
+    model_samples: int = 1
+    """Generator samples per replanning, averaged (``--policy model``; 1: a single sample)."""
     max_duration_s: float | None = None
     """Rollout time limit, simulated seconds (None: DEFAULT_MAX_DURATION_S of the task)."""
     progress: bool = True
@@ -69,6 +71,8 @@ class DeployConfig:
             raise ConfigError(f"DeployConfig.episodes = {self.episodes!r}; give >= 1")
         if self.seed < 0:
             raise ConfigError(f"DeployConfig.seed = {self.seed!r}; seeds are non-negative")
+        if not 1 <= self.model_samples <= 64:
+            raise ConfigError(f"DeployConfig.model_samples = {self.model_samples!r}; give 1 to 64")
         if self.workers < 1:
             raise ConfigError(f"DeployConfig.workers = {self.workers!r}; give >= 1")
         if self.horizon < self.controller.replan_steps:

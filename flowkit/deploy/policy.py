@@ -61,11 +61,14 @@ class ModelPolicy:
 
     name = "model"
 
-    def __init__(self, predictor, *, object_kind: str, seed: int = 0, euler_steps: int | None = None):
+    def __init__(self, predictor, *, object_kind: str, seed: int = 0, euler_steps: int | None = None,
+                 samples: int = 1):
         self.predictor = predictor
         self.object_kind = object_kind
         self.seed = int(seed)
         self.euler_steps = euler_steps
+        self.samples = int(samples)
+        """Generator samples per replanning, averaged (1: one sample, the paper's setting)."""
         self._calls = 0
 
     @property
@@ -80,10 +83,14 @@ class ModelPolicy:
     def predict(self, obs: Observation, state: RolloutState) -> ContactFlowPrediction:
         """One generator sample; a NaN anywhere raises :class:`InputError` (the rollout records the failure)."""
         f = (lambda a: None if a is None else np.asarray(a, dtype=np.float32))
+        k = self.samples
+        rep = (lambda a: a if k == 1 or a is None else np.repeat(np.asarray(a)[None], k, axis=0))  # noqa: E731
         flow, contact = self.predictor.predict(
-            obs.cloud_prev_obj_m, obs.cloud_obj_m, obs.queries_obj_m, steps=self.euler_steps,
+            rep(obs.cloud_prev_obj_m), rep(obs.cloud_obj_m), obs.queries_obj_m, steps=self.euler_steps,
             seed=self.seed * 100_003 + self._calls, count_prev=obs.cloud_prev_count, count_now=obs.cloud_count,
-            query_visible=f(obs.query_visible), query_known=f(obs.query_known))
+            query_visible=rep(f(obs.query_visible)), query_known=rep(f(obs.query_known)))
+        if k > 1:  # the mean of k samples: a steadier contact for gating and release
+            flow, contact = flow.mean(axis=0), contact.mean(axis=0)
         self._calls += 1
         if not (np.isfinite(flow).all() and np.isfinite(contact).all()):
             raise InputError("model prediction holds NaN or inf (flow or contact); the checkpoint is unusable here")
@@ -174,4 +181,5 @@ def _model(cfg, seed: int) -> ModelPolicy:
     key = str(Path(cfg.checkpoint).resolve())
     if key not in _PREDICTOR_CACHE:
         _PREDICTOR_CACHE[key] = Predictor.from_checkpoint(cfg.checkpoint)
-    return ModelPolicy(_PREDICTOR_CACHE[key], object_kind=object_kind(cfg.task), seed=seed)
+    return ModelPolicy(_PREDICTOR_CACHE[key], object_kind=object_kind(cfg.task), seed=seed,
+                       samples=cfg.model_samples)

@@ -49,7 +49,7 @@ def test_model_rollout_runs_and_logs_through_the_cli(tiny_checkpoint, tmp_path):
     out = tmp_path / "deploy"
     args = ["deploy", "--robot", "dvrk", "--task", "needle_pickup", "--policy", "model", "--checkpoint",
             str(tiny_checkpoint), "--episodes", "1", "--perception", "true", "--max-duration", "1.5",
-            "--controller", "replan_steps=2", "--out", str(out), "--save", str(tmp_path / "r.rrd")]
+            "--controller", "replan_steps=2", "--model-samples", "3", "--out", str(out), "--save", str(tmp_path / "r.rrd")]
     res = CliRunner().invoke(app, args)
     assert res.exit_code == 0, res.output
     recs = [json.loads(line) for line in (out / "rollouts.jsonl").read_text().splitlines()]
