@@ -58,7 +58,6 @@ class StepLog:
     decisions: dict
     commanded_world: dict  # arm -> (n, 4, 4) T_world_tip targets
     reached_world: dict = field(default_factory=dict)  # arm -> (4, 4) tip pose when the chunk ended
-    latency_ms: dict = field(default_factory=dict)
 
 
 @dataclass
@@ -125,7 +124,6 @@ class _OnlinePerception:
         from flowkit.etl.online import OnlinePerception
         from flowkit.etl.pipeline import load_pipeline
         from flowkit.etl.prompts import load_prompts
-        from flowkit.sim.record import PROMPTS_FORMAT, PROMPTS_VERSION  # noqa: F401  (the annotator's format)
 
         # The simulated annotator clicks on the first frame exactly as for a recording, and the prompts go through
         # the same file parser as a recording's prompts.json.

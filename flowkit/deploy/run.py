@@ -109,8 +109,8 @@ def check_checkpoint(cfg: DeployConfig) -> None:
 
         from flowkit.sim.tasks.base import get_task
 
-        texts = {str(t) for t in pd.read_parquet(tasks_file).index} | {
-            str(v) for v in pd.read_parquet(tasks_file).reset_index().iloc[:, 0]}
+        tasks = pd.read_parquet(tasks_file)
+        texts = {str(t) for t in tasks.index} | {str(v) for v in tasks.reset_index().iloc[:, 0]}
         if texts and get_task(cfg.task).description not in texts:
             raise InputError(f"{ckpt}: trained on {ds}, whose tasks are {sorted(texts)}, not {cfg.task!r} "
                              f"({get_task(cfg.task).description!r}); pass a checkpoint trained on {cfg.task}")
@@ -175,9 +175,10 @@ def deploy(cfg: DeployConfig, *, on_result=None) -> list[dict]:
     results = []
 
     def finish(res) -> None:
+        line = json.dumps(res.record(), default=_json_default)
         with log.open("a", encoding="utf-8") as f:
-            f.write(json.dumps(res.record(), default=_json_default) + "\n")
-        done[res.seed] = json.loads(json.dumps(res.record(), default=_json_default))
+            f.write(line + "\n")
+        done[res.seed] = json.loads(line)
         results.append(res)
         if on_result is not None:
             on_result(res, len([s for s in seeds if s in done]), len(seeds))
