@@ -84,7 +84,7 @@ class ModelPolicy:
         """One generator sample; a NaN anywhere raises :class:`InputError` (the rollout records the failure)."""
         f = (lambda a: None if a is None else np.asarray(a, dtype=np.float32))
         k = self.samples
-        rep = (lambda a: a if k == 1 or a is None else np.repeat(np.asarray(a)[None], k, axis=0))  # noqa: E731
+        rep = (lambda a: a if k == 1 or a is None else np.repeat(np.asarray(a)[None], k, axis=0))
         flow, contact = self.predictor.predict(
             rep(obs.cloud_prev_obj_m), rep(obs.cloud_obj_m), obs.queries_obj_m, steps=self.euler_steps,
             seed=self.seed * 100_003 + self._calls, count_prev=obs.cloud_prev_count, count_now=obs.cloud_count,

@@ -358,9 +358,9 @@ def _run_rollout(cfg: DeployConfig, seed: int, *, keep_steps: bool) -> RolloutRe
                         info["events"].append(RolloutEvent(t_sim, n, kind))
                     holding_prev[n] = h
             for n in names:
-                if jaw_cmd[n] == "close" and arms[n].jaw_closed and ctx.graspers[n].holding is None:
-                    if not any(e.arm == n and e.kind == "missed" for e in info["events"][-3:]):
-                        info["events"].append(RolloutEvent(t_sim, n, "missed"))
+                missed = jaw_cmd[n] == "close" and arms[n].jaw_closed and ctx.graspers[n].holding is None
+                if missed and not any(e.arm == n and e.kind == "missed" for e in info["events"][-3:]):
+                    info["events"].append(RolloutEvent(t_sim, n, "missed"))
             if keep_steps:
                 info["steps"].append(StepLog(
                     frame=frames_now, origin_world_m=obs.origin_world_m, queries_obj_m=pred.queries_m, flow_obj_m=pred.flow_m, contact=pred.contact,
