@@ -27,25 +27,36 @@ def main() -> None:
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
 
+    import dataclasses
+
     from flowkit.control.config import ControllerConfig
     from flowkit.control.controller import ArmObservation, ContactFlowController, ContactFlowPrediction
     from flowkit.model import ContactFlowGenerator, Normalization, Predictor
     from flowkit.train.config import load_preset
 
     mcfg = load_preset(a.config).model
-    torch.manual_seed(0)
-    pred = Predictor(ContactFlowGenerator(mcfg, Normalization()).eval())
     H = mcfg.horizon
     rng = np.random.default_rng(0)
     cloud = (rng.normal(size=(a.N, 3)) * 0.01).astype(np.float32)
     queries = cloud[: a.K].copy()
-    for _ in range(3):
-        pred.predict(cloud, cloud, queries, steps=a.steps, seed=0)
-    t_pred = []
-    for i in range(a.repeats):
-        t0 = time.perf_counter()
-        pred.predict(cloud, cloud + 1e-4, queries, steps=a.steps, seed=i)
-        t_pred.append(1000 * (time.perf_counter() - t0))
+
+    def time_predict(model_cfg, count):
+        torch.manual_seed(0)
+        pred = Predictor(ContactFlowGenerator(model_cfg, Normalization()).eval())
+        for _ in range(3):
+            pred.predict(cloud, cloud, queries, steps=a.steps, seed=0, count_prev=count, count_now=count)
+        out = []
+        for i in range(a.repeats):
+            t0 = time.perf_counter()
+            pred.predict(cloud, cloud + 1e-4, queries, steps=a.steps, seed=i, count_prev=count, count_now=count)
+            out.append(1000 * (time.perf_counter() - t0))
+        return out
+
+    t_pred = time_predict(mcfg, None)
+    # The same model on a sparse cloud (a needle: ~100 real points, the rest repeat them), and with the plain
+    # nearest-neighbour motion cue, interleaved in this process (ratios hold on a shared machine).
+    t_sparse = time_predict(mcfg, 100)
+    t_nearest = time_predict(dataclasses.replace(mcfg, motion_cue="nearest"), None)
 
     cfg = ControllerConfig()
     contact = np.zeros((a.K, H), np.float32)
@@ -72,10 +83,12 @@ def main() -> None:
         t3 = time.perf_counter()
         t_gate.append(1000 * (t1 - t0))
         t_track.append(1000 * (t3 - t2))
-    med = lambda v: float(np.median(v))  # noqa: E731
+    med = lambda v: float(np.median(v))
     print(f"preset {a.config}: width {mcfg.width}, depth {mcfg.depth}; K={a.K} N={a.N} H={H} euler={a.steps} "
           f"batch 1, {a.threads} threads, median of {a.repeats}")
-    print(f"  predict            {med(t_pred):7.1f} ms  (p90 {np.percentile(t_pred, 90):.1f})")
+    print(f"  predict            {med(t_pred):7.1f} ms  (p90 {np.percentile(t_pred, 90):.1f}; motion cue {mcfg.motion_cue}, all {a.N} points real)")
+    print(f"  predict, 100 real  {med(t_sparse):7.1f} ms  (a needle-like cloud)")
+    print(f"  predict, nearest   {med(t_nearest):7.1f} ms  (motion_cue nearest, all real)")
     print(f"  gate + approach    {med(t_gate):7.1f} ms")
     print(f"  track (fits)       {med(t_track):7.1f} ms")
     print(f"  replanning step    {med(t_pred) + max(med(t_gate), med(t_track)):7.1f} ms  (predict + the slower controller step)")

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 
@@ -76,8 +77,8 @@ def cloud_motion(
         align: True: s is estimated from two starts, 0 and the shift between the centroids of the real
             points (so a translation larger than the point spacing is matched to the right points), each
             refined twice to the median offset of its matches, keeping per sample the one whose matches
-            fit best (robust to points entering or leaving the cloud); False: s = 0 (plain nearest
-            neighbour).
+            fit best (robust to points entering or leaving the cloud), on at most SHIFT_SEARCH_ROWS
+            evenly spaced rows of a dense cloud; False: s = 0 (plain nearest neighbour).
 
     Returns:
         (B, N, 3) forward displacements: exactly 0 for a static cloud (same real points, any order) and
@@ -86,42 +87,120 @@ def cloud_motion(
     src, src_real, dst, dst_real = (
         (cloud_prev, real_prev, cloud_now, real_now) if at_prev else (cloud_now, real_now, cloud_prev, real_prev)
     )
+    # Only real rows are neighbours and enter the medians, and they all lie before the batch's last real row:
+    # the search runs on those leading rows alone (a needle fills ~100 of 1024), on at most SHIFT_SEARCH_ROWS
+    # of them per sample, and the output on every row.
+    dst, dst_real = _leading_real(dst, dst_real)
+    src_all = src
+    src, src_real = _leading_real(src, src_real)
+    src_centroid = _masked_centroid(src, torch.ones_like(src[..., 0], dtype=torch.bool) if src_real is None else src_real)
+    src, src_real = _search_rows(src, src_real)
 
-    def match(shift: Tensor) -> tuple[Tensor, Tensor]:
-        """Matched offsets NN(p + shift) - p (B, N, 3) and the median match distance (B, 1, 1)."""
-        dist = torch.cdist(src + shift, dst)
-        if dst_real is not None:
-            dist = dist.masked_fill(~dst_real[:, None, :], float("inf"))
-        d_min, nn_idx = dist.min(dim=-1, keepdim=True)  # (B, N, 1)
+    nearest = _kdtree_nearest(dst, dst_real) if dst.device.type == "cpu" and not dst.requires_grad else None
+
+    def match(shift: Tensor, rows: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """Matched offsets NN(p + shift) - p (B, n, 3) over ``rows`` (default: the searched rows) and the median
+        match distance over the real ones (B, 1, 1)."""
+        pts = src if rows is None else rows
+        if nearest is not None:
+            d_min, nn_idx = nearest(pts + shift)
+        else:
+            dist = torch.cdist(pts + shift, dst)
+            if dst_real is not None:
+                dist = dist.masked_fill(~dst_real[:, None, :], float("inf"))
+            d_min, nn_idx = dist.min(dim=-1, keepdim=True)  # (B, n, 1)
+        if rows is not None:
+            return gather_points(dst, nn_idx)[:, :, 0] - pts, d_min
         if src_real is not None:
             d_min = d_min.masked_fill(~src_real[..., None], float("nan"))
-        return gather_points(dst, nn_idx)[:, :, 0] - src, d_min.nanmedian(dim=1, keepdim=True).values
+        return gather_points(dst, nn_idx)[:, :, 0] - pts, d_min.nanmedian(dim=1, keepdim=True).values
 
     if not align:
-        offset, _ = match(torch.zeros_like(src[:, :1]))
+        offset, _ = match(torch.zeros_like(src[:, :1]), src_all)
         return offset if at_prev else -offset
-    ones = torch.ones_like(src[..., 0], dtype=torch.bool)
-    centroid = _masked_centroid(dst, ones if dst_real is None else dst_real) - _masked_centroid(
-        src, ones if src_real is None else src_real
-    )
+    centroid = _masked_centroid(dst, torch.ones_like(dst[..., 0], dtype=torch.bool) if dst_real is None else dst_real)
+    centroid = centroid - src_centroid
     # Two starts, no shift and the centroid shift (right for a translation beyond the point spacing, but
     # moved when points enter or leave the cloud, and a needle's points slide along it); each refined
     # twice to the median matched offset; per sample the start whose matches fit best (median distance).
-    best_off, best_fit = None, None
+    best_shift, best_fit = None, None
     for shift in (torch.zeros_like(src[:, :1]), centroid[:, None, :]):
         for _ in range(2):
             off, _ = match(shift)
             if src_real is not None:
                 off = off.masked_fill(~src_real[..., None], float("nan"))
             shift = off.nanmedian(dim=1, keepdim=True).values
-        off, fit = match(shift)
-        if best_off is None:
-            best_off, best_fit = off, fit
+        _, fit = match(shift)
+        if best_shift is None:
+            best_shift, best_fit = shift, fit
         else:
             better = fit < best_fit
-            best_off = torch.where(better, off, best_off)
+            best_shift = torch.where(better, shift, best_shift)
             best_fit = torch.where(better, fit, best_fit)
+    best_off, _ = match(best_shift, src_all)
     return best_off if at_prev else -best_off
+
+
+def _kdtree_nearest(dst: Tensor, dst_real: Tensor | None):
+    """On the CPU: a function (B, n, 3) points -> (distance, index) of their nearest real row of ``dst``, each
+    (B, n, 1), from one KD-tree per sample (scipy), the same answer as the dense distance matrix, far cheaper."""
+    from scipy.spatial import cKDTree
+
+    dst_np = dst.detach().numpy().astype(np.float64)
+    real_np = None if dst_real is None else dst_real.numpy()
+    trees = []
+    for i in range(dst_np.shape[0]):
+        rows = np.arange(dst_np.shape[1]) if real_np is None else np.flatnonzero(real_np[i])
+        if rows.size == 0:
+            rows = np.arange(dst_np.shape[1])  # no real point at all: every row, as the dense path's inf would give
+        trees.append((cKDTree(dst_np[i, rows]), rows))
+
+    def nearest(pts: Tensor) -> tuple[Tensor, Tensor]:
+        p = pts.detach().numpy().astype(np.float64)
+        d = np.empty(p.shape[:2])
+        idx = np.empty(p.shape[:2], dtype=np.int64)
+        for i, (tree, rows) in enumerate(trees):
+            ok = np.isfinite(p[i]).all(axis=1)  # a NaN shift (no real point to match) stays NaN, as the dense path
+            d[i], idx[i] = np.nan, 0
+            if ok.any():
+                di, ii = tree.query(p[i][ok])
+                d[i][ok], idx[i][ok] = di, rows[ii]
+        return (torch.from_numpy(d).to(pts.dtype)[..., None], torch.from_numpy(idx)[..., None])
+
+    return nearest
+
+
+#: Rows of a cloud the aligned cue's shift is estimated on: a cloud with more real rows than this is searched on
+#: this many evenly spaced ones (the shift is a median over them; the output still matches every row).
+SHIFT_SEARCH_ROWS = 256
+
+
+def _search_rows(cloud: Tensor, real: Tensor | None) -> tuple[Tensor, Tensor | None]:
+    """The rows the shift is estimated on: all of them up to SHIFT_SEARCH_ROWS, else evenly spaced real-range
+    rows per sample (a sample with at most SHIFT_SEARCH_ROWS real-range rows keeps exactly its own)."""
+    b, n = cloud.shape[:2]
+    if n <= SHIFT_SEARCH_ROWS:
+        return cloud, real
+    if real is None:
+        span = torch.full((b,), n, device=cloud.device)
+    else:
+        last = torch.where(real, torch.arange(n, device=cloud.device)[None, :], -1).max(dim=1).values
+        span = last + 1
+    rows = torch.arange(SHIFT_SEARCH_ROWS, device=cloud.device)[None, :]
+    spaced = (rows * span[:, None]) // SHIFT_SEARCH_ROWS
+    idx = torch.where(span[:, None] <= SHIFT_SEARCH_ROWS, rows, spaced)
+    sub = gather_points(cloud, idx)
+    sub_real = torch.gather(real, 1, idx) if real is not None else None
+    return sub, sub_real
+
+
+def _leading_real(cloud: Tensor, real: Tensor | None) -> tuple[Tensor, Tensor | None]:
+    """``cloud`` and ``real`` cut after the batch's last real row (unchanged when every row may be real)."""
+    if real is None:
+        return cloud, real
+    rows = torch.nonzero(real.any(dim=0))
+    m = int(rows.max()) + 1 if rows.numel() else 1
+    return cloud[:, :m], real[:, :m]
 
 
 class ObservationEncoder(nn.Module):

@@ -131,9 +131,56 @@ def test_aligned_cue_is_not_moved_by_points_leaving_the_cloud():
     prev, c_prev = _pad(real, n, torch.arange(13))
     now, c_now = _pad(real, n, torch.arange(3, 13))
     assert (real[3:].mean(0) - real.mean(0)).norm() > 5e-4
-    kw = dict(real_prev=real_mask(c_prev, n), real_now=real_mask(c_now, n), align=True)
+    kw = {"real_prev": real_mask(c_prev, n), "real_now": real_mask(c_now, n), "align": True}
     cue = cloud_motion(prev, now, at_prev=False, **kw)  # at the points of P_t: all still seen
     assert torch.count_nonzero(cue) == 0
     d = torch.tensor([0.0002, 0.0012, 0.0004])  # the needle lies along x
     cue = cloud_motion(prev, now + d, at_prev=False, **kw)
     assert torch.allclose(cue, d.expand(1, n, 3), atol=1e-8)
+
+
+def _brute_force_motion(prev, now, real_prev, real_now, shift):
+    """NN over the real rows of P_t of (p + shift) - p, every row of P_{t-1}: the definition, one sample."""
+    cand = now[real_now]
+    d = torch.cdist(prev + shift, cand)
+    return cand[d.argmin(dim=1)] - prev
+
+
+def test_aligned_cue_on_a_batch_with_scattered_real_rows_matches_the_definition():
+    # The search runs only up to the batch's last real row; rows after it, and non-real rows in between
+    # (patch-mask refills), still get the motion of their own coordinates.
+    g = torch.Generator().manual_seed(3)
+    b, n = 3, 64
+    counts = [10, 25, 17]
+    shift = torch.tensor([0.004, -0.002, 0.001])
+    prev = torch.zeros(b, n, 3)
+    real = torch.zeros(b, n, dtype=torch.bool)
+    for i, c in enumerate(counts):
+        pts = torch.rand(c, 3, generator=g) * 0.02
+        idx = torch.arange(n) % c
+        prev[i] = pts[idx]
+        real[i, :c] = True
+    real[1, 4] = False  # a refill inside the real range: a copy of a kept point
+    prev[1, 4] = prev[1, 5]
+    now = prev + shift
+    got = cloud_motion(prev, now, real_prev=real, real_now=real, align=True)
+    for i in range(b):
+        want = _brute_force_motion(prev[i], now[i], real[i], real[i], shift)
+        assert torch.allclose(got[i], want, atol=1e-7), i
+    for i in (0, 2):  # every point has a real copy: a translation gives exactly the shift
+        assert torch.allclose(got[i], shift.expand(n, 3), atol=1e-7)
+
+
+def test_a_cloud_without_real_points_gives_the_same_motion_on_both_search_paths():
+    # The CPU KD-tree path and the dense distance matrix (used with autograd or on a GPU) agree, including
+    # a sample with no real point at all (NaN shift) beside a normal one.
+    g = torch.Generator().manual_seed(5)
+    prev = torch.rand(2, 40, 3, generator=g) * 0.02
+    now = prev + 0.003
+    real = torch.ones(2, 40, dtype=torch.bool)
+    real[1] = False
+    cpu = cloud_motion(prev, now, real_prev=real, real_now=real, align=True)
+    dense = cloud_motion(prev.clone().requires_grad_(), now.clone().requires_grad_(), real_prev=real, real_now=real,
+                         align=True).detach()
+    assert torch.allclose(cpu[0], dense[0], atol=1e-7)
+    assert torch.isnan(cpu[1]).all() == torch.isnan(dense[1]).all()
