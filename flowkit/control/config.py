@@ -39,6 +39,11 @@ class ControllerConfig:
     support set at the next step falls below it. None: equal to ``tau_on`` (the paper's rule, no
     hysteresis); after construction this field is always a float. ``tau_off < tau_on`` adds hysteresis:
     a grasp survives contact that dips below ``tau_on`` but stays above ``tau_off``."""
+    release_confirmations: int = 1
+    """Consecutive replannings whose prediction calls for a release before a HOLDING arm opens (a hysteresis in
+    time; until then it holds still with the jaws closed). 1: at the first, the paper's rule. A learned model
+    that cannot yet see that a grasp has just happened (the object has not moved) may predict the grasp onset
+    still ahead for one replanning; 2 rides over it at the cost of one replanning of delay on a real release."""
     cluster_radius_m: float = 0.006
     """r_c, metres: two grasping queries closer than this share a cluster (transitively)."""
     min_cluster_size: int = 1
@@ -74,6 +79,13 @@ class ControllerConfig:
     """Duration of one horizon step, seconds: 1 / fps of the training data (15 fps)."""
     replan_steps: int = 4
     """Horizon steps of a HOLDING chunk (Eq. 10 solved for h = 1..replan_steps) before a new prediction."""
+    rotation_prior_m: float = 0.0
+    """0 (default): Eq. (10)'s rotation as fitted. > 0: each fitted rotation is shrunk toward none by the factor
+    ``r^2 / (r^2 + rotation_prior_m^2)``, with ``r`` the support's weighted RMS spread (metres), keeping the
+    support's weighted centroid on its predicted position. The rotation of a small support is ill-conditioned
+    (flow noise of e mm on a support of r mm turns the tool by about e / r rad, every replanning), and under a
+    learned, noisy flow those turns random-walk the wrist into its limits; the translation is unaffected. The
+    loop still corrects a real rotation over the next replannings (a proportional gain below one)."""
     collinear_ratio: float = 0.05
     """A fit cluster whose weighted spread has 2nd/1st singular value below this counts as collinear
     (a needle segment): the rotation about its line is unobservable and the fit falls back (see
@@ -113,6 +125,11 @@ class ControllerConfig:
                 raise ConfigError(f"ControllerConfig.{name} must be an integer >= 1, got {v!r}")
         if not (isinstance(self.normal_neighbors, int) and self.normal_neighbors >= 3):
             raise ConfigError(f"ControllerConfig.normal_neighbors must be an integer >= 3, got {self.normal_neighbors!r}")
+        if not (isinstance(self.release_confirmations, int) and self.release_confirmations >= 1):
+            raise ConfigError(f"ControllerConfig.release_confirmations must be an integer >= 1, got "
+                              f"{self.release_confirmations!r}")
+        if not (isinstance(self.rotation_prior_m, (int, float)) and self.rotation_prior_m >= 0.0):
+            raise ConfigError(f"ControllerConfig.rotation_prior_m must be >= 0 metres, got {self.rotation_prior_m!r}")
         if not (isinstance(self.collinear_ratio, (int, float)) and 0.0 <= self.collinear_ratio < 1.0):
             raise ConfigError(f"ControllerConfig.collinear_ratio must be in [0, 1), got {self.collinear_ratio!r}")
         if not (isinstance(self.approach_tilt, (int, float)) and 0.0 <= self.approach_tilt <= 1.0):

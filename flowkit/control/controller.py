@@ -31,7 +31,8 @@ Per-arm state machine
     is ``p_cmd = p_t + du``, ``R_cmd = dR R_t``, each relative to the pose at ``t`` (not chained).
     Weights that are all zero at a step: that waypoint repeats the previous one (hold).
 ``RELEASE``:
-    When the arm has no support set (the max next-step contact near its jaw fell below ``tau_off``), the
+    When the arm has no support set (the max next-step contact near its jaw fell below ``tau_off``) at
+    ``release_confirmations`` consecutive replannings (default 1: at once; until then it holds still), the
     chunk is ``[dwell, jaw "open"] -> [retreat by release_retreat_m along the tip's -z]`` and the arm is
     FREE again.
 
@@ -72,6 +73,23 @@ OBJECT_KINDS: tuple[str, ...] = ("tissue", "needle")
 ArmMode = Literal["free", "holding"]
 #: What an arm does in one chunk: stays put, approaches and closes, tracks the flow (Eq. 10), releases.
 ArmAction = Literal["idle", "approach", "track", "release"]
+
+
+def shrink_rotation(dR: np.ndarray, du: np.ndarray, q_t: np.ndarray, weights: np.ndarray, p_t: np.ndarray,
+                    prior_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Eq. (10)'s ``(dR, du)`` with the rotation angle scaled by ``r^2 / (r^2 + prior_m^2)`` (``r``: the weighted
+    RMS spread of ``q_t``) and the translation re-solved so the weighted centroid still lands where the fit put
+    it (``ControllerConfig.rotation_prior_m``)."""
+    from scipy.spatial.transform import Rotation
+
+    w = np.clip(np.asarray(weights, float), 0.0, None)
+    w = w / w.sum()
+    c = w @ q_t
+    r2 = float(w @ np.sum((q_t - c) ** 2, axis=1))
+    k = r2 / (r2 + prior_m**2)
+    dR_s = Rotation.from_rotvec(k * Rotation.from_matrix(dR).as_rotvec()).as_matrix()
+    c_new = p_t + du + dR @ (c - p_t)  # where the fit moves the centroid
+    return dR_s, c_new - p_t - dR_s @ (c - p_t)
 
 
 def _finite_array(name: str, value, shape_desc: str, ndim: int, last: int | None = None) -> np.ndarray:
@@ -232,6 +250,8 @@ class _ArmState:
     mode: ArmMode = "free"
     grasp_cluster: np.ndarray | None = None
     """Query indices of the cluster this arm grasped (fixed at gating; its support never leaves it)."""
+    low_replans: int = 0
+    """Consecutive replannings at which this HOLDING arm's support was empty (``release_confirmations``)."""
 
 
 class ContactFlowController:
@@ -291,10 +311,16 @@ class ContactFlowController:
         supports = self._support_sets(pred, [obs[n] for n in holding])
         for n in holding:
             sup = supports[n]
+            st = self._state[n]
             if sup.size == 0:
-                waypoints[n], decisions[n] = self._release(obs[n])
-                self._state[n].mode = "free"
+                st.low_replans += 1
+                if st.low_replans >= self.cfg.release_confirmations:
+                    waypoints[n], decisions[n] = self._release(obs[n])
+                    st.mode, st.low_replans = "free", 0
+                else:  # not confirmed yet: keep the jaws closed and hold still
+                    waypoints[n], decisions[n] = self._hold(pred, obs[n])
             else:
+                st.low_replans = 0
                 claimed[sup] = True
                 waypoints[n], decisions[n] = self._track(pred, obs[n], sup)
 
@@ -368,9 +394,12 @@ class ContactFlowController:
                 held += 1
             else:
                 delta = weighted_rigid_fit(q_t, q_t + pred.flow_m[sup, j], w, p_t, collinear_ratio=cfg.collinear_ratio)
+                dR, du = delta.dR, delta.du
+                if cfg.rotation_prior_m > 0:
+                    dR, du = shrink_rotation(dR, du, q_t, w, p_t, cfg.rotation_prior_m)
                 T = np.eye(4)
-                T[:3, :3] = delta.dR @ R_t
-                T[:3, 3] = p_t + delta.du
+                T[:3, :3] = dR @ R_t
+                T[:3, 3] = p_t + du
                 residual = max(residual, delta.residual_m)
                 rank_def = rank_def or delta.rank_deficient
             wps.append(Waypoint(T_obj_tip=T, duration_s=cfg.step_duration_s, jaw=None, label="track"))
@@ -380,6 +409,18 @@ class ContactFlowController:
             rank_deficient=rank_def, held_steps=held, jaw_closed_observed=bool(arm.jaw_closed),
         )
         return wps, dec
+
+    def _stay(self, pred: ContactFlowPrediction, arm: ArmObservation, label: str) -> tuple[list[Waypoint], int]:
+        """One waypoint at the arm's current pose for a chunk's duration, and the chunk's steps."""
+        n = min(self.cfg.replan_steps, pred.horizon)
+        return [Waypoint(T_obj_tip=arm.T_obj_tip.copy(), duration_s=self.cfg.step_duration_s * n, jaw=None,
+                         label=label)], n
+
+    def _hold(self, pred: ContactFlowPrediction, arm: ArmObservation) -> tuple[list[Waypoint], ArmDecision]:
+        """A HOLDING arm whose release is not confirmed yet: jaws stay closed, the pose stays."""
+        wps, n = self._stay(pred, arm, "hold")
+        return wps, ArmDecision(arm=arm.name, action="track", mode_after="holding", support=np.zeros(0, np.int64),
+                                held_steps=n, jaw_closed_observed=bool(arm.jaw_closed))
 
     def _release(self, arm: ArmObservation) -> tuple[list[Waypoint], ArmDecision]:
         """Open in place, then back off along the tip's -z."""
@@ -396,9 +437,7 @@ class ContactFlowController:
     # --- FREE --------------------------------------------------------------------------------------------
 
     def _idle(self, pred: ContactFlowPrediction, arm: ArmObservation) -> tuple[list[Waypoint], ArmDecision]:
-        cfg = self.cfg
-        dur = cfg.step_duration_s * min(cfg.replan_steps, pred.horizon)
-        wps = [Waypoint(T_obj_tip=arm.T_obj_tip.copy(), duration_s=dur, jaw=None, label="idle")]
+        wps, _ = self._stay(pred, arm, "idle")
         return wps, ArmDecision(arm=arm.name, action="idle", mode_after="free", jaw_closed_observed=bool(arm.jaw_closed))
 
     def _gate(

@@ -11,7 +11,8 @@ scene, the robot, the grasping, the recorded frames and the task's success rule 
 3. asks :class:`flowkit.control.ContactFlowController` for a chunk (gating, Eqs. 10-11);
 4. maps the chunk's object-frame tip poses to the world (``T_world_obj = (I, origin)``) and executes them through
    each arm's IK (dVRK remote-centre IK, LapSurgie's port-constrained IK and imprecise controller), one segment
-   per waypoint; then replans.
+   per waypoint, clamping at the joint limits like a joint-space controller (SATURATE_MAX_POSITION_M); then
+   replans.
 
 It stops on the task's success, at the time limit, or on a failure (an unreachable target, a prediction holding
 NaN), which is recorded with its reason; nothing is raised for a failed rollout.
@@ -42,7 +43,7 @@ class RolloutEvent:
 
     t_s: float
     arm: str
-    kind: str  # "close", "open", "grasped", "missed", "slipped", "released"
+    kind: str  # "close", "open", "grasped", "missed", "slipped", "released", "saturated"
     detail: str = ""
 
 
@@ -91,24 +92,62 @@ class RolloutResult:
 
 
 class _TruePerception:
-    """The simulator's points as perception (the top rung of the ladder): K fixed queries by FPS at frame 0."""
+    """The simulator's truth as perception (the ladder's top rung), built by the rules of ``flowkit sim dataset``
+    (:mod:`flowkit.sim.truth_dataset`), so a model trained on true labels sees at deploy what it was trained on:
+    the object frame's origin at the centroid of the visible frame-0 points, K queries by FPS over them, followed
+    through the true tracks (always known), their true visibility, and P_t the visible points of frame t
+    resampled like the ``pointclouds`` stage. When frames are not rendered (the oracle, whose contact flow does
+    not depend on visibility) every simulator point is used (:meth:`_observe_unrendered`)."""
 
     def __init__(self, num_queries: int, num_points: int, seed: int):
         self.k, self.n, self.seed = num_queries, num_points, seed
         self.origin = None
         self.q_idx = self.p_idx = None
-        self.prev = None
+
+    @staticmethod
+    def _visible(ctx, frame: int, m: int) -> np.ndarray:
+        vis = ctx.object_visible_history
+        return np.asarray(vis[frame], bool) if len(vis) > frame else np.ones(m, bool)
+
+    def _cloud(self, ctx, frame: int) -> np.ndarray:
+        from flowkit.etl.stages.pointclouds import resample_exact
+
+        pts = np.asarray(ctx.object_history_world_m[frame], dtype=np.float64)
+        vis = self._visible(ctx, frame, len(pts))
+        if not vis.any():  # the whole object hidden at this frame: its true points rather than an empty cloud
+            vis = np.ones(len(pts), bool)
+        rows, count = resample_exact(pts[vis] - self.origin, self.n, fast=True)
+        return rows.astype(np.float32), count
 
     def observe(self, ctx) -> Observation:
-        pts = np.asarray(ctx.object_history_world_m[-1], dtype=np.float64)
+        t = len(ctx.object_history_world_m) - 1
+        pts = np.asarray(ctx.object_history_world_m[t], dtype=np.float64)
+        if not ctx.object_visible_history:
+            return self._observe_unrendered(ctx, pts)
+        if self.origin is None:
+            vis0 = self._visible(ctx, t, len(pts))
+            vis0 = vis0 if vis0.any() else np.ones(len(pts), bool)
+            seen = np.flatnonzero(vis0)
+            self.origin = pts[seen].mean(axis=0)
+            self.q_idx = seen[farthest_point_sampling(pts[seen], min(self.k, len(seen)))]
+        cloud, count = self._cloud(ctx, t)
+        prev, count_prev = (cloud, count) if t < 1 else self._cloud(ctx, t - 1)
+        q = (pts[self.q_idx] - self.origin).astype(np.float32)
+        vis_q = self._visible(ctx, t, len(pts))[self.q_idx]
+        return Observation(cloud_prev_obj_m=prev, cloud_obj_m=cloud, queries_obj_m=q,
+                           query_valid=np.ones(len(q), bool), origin_world_m=self.origin,
+                           query_visible=vis_q, cloud_count=count, cloud_prev_count=count_prev)
+
+    def _observe_unrendered(self, ctx, pts: np.ndarray) -> Observation:
+        """Without rendered frames (the oracle): every simulator point, queries by FPS from point 0, the cloud a
+        fixed random draw of N points (the rung the oracle figures in docs/benchmarks.md were measured on)."""
         if self.origin is None:
             self.origin = pts.mean(axis=0)
             self.q_idx = farthest_point_sampling(pts, min(self.k, len(pts)), start_index=0)
-            rng = np.random.default_rng(self.seed)
-            self.p_idx = rng.choice(len(pts), self.n, replace=len(pts) < self.n)
+            self.p_idx = np.random.default_rng(self.seed).choice(len(pts), self.n, replace=len(pts) < self.n)
         cloud = (pts[self.p_idx] - self.origin).astype(np.float32)
-        prev = cloud if len(ctx.object_history_world_m) < 2 else (
-            np.asarray(ctx.object_history_world_m[-2])[self.p_idx] - self.origin).astype(np.float32)
+        hist = ctx.object_history_world_m
+        prev = cloud if len(hist) < 2 else (np.asarray(hist[-2])[self.p_idx] - self.origin).astype(np.float32)
         q = (pts[self.q_idx] - self.origin).astype(np.float32)
         return Observation(cloud_prev_obj_m=prev, cloud_obj_m=cloud, queries_obj_m=q,
                            query_valid=np.ones(len(q), bool), origin_world_m=self.origin)
@@ -219,16 +258,63 @@ def _turned(T: np.ndarray, angle_rad: float) -> np.ndarray:
     return out
 
 
+#: Extra tilts of an approach toward the arm's shaft (radians), tried with the first turns when no turn alone can be
+#: followed: a wrist that cannot bend as far as the object's normal asks grasps the same point more along its shaft.
+APPROACH_TILTS_RAD = tuple(np.deg2rad(a) for a in (10, 20, 30))
+APPROACH_TILT_TURNS_RAD = APPROACH_TURNS_RAD[:2]
+
+
+def _tilted(poses: list[np.ndarray], pivot: np.ndarray, toward: np.ndarray, angle_rad: float) -> list[np.ndarray]:
+    """``poses`` turned rigidly about ``pivot`` so that their approach axis (z) tilts by ``angle_rad`` toward the
+    unit direction ``toward`` (never past it)."""
+    from scipy.spatial.transform import Rotation
+
+    z = poses[-1][:3, 2]
+    axis = np.cross(z, toward)
+    s = np.linalg.norm(axis)
+    if s < 1e-9:
+        return poses
+    angle = min(angle_rad, float(np.arctan2(s, z @ toward)))
+    R = Rotation.from_rotvec(axis / s * angle).as_matrix()
+    out = []
+    for T in poses:
+        T2 = np.array(T, dtype=np.float64)
+        T2[:3, :3] = R @ T[:3, :3]
+        T2[:3, 3] = R @ (T[:3, 3] - pivot) + pivot
+        out.append(T2)
+    return out
+
+
 def reachable_approach(arm, poses_world: list[np.ndarray]) -> list[np.ndarray]:
     """The approach ``poses_world`` turned by the first of APPROACH_TURNS_RAD that the arm's IK can follow from its
-    current pose (unchanged when none can: executing it then reports the unreachable target)."""
+    current pose; failing all, tilted toward the shaft by APPROACH_TILTS_RAD about the grasp point (the jaw
+    midpoint of the last pose) with the first turns; unchanged when none can (executing it then reports the
+    unreachable target)."""
     from flowkit.sim.tasks.base import path_reachable
 
     for a in APPROACH_TURNS_RAD:
         cand = [_turned(T, a) for T in poses_world]
         if path_reachable(arm, cand, samples=APPROACH_CHECK_SAMPLES):
             return cand
+    last = poses_world[-1]
+    pivot = last[:3, 3] + 0.5 * arm.features.jaw_length_m * last[:3, 2]
+    shaft = pivot - np.asarray(arm.remote_center_world(), float)
+    shaft /= max(np.linalg.norm(shaft), 1e-12)
+    for tilt in APPROACH_TILTS_RAD:
+        for a in APPROACH_TILT_TURNS_RAD:
+            cand = _tilted([_turned(T, a) for T in poses_world], pivot, shaft, tilt)
+            if path_reachable(arm, cand, samples=APPROACH_CHECK_SAMPLES):
+                return cand
     return poses_world
+
+
+#: How far a commanded tip pose may be moved to bring the arm back inside its joint limits (metres, radians): a
+#: real arm's joint-space controller clamps at a limit, so a target a hair beyond one (Eq. 10's rotation asking
+#: 0.1 deg more wrist yaw than the PSM has) is executed as the nearest pose within the limits
+#: (``Arm.saturate_at_limits``) instead of ending the rollout. Beyond these the target stays unreachable and the
+#: rollout fails with that reason. The scripted expert runs without it.
+SATURATE_MAX_POSITION_M = 2e-3
+SATURATE_MAX_ROTATION_RAD = float(np.deg2rad(6.0))
 
 
 def _segments(chunk, arms: dict, origin: np.ndarray) -> list:
@@ -304,6 +390,8 @@ def _run_rollout(cfg: DeployConfig, seed: int, *, keep_steps: bool) -> RolloutRe
     def driver(ctx):
         arms = ctx.arms
         names = tuple(ctx.active_arms)
+        for n in names:
+            arms[n].saturate_at_limits(SATURATE_MAX_POSITION_M, SATURATE_MAX_ROTATION_RAD)
         controller = ContactFlowController(cfg.controller, names)
         controller.reset()
         perception = (_TruePerception(cfg.num_queries, cfg.num_points, seed) if cfg.perception == "true"
@@ -315,6 +403,7 @@ def _run_rollout(cfg: DeployConfig, seed: int, *, keep_steps: bool) -> RolloutRe
         t_sim = 0.0
         holding_prev = {n: False for n in names}
         jaw_cmd = {n: None for n in names}
+        sat_prev = {n: 0 for n in names}
         while t_sim < cfg.duration_s:
             if t_sim > 0 and ctx.task.check_success(ctx).success:
                 return
@@ -358,6 +447,10 @@ def _run_rollout(cfg: DeployConfig, seed: int, *, keep_steps: bool) -> RolloutRe
                         info["events"].append(RolloutEvent(t_sim, n, kind))
                     holding_prev[n] = h
             for n in names:
+                if arms[n].saturated_steps > sat_prev[n]:
+                    info["events"].append(RolloutEvent(t_sim, n, "saturated",
+                                                       f"{arms[n].saturated_steps - sat_prev[n]} servo steps at the joint limits"))
+                    sat_prev[n] = arms[n].saturated_steps
                 missed = jaw_cmd[n] == "close" and arms[n].jaw_closed and ctx.graspers[n].holding is None
                 if missed and not any(e.arm == n and e.kind == "missed" for e in info["events"][-3:]):
                     info["events"].append(RolloutEvent(t_sim, n, "missed"))
@@ -368,7 +461,10 @@ def _run_rollout(cfg: DeployConfig, seed: int, *, keep_steps: bool) -> RolloutRe
                     commanded_world={n: np.stack(v) for n, v in commanded.items()},
                     reached_world={n: np.array(arms[n].tip_pose()) for n in names}))
 
-    data = run_episode(cfg.episode_config(seed, render=cfg.perception == "online"), driver=driver)
+    # Frames are rendered for the online perception (its input) and for a model on true perception (the true
+    # visibility the truth dataset holds); the oracle's true perception needs none.
+    render = cfg.perception == "online" or cfg.policy != "oracle"
+    data = run_episode(cfg.episode_config(seed, render=render), driver=driver)
     success = bool(data.outcome.success) and info["failure"] is None
     reason, detail = "", data.outcome.reason
     if not success:

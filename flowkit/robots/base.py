@@ -168,6 +168,8 @@ class Arm(ABC):
         self._jaw_open = float(jaw_open_rad)
         self._jaw_closed = float(jaw_closed_rad)
         self._body: PybulletBody | None = None
+        self._saturation: tuple[float, float] | None = None
+        self.saturated_steps = 0
         self._check_limits(self._q, what="home joints")
         self._check_jaw(self._jaw)
 
@@ -195,6 +197,14 @@ class Arm(ABC):
         default: the current joints. Returns an :class:`IKResult` whose ``success`` is False when the target
         is unreachable; it does not raise.
         """
+
+    def nearest_pose_within_limits(self, T_world_tip: np.ndarray, q_seed: np.ndarray | None = None) -> np.ndarray | None:
+        """The tool-tip pose nearest ``T_world_tip`` that the joint limits allow, for a target the IK refuses (a
+        real arm's controller saturates at a limit): default, FK of the IK's answer clipped to the limits.
+        None when the IK gave no finite answer. Embodiments with a better notion override it."""
+        res = self.solve_ik(T_world_tip, q_seed)
+        q = np.clip(np.asarray(res.q, float), self._features.lower[:-1], self._features.upper[:-1])
+        return self.forward_tip(q) if np.all(np.isfinite(q)) else None
 
     @abstractmethod
     def remote_center_world(self) -> np.ndarray:
@@ -280,10 +290,42 @@ class Arm(ABC):
 
     def servo(self, T_world_tip: np.ndarray) -> None:
         """One control step (``control_dt_s``) toward ``T_world_tip``. Embodiments add rate limits, lag or
-        noise here. Raises :class:`UnreachableTargetError` (state unchanged) when the IK fails."""
+        noise here. Raises :class:`UnreachableTargetError` (state unchanged) when the IK fails, unless
+        :meth:`saturate_at_limits` is on and the target is within its tolerance of the limits: then the arm
+        goes to :meth:`nearest_pose_within_limits` instead and ``saturated_steps`` counts it."""
         T = as_pose_matrix(T_world_tip, what=f"{self.name}.servo(T_world_tip)")
-        self._q = self._servo_step(T)
+        try:
+            self._q = self._servo_step(T)
+        except UnreachableTargetError:
+            q = None if self._saturation is None else self._saturated_step(T)
+            if q is None:
+                raise
+            self._q = q
+            self.saturated_steps += 1
         self._sync()
+
+    def saturate_at_limits(self, max_position_m: float | None, max_rotation_rad: float = 0.0) -> None:
+        """Servo like a joint-space controller that clamps at the joint limits: a target whose nearest pose
+        within the limits is at most ``max_position_m`` / ``max_rotation_rad`` away is executed as that pose.
+        ``None`` turns it off (the default: the scripted expert's targets must all be reachable)."""
+        self._saturation = None if max_position_m is None else (float(max_position_m), float(max_rotation_rad))
+
+    def _saturated_step(self, T_world_tip: np.ndarray) -> np.ndarray | None:
+        """Joints of a servo step to :meth:`nearest_pose_within_limits` of a target the IK refused, when that pose
+        is within the saturation tolerance and reachable; None otherwise (the caller re-raises the refusal)."""
+        from flowkit.robots.transforms import pose_error
+
+        max_m, max_rad = self._saturation
+        T_sat = self.nearest_pose_within_limits(T_world_tip, self._q)
+        if T_sat is None:
+            return None
+        pe, re = pose_error(T_world_tip, T_sat)
+        if pe > max_m or re > max_rad:
+            return None
+        try:
+            return self._servo_step(T_sat)
+        except UnreachableTargetError:
+            return None
 
     def set_jaw(self, angle_rad: float) -> None:
         """Set the jaw opening angle (rad) immediately; limits are checked."""

@@ -5,9 +5,11 @@ beside a held grasp, and a support set that never leaves the grasped region."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from flowkit.control import ArmObservation, ContactFlowController, ContactFlowPrediction, ControllerConfig
 from flowkit.control.gating import grasp_point
+from flowkit.errors import ConfigError
 
 MM = 1e-3
 H = 6
@@ -148,3 +150,42 @@ def test_contact_from_another_jaw_at_the_edge_of_the_grasped_region_does_not_hol
     c2[6:11] = 0.9
     chunk = ctl.step(_pred(q, c2), [held1, held2])
     assert chunk.decisions["psm1"].action == "release" and chunk.decisions["psm2"].action == "track"
+
+def test_rotation_prior_shrinks_the_turn_of_a_small_support_and_keeps_its_centroid_motion():
+    from scipy.spatial.transform import Rotation
+
+    from flowkit.control.controller import shrink_rotation
+
+    q = np.array([[0.003, 0.0, 0.0], [-0.003, 0.0, 0.0], [0.0, 0.003, 0.0], [0.0, -0.003, 0.0]])  # r = 3 mm
+    w = np.ones(4)
+    p = np.array([0.0, 0.0, 0.01])
+    dR = Rotation.from_rotvec([0.0, 0.0, 0.2]).as_matrix()
+    du = np.array([0.001, 0.002, 0.0])
+    dR_s, du_s = shrink_rotation(dR, du, q, w, p, prior_m=0.003)  # r^2 / (r^2 + l^2) = 1/2
+    np.testing.assert_allclose(Rotation.from_matrix(dR_s).as_rotvec(), [0.0, 0.0, 0.1], atol=1e-12)
+    c = q.mean(axis=0)
+    np.testing.assert_allclose(p + du_s + dR_s @ (c - p), p + du + dR @ (c - p), atol=1e-12)  # same centroid
+    dR_0, du_0 = shrink_rotation(np.eye(3), du, q, w, p, prior_m=0.003)
+    np.testing.assert_allclose(dR_0, np.eye(3), atol=1e-12)
+    np.testing.assert_allclose(du_0, du, atol=1e-12)  # a pure translation is untouched
+
+
+def test_release_confirmations_ride_over_one_low_prediction_and_release_on_the_second():
+    q = _line(-2, 5)
+    c_grasp = np.zeros((5, H))
+    c_grasp[:, 1:] = 0.9
+    ctl = ContactFlowController(ControllerConfig(release_confirmations=2), ("psm1",))
+    chunk = ctl.step(_pred(q, c_grasp), [_arm("psm1", [0.0, 0.0, 0.03], port=[0.11, -0.06, 0.14])])
+    assert chunk.decisions["psm1"].action == "approach"
+    held = _arm("psm1", None, closed=True, port=[0.11, -0.06, 0.14], T=chunk.waypoints["psm1"][-1].T_obj_tip)
+    low = np.zeros((5, H))
+    # One low prediction: hold still with the jaws closed; contact back: track; two low in a row: release.
+    for c, action in ((low, "track"), (c_grasp, "track"), (low, "track"), (low, "release")):
+        chunk = ctl.step(_pred(q, c), [held])
+        assert chunk.decisions["psm1"].action == action
+    # The default (1) is the paper's rule: the first low prediction releases.
+    ctl1 = ContactFlowController(ControllerConfig(), ("psm1",))
+    ctl1.step(_pred(q, c_grasp), [_arm("psm1", [0.0, 0.0, 0.03], port=[0.11, -0.06, 0.14])])
+    assert ctl1.step(_pred(q, low), [held]).decisions["psm1"].action == "release"
+    with pytest.raises(ConfigError):
+        ControllerConfig(release_confirmations=0)

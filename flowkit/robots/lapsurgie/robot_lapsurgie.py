@@ -17,7 +17,7 @@ from flowkit.robots.lapsurgie.configuration_lapsurgie import (
 )
 from flowkit.robots.lapsurgie.controller_lapsurgie import ImpreciseTracker
 from flowkit.robots.lapsurgie.kinematics_arm import arm_limits, arm_tree, dls_ik, torso_shapes
-from flowkit.robots.lapsurgie.kinematics_instrument import port_constrained_solutions
+from flowkit.robots.lapsurgie.kinematics_instrument import grip_tip, port_constrained_solutions
 from flowkit.robots.registry import register_robot
 from flowkit.robots.transforms import invert, make_T, pose_error
 
@@ -118,15 +118,18 @@ class LapArm(Arm):
                     cost = float(np.sum((r.q - seed) ** 2))
                     if best is None or cost < best[0]:
                         best = (cost, np.concatenate([r.q, [s.pitch_rad, s.yaw_rad]]))
-                elif worst is None or r.position_error_m < worst.position_error_m:
-                    worst = r
+                elif worst is None or r.position_error_m < worst[0].position_error_m:
+                    worst = (r, s)
             if best is not None:
                 break
         if best is None:
+            worst, worst_sol = worst
             at_limit = [n for n, v, lo, hi in zip(ARM_JOINT_NAMES, worst.q, self._lower, self._upper)
                         if v <= lo + 1e-6 or v >= hi - 1e-6]
             lim = f"; joints at their limits: {at_limit}" if at_limit else ""
-            return IKResult(q=np.concatenate([worst.q, [0.0, 0.0]]), position_error_m=worst.position_error_m,
+            # q: the arm's best effort (within its limits) with that instrument solution's wrist angles.
+            return IKResult(q=np.concatenate([worst.q, [worst_sol.pitch_rad, worst_sol.yaw_rad]]),
+                            position_error_m=worst.position_error_m,
                             rotation_error_rad=worst.rotation_error_rad, success=False,
                             message=f"arm cannot reach the instrument grip (residual "
                                     f"{worst.position_error_m * 1e3:.2f} mm, {math.degrees(worst.rotation_error_rad):.2f} "
@@ -136,6 +139,25 @@ class LapArm(Arm):
         ok = pe < 1e-6 and re < 1e-6
         return IKResult(q=q, position_error_m=pe, rotation_error_rad=re, success=ok,
                         message="" if ok else f"residual {pe * 1e3:.3g} mm too large", iterations=total_iter)
+
+    def nearest_pose_within_limits(self, T_world_tip: np.ndarray, q_seed: np.ndarray | None = None) -> np.ndarray | None:
+        """The tool-tip pose nearest ``T_world_tip`` that the limits allow, for a target the IK refuses: the
+        instrument's wrist angles clipped to their limits on each port-constrained placement that exceeds them
+        with a fine insertion (the shaft through the port, the tip moved as little as possible), else the arm's
+        best effort (base class). None when neither gives a pose."""
+        T_torso_tip = self._T_torso_world @ np.asarray(T_world_tip, float)
+        inst = self.cfg.instrument
+        best, best_err = None, math.inf
+        for s in port_constrained_solutions(T_torso_tip, self._port_torso, inst):
+            if not s.problem or not inst.min_insertion_m <= s.insertion_m <= inst.shaft_length_m:
+                continue  # within the wrist's limits (the arm is what fails) or a bad insertion: nothing to clip
+            lim = inst.wrist_limit_rad
+            T = self.T_world_torso @ s.T_ref_grip @ grip_tip(float(np.clip(s.pitch_rad, -lim, lim)),
+                                                          float(np.clip(s.yaw_rad, -lim, lim)), inst)
+            pe, re = pose_error(np.asarray(T_world_tip, float), T)
+            if pe + re * 0.01 < best_err:
+                best, best_err = T, pe + re * 0.01
+        return best if best is not None else super().nearest_pose_within_limits(T_world_tip, q_seed)
 
     def _servo_step(self, T_world_tip: np.ndarray) -> np.ndarray:
         state = self.tracker.get_state()

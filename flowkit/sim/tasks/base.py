@@ -76,6 +76,9 @@ class EpisodeContext:
     driver reads the live endoscope from here."""
     rgb_right_frames: list[np.ndarray] = field(default_factory=list)
     """Per recorded frame, (H, W, 3) uint8 right image."""
+    object_visible_history: list[np.ndarray] = field(default_factory=list)
+    """Per recorded frame, (M,) bool: which tracked object points the left camera sees (``gt/track_visible``;
+    empty when frames are not rendered)."""
     task: Task | None = None
     """The task being run (its success check, for a closed-loop driver that stops on success)."""
 
