@@ -23,6 +23,7 @@ def contact_flow_metrics(
     queries: np.ndarray,
     *,
     contact_threshold: float = 0.5,
+    contact_valid: np.ndarray | None = None,
 ) -> dict[str, float]:
     """Metrics of predictions against dataset targets; NaN where a metric has nothing to average.
 
@@ -32,6 +33,8 @@ def contact_flow_metrics(
         target: (M, K, H, 4) dataset contact flow.
         valid: (M, K, H) contact_flow_valid.
         queries: (M, K, 3) query positions q_t, metres.
+        contact_valid: (M, K, H) contact_flow_contact_valid, where contact is scored (it keeps hidden
+            queries that Eq. 4 holds); None: ``valid``.
 
     Returns:
         ``ade_mm``: mean displacement error over valid (query, step) pairs; ``fde_mm``: the same at the last
@@ -46,15 +49,16 @@ def contact_flow_metrics(
     ade = float(err[v].mean()) if v.any() else math.nan
     vf = v[..., -1]
     fde = float(err[..., -1][vf].mean()) if vf.any() else math.nan
+    cv = v if contact_valid is None else np.asarray(contact_valid) > 0
     gt_pos = target[..., 3] > contact_threshold
     pr_pos = pred_contact > contact_threshold
-    tp = float((gt_pos & pr_pos & v).sum())
-    fp = float((~gt_pos & pr_pos & v).sum())
-    fn = float((gt_pos & ~pr_pos & v).sum())
+    tp = float((gt_pos & pr_pos & cv).sum())
+    fp = float((~gt_pos & pr_pos & cv).sum())
+    fn = float((gt_pos & ~pr_pos & cv).sum())
     f1 = 2 * tp / (2 * tp + fp + fn) if (2 * tp + fp + fn) > 0 else math.nan
     neg = -np.inf
-    gt_c = np.where(v, target[..., 3], neg)  # (M, K, H)
-    pr_c = np.where(v, pred_contact, neg)
+    gt_c = np.where(cv, target[..., 3], neg)  # (M, K, H)
+    pr_c = np.where(cv, pred_contact, neg)
     has = gt_c.max(axis=1) > contact_threshold  # (M, H)
     errs = []
     for m, h in zip(*np.nonzero(has)):
@@ -67,7 +71,8 @@ def contact_flow_metrics(
 
 
 def baseline_metrics(
-    target: np.ndarray, valid: np.ndarray, queries: np.ndarray, *, contact_threshold: float = 0.5
+    target: np.ndarray, valid: np.ndarray, queries: np.ndarray, *, contact_threshold: float = 0.5,
+    contact_valid: np.ndarray | None = None,
 ) -> dict[str, float]:
     """The metrics of trivial predictors on the same targets (shapes as in :func:`contact_flow_metrics`).
 
@@ -79,9 +84,9 @@ def baseline_metrics(
     """
     m = contact_flow_metrics(
         np.zeros_like(target[..., :3]), np.ones_like(target[..., 3]), target, valid, queries,
-        contact_threshold=contact_threshold,
+        contact_threshold=contact_threshold, contact_valid=contact_valid,
     )
-    v = np.asarray(valid) > 0
+    v = np.asarray(valid if contact_valid is None else contact_valid) > 0
     gt_c = np.where(v, target[..., 3], -np.inf)
     has = gt_c.max(axis=1) > contact_threshold  # (M, H)
     errs = []
@@ -458,6 +463,7 @@ def validation_metrics(
     valid: np.ndarray,
     queries_m: np.ndarray,
     queries_prev_m: np.ndarray,
+    contact_valid: np.ndarray | None = None,
     *,
     contact_threshold: float = 0.5,
 ) -> dict[str, float]:
@@ -471,14 +477,14 @@ def validation_metrics(
         sample_flows: (S, M, K, H, 3) metres.  sample_contacts: (S, M, K, H) in [0, 1].
         target, valid, queries_m, queries_prev_m: as in :func:`split_flow_metrics` (non-finite targets
         must already be marked invalid and zeroed).
+        contact_valid: where contact is scored (:func:`contact_flow_metrics`); None: ``valid``.
     """
     flows = np.asarray(sample_flows)
     contacts = np.asarray(sample_contacts)
-    out = contact_flow_metrics(flows.mean(0), contacts.mean(0), target, valid, queries_m,
-                               contact_threshold=contact_threshold)
-    one = contact_flow_metrics(flows[0], contacts.mean(0), target, valid, queries_m,
-                               contact_threshold=contact_threshold)
+    kw = {"contact_threshold": contact_threshold, "contact_valid": contact_valid}
+    out = contact_flow_metrics(flows.mean(0), contacts.mean(0), target, valid, queries_m, **kw)
+    one = contact_flow_metrics(flows[0], contacts.mean(0), target, valid, queries_m, **kw)
     out.update(sample_ade_mm=one["ade_mm"], sample_fde_mm=one["fde_mm"])
-    out.update(baseline_metrics(target, valid, queries_m, contact_threshold=contact_threshold))
+    out.update(baseline_metrics(target, valid, queries_m, **kw))
     out.update(split_flow_metrics(flows, target, valid, queries_m, queries_prev_m))
     return out

@@ -177,13 +177,15 @@ def _val_rows(split: Split, max_samples: int) -> np.ndarray:
 
 
 def validation_targets(table: FrameTable, rows: np.ndarray) -> tuple[np.ndarray, ...]:
-    """(target, valid, q_t, q_{t-1}) of ``rows``; non-finite targets count as invalid and are zeroed, as in
-    :meth:`FrameTable.batch`. q_{t-1} is the query row of P_{t-1} (``prev_row``), so q_t at an episode's
-    first frame."""
+    """(target, valid, q_t, q_{t-1}, contact_valid) of ``rows``; non-finite targets count as invalid (both masks)
+    and are zeroed, as in :meth:`FrameTable.batch`. q_{t-1} is the query row of P_{t-1} (``prev_row``), so q_t at an
+    episode's first frame. ``contact_valid``: where the contact channel is supervised (it includes hidden
+    queries held by Eq. 4), ``valid`` for datasets written before that field."""
     target, queries = table.target[rows], table.queries[rows]
     finite = np.isfinite(target).all(-1)
     valid, target = table.valid[rows] * finite, np.where(finite[..., None], target, 0.0)
-    return target, valid, queries, table.queries[table.prev_row[rows]]
+    contact_valid = (table.valid if table.contact_valid is None else table.contact_valid)[rows] * finite
+    return target, valid, queries, table.queries[table.prev_row[rows]], contact_valid
 
 
 @torch.no_grad()

@@ -221,3 +221,22 @@ def test_holm_and_paired_comparison():
     assert s["n"] == {"a": 4, "b": 4, "all": 8}
     assert s["median_iqr_mm"]["surgflow"]["all"][0] == pytest.approx(np.median(ours))
     assert s["comparisons"]["all"]["random"]["p_holm"] == pytest.approx(2 / 256)  # both p = 2^-8, Holm
+
+
+def test_contact_is_scored_where_contact_is_valid_even_when_the_flow_is_not():
+    # q1 is hidden (no flow target) but held by Eq. 4: contact 1 at both steps, flow invalid, contact valid.
+    target = np.zeros((1, 2, 2, 4), np.float32)
+    target[0, 1, :, 3] = 1.0
+    valid = np.array([[[1, 1], [0, 0]]], np.float32)
+    contact_valid = np.ones((1, 2, 2), np.float32)
+    queries = np.array([[[0.0, 0.0, 0.0], [0.01, 0.0, 0.0]]], np.float32)
+    pred_contact = np.array([[[0.0, 0.0], [0.9, 0.9]]], np.float32)  # right on the hidden query
+    flow = np.zeros((1, 2, 2, 3), np.float32)
+    old = contact_flow_metrics(flow, pred_contact, target, valid, queries)
+    assert math.isnan(old["contact_f1"])  # scored on the flow mask, the held contact is invisible
+    m = contact_flow_metrics(flow, pred_contact, target, valid, queries, contact_valid=contact_valid)
+    assert m["contact_f1"] == pytest.approx(1.0) and m["grasp_error_mm"] == pytest.approx(0.0)
+    assert m["ade_mm"] == pytest.approx(0.0)  # flow still only where the flow is valid
+    b = baseline_metrics(target, valid, queries, contact_valid=contact_valid)
+    assert b["all_contact_f1"] == pytest.approx(2 * 2 / (2 * 2 + 2))  # tp 2, fp 2 (q0 at both steps)
+    assert b["random_grasp_error_mm"] == pytest.approx(5.0, rel=1e-5)  # mean over q0 (10 mm) and q1 (0)
