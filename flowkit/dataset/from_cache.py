@@ -162,4 +162,16 @@ def _checked_sources(results: Iterable[Any], source, out: Path, cache_dir: Path,
             r.error = (f"not written to the dataset: cannot read its stage cache under {Path(cache_dir) / 'episodes' / r.episode} "
                        f"({type(exc).__name__}: {exc}); rerun flowkit extract with --force for this input")
             continue
-        yield LazyEpisode(name=r.episode, loader=lambda arrays=arrays: arrays)
+        yield reloadable(arrays, lazy)
+
+
+def reloadable(arrays: EpisodeArrays, lazy: LazyEpisode) -> LazyEpisode:
+    """A source that hands out the already loaded (and checked) ``arrays`` once and loads ``lazy`` afresh after
+    that: the writer's re-encoding after lost frames loads a source twice, and the first arrays' frame stream
+    is consumed by then (it failed with "frames yielded no stereo pair")."""
+    first = [arrays]
+
+    def loader() -> EpisodeArrays:
+        return first.pop() if first else lazy.load()
+
+    return LazyEpisode(name=lazy.name, loader=loader)

@@ -81,6 +81,20 @@ def test_dropped_frame_is_reencoded_not_reported_ok(tmp_path, monkeypatch):
     assert not (tmp_path / "ds.staging").exists()
 
 
+def test_dropped_frame_of_a_checked_extraction_source_is_reencoded(tmp_path, monkeypatch):
+    # flowkit extract hands the writer each episode already loaded once (checked before LeRobot): the
+    # re-encoding after a lost frame must load it afresh, not reuse its consumed frame stream.
+    from flowkit.dataset.from_cache import reloadable
+
+    dropped = _drop_one_left_frame(monkeypatch)
+    root = tmp_path / "ds"
+    sources = [reloadable(make_episode(n, seed=i), _lazy(n, i)) for i, n in enumerate(("rec_a", "rec_b"))]
+    result = write_dataset(root, REPO_ID, sources, DatasetWriterConfig(parallel_encoding=False, commit_every=2))
+    assert dropped == [3]
+    assert result.reencoded == ("rec_a", "rec_b") and result.written == ("rec_a", "rec_b")
+    assert verify_episode_frames(root, {0: ("rec_a", 8), 1: ("rec_b", 8)}) == []
+
+
 def test_dropped_frame_of_unreloadable_episode_fails_it_and_keeps_earlier_commits(tmp_path, monkeypatch):
     root = tmp_path / "ds"
     write_dataset(root, REPO_ID, [make_episode("rec_a", seed=0)], STREAMING)
