@@ -12,13 +12,14 @@ prints per task:
 - **jaw midpoint error by phase**: ``|p^jaw_t - gt grasp centre|`` (median, mm; the gt centre is halfway
   between the gt base and the gt tips' midpoint, as the simulator's contact rule), and of its two parts
   (the base keypoint vs gt base, the tips' midpoint vs gt tips' midpoint), over frames where p^jaw exists.
-- **contact counterfactual ladder**: the contact of ``c > 0.5`` (P / R / F1, same ground-truth labels and
-  covered samples as ``bench_extraction.py``) recomputed with Eq. (3)-(4) while the extracted inputs are
+- **contact counterfactual ladder**: the contact recomputed with Eq. (3)-(4) while the extracted inputs are
   replaced one by one by their ground truth: (1) as extracted; (2) gt closure ``g_t``; (3) and the gt grasp
-  centre as ``p^jaw_t``; (4) and every covered query visible (``v = 1``, Eq. (4)'s hold never applies);
-  (5) and the queries' true positions (gt surface, k=4 interpolation) instead of the smoothed ones. The
-  change of FN / FP at each step is what that input costs; what remains at (5) comes from ``d_prox``,
-  ``lambda`` and the filter's lag (``alpha``, ``gamma``) against the simulator's 6 mm rule.
+  centre as ``p^jaw_t``; (4) and the queries' true visibility; (5) and the queries' true positions, which
+  is the perception grade's reference itself (``flowkit.sim.grading``: true inputs). Each rung is scored
+  both ways, on the covered samples: the engagement grade (P / R / F1 of ``c > 0.5`` against physical
+  holding) and the perception grade (mean |c - c_true| and F1 against the true-input contact, which is
+  0 / 1 at rung 5 by construction). The change at each rung is what that input costs; what rung 5 still
+  misses against holding comes from ``d_prox``, ``lambda`` and the filter's lag (``alpha``, ``gamma``).
 """
 
 from __future__ import annotations
@@ -30,15 +31,22 @@ from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial import cKDTree
 
-from flowkit.etl.stages.contact import contact_evidence, contact_filter
+from flowkit.etl.stages.contact import ContactFilteredConfig, contact_evidence, contact_filter
+from flowkit.sim.grading import (
+    ContactGrade,
+    attach_queries,
+    engaged_queries,
+    grade_contact,
+    grasp_point_errors_m,
+    true_input_contact,
+)
 
 _spec = importlib.util.spec_from_file_location("bench_extraction", Path(__file__).with_name("bench_extraction.py"))
 bench = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(bench)  # type: ignore[union-attr]
 
-STEPS = ("extracted", "+gt closure", "+gt p^jaw", "+all visible", "+true query pos")
+STEPS = ("extracted", "+gt closure", "+gt p^jaw", "+true visibility", "+true query pos (= true inputs)")
 
 
 def _gt_center(jaw_pts: np.ndarray) -> np.ndarray:
@@ -68,9 +76,16 @@ def analyze_episode(rec: Path, cache: Path, params: dict) -> dict:
     outcome = json.loads((gt / "outcome.json").read_text())
     phases = json.loads((gt / "phases.json").read_text())["phases"]
     T, K = cov.shape
-    n = min(closed.shape[1], gt_jaw.shape[1])
-    center_obj = _gt_center(gt_pts) - origin
-    holding = gt_contact.any(axis=1)
+    # Extracted tool i is the prompts' tool i, the recording's arm tools[i].
+    meta = json.loads((rec / "meta.json").read_text())
+    task, arms = meta.get("task_name", ""), meta["arms"]
+    tools = [arms.index(t["name"]) for t in json.loads((rec / "prompts.json").read_text()).get("tools", [])]
+    n = min(closed.shape[1], len(tools))
+    tools = tools[:n]
+    center_obj = _gt_center(gt_pts[:, tools]) - origin
+    holding = gt_contact.any(axis=1)[:, tools]
+    gt_pts_all = gt_pts
+    gt_jaw, gt_pts = gt_jaw[:, tools], gt_pts[:, tools]
     out: dict = {"jaw": defaultdict(lambda: np.zeros(3, int)), "mid": defaultdict(list), "base": defaultdict(list),
                  "tips": defaultdict(list)}
     for t in range(T):
@@ -85,36 +100,32 @@ def analyze_episode(rec: Path, cache: Path, params: dict) -> dict:
                 tm = 0.5 * (kp[t, i, 0] + kp[t, i, 1])
                 out["tips"][phases[t]].append(
                     1000 * np.linalg.norm(tm - (0.5 * (gt_pts[t, i, 0] + gt_pts[t, i, 1]) - origin)))
-    # Ground-truth contact label and true position of each covered query (as bench_extraction.py).
-    gtc = np.zeros((T, K), bool)
-    pos_true = np.full((T, K, 3), np.nan)
+    # Each covered query's true trajectory and visibility, and the two grades' references (flowkit.sim.grading).
     qw = q + origin
-    first = np.argmax(cov, axis=0)
-    for k in np.flatnonzero(cov.any(axis=0)):
-        t0 = first[k]
-        d, idx = cKDTree(gt_tracks[t0]).query(qw[t0, k], k=4)
-        w = 1.0 / np.maximum(d, 1e-4)
-        w /= w.sum()
-        pos = (gt_tracks[:, idx] * w[None, :, None]).sum(1)
-        pos_true[:, k] = pos - origin
-        near = np.linalg.norm(pos[:, None] - _gt_center(gt_pts)[:, : holding.shape[1]], axis=-1) <= bench.CONTACT_RADIUS_M
-        gtc[:, k] = gt_contact[:, idx[0]].any(-1) | (near & holding).any(-1)
+    tq = attach_queries(qw, cov, gt_tracks, np.load(gt / "track_visible.npy").astype(bool))
+    pos_true = tq.position_world_m - origin
+    engaged = engaged_queries(tq, gt_contact, gt_pts_all, rigid=task in bench.NEEDLE_TASKS)
+    cfg = ContactFilteredConfig(**params)
+    c_true = true_input_contact(tq, gt_pts, gt_jaw, cfg)
+    gtc = engaged
     dp, lam = params["d_prox_mm"] * 1e-3, params["lambda_mm"] * 1e-3
-    out["steps"] = []
+    out["steps"], out["perception"] = [], []
+    points = outcome.get("grasp_point_world_m", {}) or {}
     for s in range(len(STEPS)):
-        g = gt_jaw[:, :n] if s >= 1 else closed[:, :n]
-        p = center_obj[:, :n] if s >= 2 else mid[:, :n]
-        v = cov if s >= 3 else vis
+        g = gt_jaw if s >= 1 else closed[:, :n]
+        p = center_obj if s >= 2 else mid[:, :n]
+        v = tq.visible & cov if s >= 3 else vis
         qq = pos_true if s >= 4 else q
         cc = np.zeros((T, K))
-        for i in range(n):
-            e = contact_evidence(qq, p[:, i], d_prox_m=dp, lambda_m=lam)
+        for i in range(p.shape[1]):
+            e = contact_evidence(np.nan_to_num(qq, nan=np.inf), p[:, i], d_prox_m=dp, lambda_m=lam)
             cc = np.maximum(cc, contact_filter(e, g[:, i], v, alpha=params["alpha"], gamma=params["gamma"]))
-        pred = cc > 0.5
-        m = cov
-        out["steps"].append(np.array([(pred & gtc & m).sum(), (pred & ~gtc & m).sum(), (~pred & gtc & m).sum()]))
-        out.setdefault("grasp", []).append(bench.grasp_errors(np.nan_to_num(qq, nan=np.inf) + origin if s >= 4 else qw,
-                                                              cov, cc, gt_contact, outcome))
+        eg = grade_contact(cc, engaged, cov)
+        out["steps"].append(np.array([eg.tp, eg.fp, eg.fn]))
+        out["perception"].append(grade_contact(cc, c_true, cov))
+        qpos = np.nan_to_num(qq, nan=np.inf) + origin if s >= 4 else qw
+        out.setdefault("grasp", []).append([1000 * x for x in grasp_point_errors_m(
+            qpos, cov, cc, gt_contact, points, gt_tracks, arc=task in bench.NEEDLE_TASKS)])
     # Bias of the positions Eq. (3) compares, on the gt-contact samples: query (smoothed - true) and
     # p^jaw (extracted - gt centre), object frame (= world orientation), mean vector, mm.
     sel = gtc & cov
@@ -170,12 +181,15 @@ def main() -> None:
             m = [_phase_median(res, key, ph) for key in ("mid", "base", "tips")]
             print(f"| {ph} | {j[0]} | {j[1]} ({j[1] / j[0]:.2f}) | {j[2]} ({j[2] / j[0]:.2f}) | {m[0]:.1f} | "
                   f"{m[1]:.1f} | {m[2]:.1f} |")
-        print("\n| contact inputs | P / R / F1 | grasp err med (mm) (hits/tools) |")
-        print("|---|---|---|")
+        print("\n| contact inputs | engagement grade P / R / F1 | perception grade mean abs err / F1 | "
+              "grasp err med (mm) (hits/tools) |")
+        print("|---|---|---|---|")
         for s, name in enumerate(STEPS):
             tp, fp, fn = (int(x) for x in sum(r["steps"][s] for r in res))
+            pg = sum((r["perception"][s] for r in res), ContactGrade())
             ge = np.array([g for r in res for g in r["grasp"][s]])
-            print(f"| {name} | {_prf(tp, fp, fn)} | {np.median(ge):.2f} ({int(np.isfinite(ge).sum())}/{ge.size}) |")
+            print(f"| {name} | {_prf(tp, fp, fn)} | {pg.mean_abs_error:.3f} / {pg.f1:.2f} | "
+                  f"{np.median(ge):.2f} ({int(np.isfinite(ge).sum())}/{ge.size}) |")
         qb, jb = np.concatenate([r["q_bias"] for r in res]), np.concatenate([r["jaw_bias"] for r in res])
         print(f"\nOn gt-contact samples (mm, world axes): query smoothed - true: mean {np.round(qb.mean(0), 2)}, "
               f"median |.| {np.median(np.linalg.norm(qb, axis=1)):.2f}; p^jaw - gt centre while holding: mean "

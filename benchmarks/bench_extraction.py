@@ -17,23 +17,23 @@ recomputes from a stage) and prints one markdown row per task. Metrics, per task
   It measures flow (the training target), not the absolute frame-0 offset, which mixes in the
   ground-truth surface sampling (reported separately as "frame-0 offset").
 - **lost**: fraction of queries not covered by the spline at the last frame.
-- **contact P / R / F1**: ``c > 0.5`` against the ground-truth contact of the query, pooled over covered
-  (t, query) samples. The simulator marks its surface points within ``CONTACT_RADIUS_M`` (6 mm) of a
-  closed, holding jaw's grasp centre, plus the grasp's anchored nodes. A query is in contact when its
-  nearest surface point is, *or* when a jaw holds the object and the query's true position (the same
-  k=4 interpolation as the track error) lies within 6 mm of that jaw's true grasp centre
-  (``gt/jaw_points_world_m``: halfway between base and tips' midpoint). The second clause applies the
-  simulator's own rule to the query itself: a soft flap's surface points are its ~7 mm-spaced FEM nodes
-  (single_reveal: 121 nodes, at most 2 marked per frame), so "nearest node" alone marks almost no query
-  and made contact F1 meaningless there; on the dense needle points the two clauses nearly coincide.
+- **contact, two grades** (``flowkit.sim.grading``; docs/extraction.md, "Grading contact"), pooled over
+  covered (t, query) samples. Each extracted query gets its true trajectory (attached at its first covered
+  frame to its k=4 nearest true surface points) and true visibility.
+  *Perception grade*: the extracted contact against Eqs. (3)-(4) with the same parameters on the true inputs
+  (true closure, true jaw midpoint, true query positions and visibility): mean |c - c_true| and P / R / F1
+  of ``c > 0.5``. *Engagement grade*: against physical holding (a jaw holds the object and, needles, the
+  query is within 3 mm of the jaw bar; tissue, most of its support is on the nodes the simulator marks for
+  the jaw): P / R / F1 of the extracted contact, and F1 of the true-input contact (the oracle rung: what
+  Eqs. (3)-(4) themselves lose against holding).
 - **jaw acc**: fraction of (t, tool) samples where ``tools.jaw_closed`` equals gt ``jaw_closed``.
 - **grasp err** (median, mm): for each tool with a ground-truth grasp point (``outcome.json``), at its
-  first ground-truth contact onset ``t_on`` the query whose extracted contact rises most within
-  ``[t_on, t_on + 15)`` (rise over its value at ``t_on - 1``, so that a region already held by the other
-  tool in bimanual tasks is not picked again), at its position at ``t_on`` (or its nearest covered
-  frame), vs. the true grasp point. A tool whose contact never rises there counts as a miss (inf; the
-  median then ignores it only while misses are fewer than half). Note the floor from the query spacing
-  (64 farthest-point samples over the object).
+  first ground-truth contact onset ``t_on`` the query whose contact rises most within ``[t_on, t_on + 15)``
+  (``flowkit.sim.grading.grasp_point_errors_m``), at its position at ``t_on`` vs. the true grasp point,
+  along the needle's arc for the needle tasks, Euclidean for tissue; for the extracted contact and for the
+  true-input contact (whose floor is the query spacing: 64 farthest-point samples over the object). A tool
+  whose contact never rises there counts as a miss (inf; the median ignores it only while misses are fewer
+  than half).
 - **extract frames/s**: stereo frames of the task divided by the wall time of its ``flowkit extract``
   call (every stage computed unless cached), this machine; per-stage seconds printed below the table.
 """
@@ -48,85 +48,78 @@ import time
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial import cKDTree
 
-GRASP_WINDOW = 15  # frames after the ground-truth contact onset in which the grasped query must light up
-CONTACT_RADIUS_M = 0.006  # the simulator's GraspConfig.contact_radius_m
+NEEDLE_TASKS = ("needle_pickup", "needle_handover")  # rigid objects: the bar rule and the arc distance
 
 
-def evaluate_episode(rec_dir: Path, cache_dir: Path) -> dict:
+def contact_config(overrides: list[str]):
+    """The contact stage's parameters of this run: defaults with the ``--set contact.field=value`` overrides."""
+    import dataclasses
+
+    from flowkit.etl.stages.contact import ContactFilteredConfig
+
+    kw = {}
+    for o in overrides:
+        key, _, value = o.partition("=")
+        if key.startswith("contact.") and key[8:] in ("d_prox_mm", "lambda_mm", "alpha", "gamma"):
+            kw[key[8:]] = float(value)
+    return dataclasses.replace(ContactFilteredConfig(), **kw)
+
+
+def evaluate_episode(rec_dir: Path, cache_dir: Path, task: str = "", contact_cfg=None) -> dict:
     """Metrics of one extracted episode (``cache_dir`` is the stage cache root) against ``rec_dir/gt``."""
+    from flowkit.sim.grading import (
+        attach_queries,
+        engaged_queries,
+        grade_contact,
+        grasp_point_errors_m,
+        true_input_contact,
+    )
+
     ep = rec_dir.name
     c = cache_dir / "episodes" / ep
-    ld = lambda s, a: np.load(c / s / f"{a}.npy")  # noqa: E731
-    q = ld("splines", "queries_smooth_m")  # (T, K, 3) object frame
-    cov = ld("splines", "coverage")
+    ld = lambda s, a: np.load(c / s / f"{a}.npy")
+    q = ld("splines", "queries_smooth_m").astype(np.float64)  # (T, K, 3) object frame
+    cov = ld("splines", "coverage").astype(bool)
     origin = ld("lift3d", "origin_world_m")
     contact = ld("contact", "contact")
     jaw_closed = ld("tools", "jaw_closed")
-    gt_tracks = np.load(rec_dir / "gt/tracks_world_m.npy")
-    gt_contact = np.load(rec_dir / "gt/contact.npy")  # (T, M, A)
-    gt_jaw = np.load(rec_dir / "gt/jaw_closed.npy")
-    outcome = json.loads((rec_dir / "gt/outcome.json").read_text())
-    gt_jaw_pts = np.load(rec_dir / "gt/jaw_points_world_m.npy").astype(np.float64)  # (T, A, 3, 3)
-    gt_center = 0.5 * (gt_jaw_pts[:, :, 2] + 0.5 * (gt_jaw_pts[:, :, 0] + gt_jaw_pts[:, :, 1]))  # (T, A, 3)
-    holding = gt_contact.any(axis=1)  # (T, A)
+    gt = rec_dir / "gt"
+    gt_tracks = np.load(gt / "tracks_world_m.npy").astype(np.float64)
+    gt_vis = np.load(gt / "track_visible.npy").astype(bool)
+    gt_contact = np.load(gt / "contact.npy")  # (T, M, A)
+    gt_jaw = np.load(gt / "jaw_closed.npy").astype(bool)
+    gt_jaw_pts = np.load(gt / "jaw_points_world_m.npy").astype(np.float64)  # (T, A, 3, 3)
+    outcome = json.loads((gt / "outcome.json").read_text())
+    arms = json.loads((rec_dir / "meta.json").read_text())["arms"]
+    tools = [arms.index(t["name"]) for t in json.loads((rec_dir / "prompts.json").read_text()).get("tools", [])]
     qw = q + origin
+    tq = attach_queries(qw, cov, gt_tracks, gt_vis)
     out: dict = {"episode": ep}
-    first = np.argmax(cov, axis=0)  # first covered frame per query
-    has = cov.any(axis=0)
-    flow_err, abs_off, lost = [], [], 1.0 - float(cov[-1].mean())
-    tp = fp = fn = 0
-    for k in np.flatnonzero(has):
+    flow_err = []
+    first = np.argmax(cov, axis=0)
+    for k in np.flatnonzero(tq.attached):
         t0 = first[k]
-        d, idx = cKDTree(gt_tracks[t0]).query(qw[t0, k], k=4)
-        w = 1.0 / np.maximum(d, 1e-4)
-        w /= w.sum()
-        abs_off.append(d[0])
-        disp_gt = (gt_tracks[:, idx] * w[None, :, None]).sum(1) - (gt_tracks[t0, idx] * w[:, None]).sum(0)
+        disp_gt = tq.position_world_m[:, k] - tq.position_world_m[t0, k]
         disp_est = qw[:, k] - qw[t0, k]
-        m = cov[:, k]
-        flow_err.extend(np.linalg.norm(disp_est[m] - disp_gt[m], axis=-1))
-        pos_gt = (gt_tracks[:, idx] * w[None, :, None]).sum(1)  # (T, 3) the query's true position
-        near = np.linalg.norm(pos_gt[:, None] - gt_center[:, : holding.shape[1]], axis=-1) <= CONTACT_RADIUS_M
-        gtc = gt_contact[:, idx[0]].any(-1) | (near & holding).any(-1)
-        pred = contact[:, k] > 0.5
-        tp += int((pred & gtc & m).sum())
-        fp += int((pred & ~gtc & m).sum())
-        fn += int((~pred & gtc & m).sum())
+        flow_err.extend(np.linalg.norm(disp_est[cov[:, k]] - disp_gt[cov[:, k]], axis=-1))
     out["flow_err_mm"] = 1000 * np.asarray(flow_err)
-    out["frame0_offset_mm"] = 1000 * np.asarray(abs_off)
-    out["lost"] = lost
-    out["tp"], out["fp"], out["fn"] = tp, fp, fn
-    n = min(jaw_closed.shape[1], gt_jaw.shape[1])
-    out["jaw_acc"] = float((jaw_closed[:, :n] == gt_jaw[:, :n]).mean())
-    out["grasp_err_mm"] = grasp_errors(qw, cov, contact, gt_contact, outcome)
-    return out
-
-
-def grasp_errors(qw: np.ndarray, cov: np.ndarray, contact: np.ndarray, gt_contact: np.ndarray, outcome: dict) -> list[float]:
-    """Grasp-point error per tool with a true grasp point, mm (see the module docstring); inf = miss."""
-    errs = []
+    out["frame0_offset_mm"] = 1000 * tq.offset_m[tq.attached]
+    out["lost"] = 1.0 - float(cov[-1].mean())
+    c_true = true_input_contact(tq, gt_jaw_pts[:, tools], gt_jaw[:, tools], contact_cfg)
+    engaged = engaged_queries(tq, gt_contact, gt_jaw_pts, rigid=task in NEEDLE_TASKS)
+    out["perception"] = grade_contact(contact, c_true, cov)
+    out["engagement"] = grade_contact(contact, engaged, cov)
+    out["engagement_true"] = grade_contact(c_true, engaged, cov)
+    n = min(jaw_closed.shape[1], len(tools))  # extracted tool i is the recording's arm tools[i]
+    out["jaw_acc"] = float((jaw_closed[:, :n] == gt_jaw[:, tools[:n]]).mean())
     points = outcome.get("grasp_point_world_m", {}) or {}
-    for a, arm in enumerate(points):
-        gp = points[arm]
-        if gp is None or a >= gt_contact.shape[2]:
-            continue
-        onset = np.flatnonzero(gt_contact[:, :, a].any(1))
-        if onset.size == 0:
-            continue
-        t_on = int(onset[0])
-        window = contact[t_on:t_on + GRASP_WINDOW]
-        before = contact[t_on - 1] if t_on > 0 else np.zeros(contact.shape[1])
-        rise = np.nanmax(window, axis=0) - before if window.size else np.zeros(0)
-        if rise.size == 0 or not np.isfinite(rise).any() or np.nanmax(rise) <= 0:
-            errs.append(float("inf"))
-            continue
-        k = int(np.nanargmax(rise))
-        covered = np.flatnonzero(cov[:, k])
-        t = t_on if cov[t_on, k] else int(covered[np.argmin(np.abs(covered - t_on))])
-        errs.append(1000 * float(np.linalg.norm(qw[t, k] - np.asarray(gp))))
-    return errs
+    arc = task in NEEDLE_TASKS
+    out["grasp_err_mm"] = [1000 * e for e in grasp_point_errors_m(qw, cov, contact, gt_contact, points, gt_tracks, arc=arc)]
+    tq_pos = np.nan_to_num(tq.position_world_m, nan=np.inf)
+    out["grasp_err_true_mm"] = [1000 * e for e in grasp_point_errors_m(tq_pos, cov, c_true, gt_contact, points,
+                                                                      gt_tracks, arc=arc)]
+    return out
 
 
 def episode_dirs(folder: Path, limit: int | None) -> list[Path]:
@@ -135,25 +128,30 @@ def episode_dirs(folder: Path, limit: int | None) -> list[Path]:
     return eps[:limit] if limit else eps
 
 
+def _median_hits(values: list[float]) -> str:
+    ge = np.asarray(values, float)
+    misses = int(np.isinf(ge).sum())
+    med = float(np.median(ge)) if ge.size else float("nan")
+    return f"{med:.2f} ({ge.size - misses}/{ge.size})"
+
+
 def summarize(task: str, res: list[dict], n_total: int, fps: float) -> str:
     """One markdown table row."""
-    cat = lambda key: np.concatenate([r[key] for r in res]) if res else np.array([np.nan])  # noqa: E731
+    from flowkit.sim.grading import ContactGrade
+
+    cat = lambda key: np.concatenate([r[key] for r in res]) if res else np.array([np.nan])
     fe, off = cat("flow_err_mm"), cat("frame0_offset_mm")
     if fe.size == 0:
         fe = np.array([np.nan])
-    tp, fp, fn = (sum(r[k] for r in res) for k in ("tp", "fp", "fn"))
-    P = tp / (tp + fp) if tp + fp else float("nan")
-    R = tp / (tp + fn) if tp + fn else float("nan")
-    F = 2 * P * R / (P + R) if P + R else (0.0 if tp + fp + fn else float("nan"))
-    ge = np.array([g for r in res for g in r["grasp_err_mm"]])
-    misses = int(np.isinf(ge).sum())
-    ge_med = float(np.median(ge)) if ge.size else float("nan")
+    pg, eg, et = (sum((r[k] for r in res), ContactGrade()) for k in ("perception", "engagement", "engagement_true"))
     lost = np.mean([r["lost"] for r in res]) if res else float("nan")
     jaw = np.mean([r["jaw_acc"] for r in res]) if res else float("nan")
+    prf = lambda g: f"{g.precision:.2f} / {g.recall:.2f} / {g.f1:.2f}"
     return (
         f"| {task} | {len(res)}/{n_total} | {np.median(fe):.2f} / {np.percentile(fe, 90):.2f} | {np.median(off):.2f} | "
-        f"{lost:.2f} | {P:.2f} / {R:.2f} / {F:.2f} | {jaw:.3f} | {ge_med:.2f} ({ge.size - misses}/{ge.size}) | "
-        f"{fps:.1f} |"
+        f"{lost:.2f} | {jaw:.3f} | {pg.mean_abs_error:.3f} / {prf(pg)} | {prf(eg)} | {et.f1:.2f} | "
+        f"{_median_hits([g for r in res for g in r['grasp_err_mm']])} | "
+        f"{_median_hits([g for r in res for g in r['grasp_err_true_mm']])} | {fps:.1f} |"
     )
 
 
@@ -211,14 +209,16 @@ def main() -> None:
         for e in rep.episodes:
             for s in e.stages:
                 stage_s[s.stage] = stage_s.get(s.stage, 0.0) + s.seconds
-        res = [evaluate_episode(chosen / e.episode, rep.cache_dir) for e in rep.episodes if e.ok]
+        ccfg = contact_config(args.overrides)
+        res = [evaluate_episode(chosen / e.episode, rep.cache_dir, task, ccfg) for e in rep.episodes if e.ok]
         rows.append(summarize(task, res, len(rep.episodes), frames / wall))
         stage_lines.append(f"- {task}: " + ", ".join(f"{k} {v:.1f}" for k, v in stage_s.items())
                            + f" s ({frames} frames, wall {wall:.1f} s)")
     print()
-    print("| task | episodes | track err median / p90 (mm) | frame-0 offset median (mm) | lost | "
-          "contact P / R / F1 | jaw acc | grasp err median (mm) (hits/tools) | extract frames/s |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("| task | episodes | track err median / p90 (mm) | frame-0 offset median (mm) | lost | jaw acc | "
+          "perception grade: mean abs err / P / R / F1 | engagement grade: P / R / F1 | engagement F1 of true inputs | "
+          "grasp err median (mm) (hits/tools) | grasp err, true inputs | extract frames/s |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(r)
     print()
