@@ -114,7 +114,7 @@ def analyze_episode(rec: Path, cache: Path, params: dict) -> dict:
     for s in range(len(STEPS)):
         g = gt_jaw if s >= 1 else closed[:, :n]
         p = center_obj if s >= 2 else mid[:, :n]
-        v = tq.visible & cov if s >= 3 else vis
+        v = tq.visible if s >= 3 else vis
         qq = pos_true if s >= 4 else q
         cc = np.zeros((T, K))
         for i in range(p.shape[1]):

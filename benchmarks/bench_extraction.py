@@ -24,8 +24,9 @@ recomputes from a stage) and prints one markdown row per task. Metrics, per task
   (true closure, true jaw midpoint, true query positions and visibility): mean |c - c_true| and P / R / F1
   of ``c > 0.5``. *Engagement grade*: against physical holding (a jaw holds the object and, needles, the
   query is within 3 mm of the jaw bar; tissue, most of its support is on the nodes the simulator marks for
-  the jaw): P / R / F1 of the extracted contact, and F1 of the true-input contact (the oracle rung: what
-  Eqs. (3)-(4) themselves lose against holding).
+  the jaw): P / R / F1 of the extracted contact, and F1 of the true-input contact over every frame of
+  every attached query, covered or not (the oracle rung: what Eqs. (3)-(4) themselves lose against
+  holding).
 - **jaw acc**: fraction of (t, tool) samples where ``tools.jaw_closed`` equals gt ``jaw_closed``.
 - **grasp err** (median, mm): for each tool with a ground-truth grasp point (``outcome.json``), at its
   first ground-truth contact onset ``t_on`` the query whose contact rises most within ``[t_on, t_on + 15)``
@@ -110,7 +111,8 @@ def evaluate_episode(rec_dir: Path, cache_dir: Path, task: str = "", contact_cfg
     engaged = engaged_queries(tq, gt_contact, gt_jaw_pts, rigid=task in NEEDLE_TASKS)
     out["perception"] = grade_contact(contact, c_true, cov)
     out["engagement"] = grade_contact(contact, engaged, cov)
-    out["engagement_true"] = grade_contact(c_true, engaged, cov)
+    # The oracle rung on every attached query and frame: the true trajectory exists where tracking lost it.
+    out["engagement_true"] = grade_contact(c_true, engaged, np.broadcast_to(tq.attached, cov.shape))
     n = min(jaw_closed.shape[1], len(tools))  # extracted tool i is the recording's arm tools[i]
     out["jaw_acc"] = float((jaw_closed[:, :n] == gt_jaw[:, tools[:n]]).mean())
     points = outcome.get("grasp_point_world_m", {}) or {}

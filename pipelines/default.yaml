@@ -8,6 +8,9 @@ dataset:
   vcodec: h264           # chosen by benchmarks/bench_dataset.py (docs/dataset.md)
   commit_every: 100      # stage-and-swap commit after at most 100 episodes ...
   commit_interval_s: 60  # ... or 60 s of writing (each commit reopens the dataset; docs/dataset.md)
+pixel_scale:
+  reference_width_px: 640  # pixel lengths below (tracks2d windows and radii, tools radii) are for 640-px-wide
+                           # images and scale with each episode's width (docs/extraction.md, "Pixel lengths")
 stages:
   rectify:
     impl: opencv

@@ -184,7 +184,9 @@ class OnlinePerception:
             raise ConfigError(f"OnlinePerception: pipeline_config must be a flowkit.etl.pipeline.Pipeline (from "
                               f"load_pipeline), got {type(pipeline_config).__name__}; or use "
                               "OnlinePerception.from_recording_meta(calibration_path, prompts_path, pipeline)")
-        self.pipeline = _with_counts(pipeline_config, num_queries, num_points)
+        # As the episode runner: pixel lengths scaled to the rig's image width.
+        self.pipeline = _with_counts(pipeline_config.at_image_width(int(calibration.image_size[0])), num_queries,
+                                     num_points)
         self.calibration = calibration
         alpha = 0.0
         if "rectify" in self.pipeline.stage_names:

@@ -10,11 +10,17 @@ A pipeline file::
 
 Stages run in file order; each stage's inputs must come earlier. Any value can be overridden from the
 command line with ``--set disparity.num_disparities=96`` or ``--set disparity.impl=sgbm``.
+
+``pixel_scale: {reference_width_px: 640}`` says that the stages' pixel lengths (windows, radii, pixel
+thresholds: each config's ``pixel_fields``) are given for 640-pixel-wide images; the drivers scale them to
+each episode's width (:meth:`Pipeline.at_image_width`). ``--set pixel_scale.reference_width_px=null`` makes
+them absolute.
 """
 
 from __future__ import annotations
 
 import copy
+import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -51,6 +57,23 @@ class Pipeline:
     stages: tuple[StageSpec, ...]
     dataset: dict[str, Any] = field(default_factory=dict)
     source: str = "<memory>"
+    reference_width_px: int | None = None
+    """``pixel_scale.reference_width_px``: the image width at which the stages' pixel lengths
+    (``StageConfig.pixel_fields``) are given; :meth:`at_image_width` scales them to the episode's images.
+    None: pixel lengths are absolute."""
+
+    def at_image_width(self, width_px: int) -> Pipeline:
+        """The pipeline for images ``width_px`` wide: every stage's pixel lengths multiplied by
+        ``width_px / reference_width_px`` (:meth:`StageConfig.at_pixel_scale`); ``self`` when there is no
+        reference or the width is the reference. The drivers (the episode runner, the online driver) call
+        it with the rectified image width, so the cache keys carry the scaled values."""
+        if self.reference_width_px is None or int(width_px) == self.reference_width_px:
+            return self
+        if not int(width_px) > 0:
+            raise ConfigError(f"pipeline {self.name!r}: image width must be > 0 pixels, got {width_px!r}")
+        factor = int(width_px) / self.reference_width_px
+        return dataclasses.replace(self, stages=tuple(
+            dataclasses.replace(s, config=s.config.at_pixel_scale(factor)) for s in self.stages))
 
     @property
     def stage_names(self) -> list[str]:
@@ -70,6 +93,7 @@ class Pipeline:
             "name": self.name,
             "source": self.source,
             "dataset": dict(self.dataset),
+            "pixel_scale": {"reference_width_px": self.reference_width_px},
             "stages": {s.name: {"impl": s.impl, "version": s.cls.version, "config": s.config.to_dict()}
                        for s in self.stages},
         }
@@ -111,8 +135,8 @@ def apply_overrides(raw: dict[str, Any], overrides: list[str] | tuple[str, ...])
             value = yaml.safe_load(value_text) if value_text != "" else ""
         except yaml.YAMLError:
             value = value_text
-        if section == "dataset":
-            raw.setdefault("dataset", {})[fieldname] = value
+        if section in ("dataset", "pixel_scale"):
+            raw.setdefault(section, {})[fieldname] = value
             continue
         stages = raw.setdefault("stages", {})
         if section not in stages:
@@ -145,4 +169,21 @@ def pipeline_from_dict(raw: dict[str, Any], *, source: str = "<memory>",
         specs.append(StageSpec(name=name, impl=str(entry["impl"]), cls=cls, config=config))
         seen.append(name)
     return Pipeline(name=str(raw.get("name", Path(source).stem)), stages=tuple(specs),
-                    dataset=dict(raw.get("dataset") or {}), source=source)
+                    dataset=dict(raw.get("dataset") or {}), source=source,
+                    reference_width_px=_reference_width(raw.get("pixel_scale"), source))
+
+
+def _reference_width(section: Any, source: str) -> int | None:
+    """``pixel_scale: {reference_width_px: W}`` (W > 0, or null for absolute pixel lengths)."""
+    if section is None:
+        return None
+    if not isinstance(section, dict) or set(section) - {"reference_width_px"}:
+        raise ConfigError(f"{source}: pixel_scale must be a mapping with only reference_width_px "
+                          f"(e.g. pixel_scale: {{reference_width_px: 640}}), got {section!r}")
+    w = section.get("reference_width_px")
+    if w is None:
+        return None
+    if isinstance(w, bool) or not isinstance(w, int) or w <= 0:
+        raise ConfigError(f"{source}: pixel_scale.reference_width_px must be a positive integer (pixels) or null, "
+                          f"got {w!r}")
+    return w

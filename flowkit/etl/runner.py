@@ -365,6 +365,7 @@ def run_episode(spec, pipeline: Pipeline, opts: ExtractOptions, progress: Progre
         calib = _calibration_for(source, opts)
         w, h = source.image_size
         calib.check_image_size(w, h, what=f"episode {spec.name} left image")
+        pipeline = pipeline.at_image_width(int(w))  # pixel lengths for this episode's images (cache keys too)
         alpha = 0.0
         if "rectify" in pipeline.stage_names:
             alpha = float(pipeline.stages[pipeline.index("rectify")].config.alpha)
@@ -834,6 +835,7 @@ def _manager(ctx: Any):
 
 def _pipeline_raw(pipeline: Pipeline) -> dict[str, Any]:
     return {"name": pipeline.name, "dataset": pipeline.dataset,
+            "pixel_scale": {"reference_width_px": pipeline.reference_width_px},
             "stages": {s.name: {"impl": s.impl, "config": s.config.to_dict()} for s in pipeline.stages}}
 
 

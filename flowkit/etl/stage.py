@@ -16,6 +16,7 @@ Two shapes of stage exist:
 from __future__ import annotations
 
 import dataclasses
+import math
 from abc import ABC, abstractmethod
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
@@ -60,6 +61,32 @@ class StageConfig:
     def replace(self, **changes: Any) -> StageConfig:
         """A copy with ``changes`` applied (validated again)."""
         return dataclasses.replace(self, **changes)
+
+    #: Fields that are lengths in image pixels, tuned at the pipeline's ``pixel_scale.reference_width_px``,
+    #: which :meth:`at_pixel_scale` scales with the image (a subclass lists them; the rest are left alone).
+    pixel_fields: ClassVar[tuple[str, ...]] = ()
+
+    def at_pixel_scale(self, factor: float) -> StageConfig:
+        """A copy whose :attr:`pixel_fields` are multiplied by ``factor`` (the image width over the reference
+        width): floats exactly, integers rounded half up (at least 1), window sides (names with ``win_size``)
+        to the smallest odd number covering the scaled side (at least 3). A value <= 0 (off, or "under the mask only") is kept. ``factor``
+        1 returns ``self``."""
+        if not factor > 0:
+            raise ValueError(f"at_pixel_scale: factor must be > 0, got {factor!r}")
+        if factor == 1.0 or not self.pixel_fields:
+            return self
+        changes: dict[str, Any] = {}
+        for name in self.pixel_fields:
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int | float) or v <= 0:
+                continue
+            if isinstance(v, float):
+                changes[name] = float(v * factor)
+            elif "win_size" in name:  # the smallest odd side that covers the scaled window
+                changes[name] = max(3, 2 * math.ceil((v * factor - 1) / 2) + 1)
+            else:  # rounded half up
+                changes[name] = max(1, math.floor(v * factor + 0.5))
+        return self.replace(**changes)
 
 
 @dataclass

@@ -62,3 +62,40 @@ def test_configs_are_frozen_and_hashable_to_json():
     with pytest.raises(Exception):
         cfg.block_size = 7  # type: ignore[misc]
     assert SGBMConfig.from_dict(cfg.to_dict()) == cfg
+
+
+def test_pixel_lengths_scale_with_the_image_width():
+    p = load_pipeline("default")
+    assert p.reference_width_px == 640
+    assert p.at_image_width(640) is p  # the reference width: the same configs, the same cache keys
+    half = p.at_image_width(320)
+    lk = half.stages[half.index("tracks2d")].config
+    assert (lk.win_size_px, lk.jaw_win_size_px) == (7, 17)  # smallest odd side covering 5.5 and 15.5
+    assert (lk.patch_radius_px, lk.search_radius_px) == (3, 2)  # 2.5 rounded half up, 2
+    # Error thresholds stay (LK's error is a fraction of a pixel at any size), as do non-pixel fields and 0.
+    assert (lk.fb_threshold_px, lk.motion_tol_px) == (1.0, 3.0)
+    assert lk.tool_margin_px == 0 and lk.ncc_min == 0.85
+    tools = half.stages[half.index("tools")].config
+    assert (tools.mask_radius_px, tools.window_radius_px) == (3, 1)
+    assert tools.jaw_length_mm == 10.0  # millimetres are not pixels
+    # Every other stage is unchanged, and a larger image scales up.
+    for a, b in zip(p.stages, half.stages):
+        if a.name not in ("tracks2d", "tools"):
+            assert a.config == b.config
+    big = p.at_image_width(1280).stages[p.index("tracks2d")].config
+    assert (big.win_size_px, big.jaw_win_size_px, big.patch_radius_px) == (23, 63, 10)
+    # Overrides are at the reference width too; null makes pixel lengths absolute.
+    over = load_pipeline("default", ["tracks2d.win_size_px=15"]).at_image_width(320)
+    assert over.stages[over.index("tracks2d")].config.win_size_px == 9
+    absolute = load_pipeline("default", ["pixel_scale.reference_width_px=null"])
+    assert absolute.reference_width_px is None and absolute.at_image_width(320) is absolute
+    assert absolute.resolved()["pixel_scale"] == {"reference_width_px": None}
+
+
+@pytest.mark.parametrize("value, message", [("0", "positive integer"), ("abc", "positive integer"),
+                                            ("1.5", "positive integer")])
+def test_bad_pixel_scale_names_the_field(value, message):
+    with pytest.raises(ConfigError, match=rf"pixel_scale.reference_width_px.*{message}"):
+        load_pipeline("default", [f"pixel_scale.reference_width_px={value}"])
+    with pytest.raises(ConfigError, match="only reference_width_px"):
+        load_pipeline("default", ["pixel_scale.width=320"])

@@ -15,6 +15,7 @@ from scipy.spatial import cKDTree
 
 from flowkit.dataset import keys
 from flowkit.dataset.reader import load_dataset
+from flowkit.etl.pipeline import load_pipeline
 from flowkit.etl.runner import ExtractOptions, extract
 
 EPISODES = ("needle_pickup_dvrk_00000", "needle_pickup_dvrk_00001")
@@ -31,6 +32,10 @@ def run(tmp_path_factory):
     return root, videos, report
 
 
+#: test_contact_grades_on_the_short_recordings: bounds around the measured values (see its docstring).
+MAX_PERCEPTION_ERR, MIN_PERCEPTION_F1, MAX_GRASP_ERR_M = 0.2, 0.2, 0.008  # measured 0.160, 0.31; 4.2 mm and a miss
+
+
 def _stage(report, episode: str, stage: str, name: str) -> np.ndarray:
     return np.load(Path(report.cache_dir) / "episodes" / episode / stage / f"{name}.npy")
 
@@ -44,6 +49,19 @@ def test_every_episode_extracts_and_the_dataset_is_written_beside_it(run):
     assert ds.frames_written == sum(e.num_frames for e in report.episodes)
     # overlapped: the writer ran while the second episode extracted, so only part of it is left at the end
     assert 0.0 <= report.dataset_tail_s <= ds.seconds
+
+
+def test_pixel_lengths_follow_the_episode_width(run):
+    # The default pipeline's pixel lengths are for 640-px-wide images; these recordings are 320 wide, so
+    # the runner ran tracks2d and tools with half of them, and their cache keys say so.
+    _, _, report = run
+
+    def manifest(stage: str) -> dict:
+        return json.loads((Path(report.cache_dir) / "episodes" / EPISODES[0] / stage / "manifest.json").read_text())
+
+    assert manifest("tracks2d")["config"]["win_size_px"] == 7 and manifest("tracks2d")["config"]["jaw_win_size_px"] == 17
+    assert manifest("tools")["config"]["mask_radius_px"] == 3
+    assert manifest("masks")["config"] == load_pipeline("default").stages[1].config.to_dict()  # none of its fields scaled
 
 
 def test_tracks_and_contact_against_ground_truth(run):
@@ -85,6 +103,35 @@ def test_tracks_and_contact_against_ground_truth(run):
             off = np.linalg.norm(q[onset, k] - grasp)
             assert off < 0.015, f"{ep}: grasped query {off * 1000:.1f} mm from the true grasp point"
     assert grasped >= 1, "no episode's contact rose above 0.5 after the true grasp"
+
+
+def test_contact_grades_on_the_short_recordings(run):
+    """Both yardsticks of flowkit.sim.grading on the two 320x240 needle_pickup episodes (issue 14): the
+    extracted contact against Eqs. 3-4 on the true inputs (perception grade), and the grasp point along the
+    needle's arc. Bounds from the measured values (printed on failure) with a margin."""
+    from flowkit.sim.grading import attach_queries, grade_contact, grasp_point_errors_m, true_input_contact
+
+    _, videos, report = run
+    grades, grasp = [], []
+    for ep in EPISODES:
+        gt = videos / ep / "gt"
+        q = _stage(report, ep, "splines", "queries_smooth_m") + _stage(report, ep, "lift3d", "origin_world_m")
+        cov = _stage(report, ep, "splines", "coverage")
+        contact = _stage(report, ep, "contact", "contact")
+        tracks = np.load(gt / "tracks_world_m.npy")
+        tq = attach_queries(q, cov, tracks, np.load(gt / "track_visible.npy"))
+        arms = json.loads((videos / ep / "meta.json").read_text())["arms"]
+        tools = [arms.index(t["name"]) for t in json.loads((videos / ep / "prompts.json").read_text())["tools"]]
+        jaw = np.load(gt / "jaw_points_world_m.npy")
+        c_true = true_input_contact(tq, jaw[:, tools], np.load(gt / "jaw_closed.npy")[:, tools])
+        grades.append(grade_contact(contact, c_true, cov))
+        points = json.loads((gt / "outcome.json").read_text())["grasp_point_world_m"]
+        grasp += grasp_point_errors_m(q, cov, contact, np.load(gt / "contact.npy"), points, tracks, arc=True)
+    g = grades[0] + grades[1]
+    msg = f"perception grade: mean abs err {g.mean_abs_error:.3f}, F1 {g.f1:.2f}; grasp err {np.round(grasp, 4)} m"
+    assert g.samples > 100 and g.mean_abs_error < MAX_PERCEPTION_ERR, msg
+    assert g.f1 > MIN_PERCEPTION_F1, msg
+    assert min(grasp) < MAX_GRASP_ERR_M, msg  # at least one episode's grasp point found along the arc
 
 
 def test_dataset_loads_with_lerobot_and_gives_back_the_cache(run):

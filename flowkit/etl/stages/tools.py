@@ -90,6 +90,8 @@ def closure_step(closed: bool, opening_m: float, *, d_closure_m: float, hysteres
 class ToolsStereoConfig(StageConfig):
     """Jaw keypoints lifted like the queries; closure from the tip distance. Lengths in millimetres."""
 
+    pixel_fields = ("mask_radius_px", "window_radius_px")
+
     d_closure_mm: float = 4.0
     """d_closure: the jaw is closed when its tips are closer than this, millimetres."""
     hysteresis_mm: float = 1.0

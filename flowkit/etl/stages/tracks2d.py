@@ -74,6 +74,10 @@ from flowkit.geometry.jaws import JawDetectorParams, assign_tips, detect_jaw_tip
 class TracksLkConfig(StageConfig):
     """Pyramidal Lucas-Kanade with forward-backward check and NCC-verified re-acquisition."""
 
+    #: Sizes scale with the image; the error thresholds (``fb_threshold_px``, ``motion_tol_px``) do not: LK's
+    #: error is a fraction of a pixel at any size (scaling them too lost more queries: docs/benchmarks.md).
+    pixel_fields = ("win_size_px", "jaw_win_size_px", "patch_radius_px", "search_radius_px")
+
     win_size_px: int = 11
     """LK window side, pixels (odd). 11, not 15: a needle is 2-4 px wide, so a wider window is mostly the
     tissue behind it and the tool passing beside it (docs/extraction.md has the measurements)."""
