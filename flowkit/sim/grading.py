@@ -233,6 +233,8 @@ def grasp_point_errors_m(queries_world_m: np.ndarray, coverage: np.ndarray, cont
     plateau's middle) is the extracted grasp point, at its position at ``t_on`` (or its nearest covered
     frame). The error is along the needle's arc when ``arc`` (the circle
     fitted to the true points at ``t_on``, :func:`flowkit.train.metrics.fit_circle`), Euclidean otherwise.
+    Arms whose onsets fall within one ``window`` (a bimanual grasp) split the queries between them by their
+    true grasp points: the extracted contact is a maximum over tools and cannot say which arm a rise is for.
 
     Args:
         grasp_points_world_m: ``gt/outcome.json: grasp_point_world_m`` (arm -> (3,) or None), in arm order of
@@ -242,18 +244,30 @@ def grasp_point_errors_m(queries_world_m: np.ndarray, coverage: np.ndarray, cont
 
     errs: list[float] = []
     q = np.asarray(queries_world_m, np.float64)
-    for a, arm in enumerate(grasp_points_world_m):
+    arms = list(grasp_points_world_m)
+    onsets: dict[str, int] = {}
+    for a, arm in enumerate(arms):
+        hit = np.flatnonzero(gt_contact[:, :, a].any(axis=1)) if a < gt_contact.shape[2] else np.zeros(0, int)
+        if grasp_points_world_m[arm] is not None and hit.size:
+            onsets[arm] = int(hit[0])
+    for arm, t_on in onsets.items():
         gp = grasp_points_world_m[arm]
-        if gp is None or a >= gt_contact.shape[2]:
-            continue
-        onset = np.flatnonzero(gt_contact[:, :, a].any(axis=1))
-        if onset.size == 0:
-            continue
-        t_on = int(onset[0])
         win = np.asarray(contact[t_on:t_on + window], np.float64)
         before = contact[t_on - 1] if t_on > 0 else np.zeros(contact.shape[1])
         peak = np.where(coverage[t_on:t_on + window] & np.isfinite(win), win, -np.inf).max(axis=0)
         rise = peak - np.nan_to_num(before, nan=0.0)
+        # Arms that grasp within the same window (bimanual_reveal's two arms close together) rise together in
+        # the per-query maximum over tools: each takes the queries nearer its own true grasp point than the
+        # others' (at t_on, or a query's nearest covered frame). Sequential grasps are told apart by the rise.
+        rivals = [np.asarray(grasp_points_world_m[o], np.float64) for o, t in onsets.items()
+                  if o != arm and abs(t - t_on) < window]
+        if rivals:
+            at_on = np.array([q[t_on, j] if coverage[t_on, j] else
+                              (q[np.flatnonzero(coverage[:, j])[0], j] if coverage[:, j].any() else np.full(3, np.inf))
+                              for j in range(q.shape[1])])
+            own = np.linalg.norm(at_on - np.asarray(gp, np.float64), axis=1)
+            nearest_rival = np.min([np.linalg.norm(at_on - r, axis=1) for r in rivals], axis=0)
+            rise = np.where(own <= nearest_rival, rise, -np.inf)
         if not np.isfinite(rise).any() or rise.max() <= 0:
             errs.append(float("inf"))
             continue

@@ -153,3 +153,31 @@ def test_grasp_point_error_along_the_arc() -> None:
     assert grasp_point_errors_m(q, cov, np.zeros((T, 2)), gtc, gp, tracks, arc=True) == [math.inf]
     # An arm that never grasps is not scored.
     assert grasp_point_errors_m(q, cov, contact, np.zeros_like(gtc), gp, tracks, arc=True) == []
+
+
+def test_simultaneous_grasps_split_the_queries_between_the_arms() -> None:
+    # Two regions 40 mm apart grasped at the same frame (bimanual_reveal): the extracted contact is a maximum
+    # over tools, so both rise together; each arm is scored on the region nearer its own true grasp point.
+    pts = np.array([[0.0, 0, 0], [0.001, 0, 0], [0.040, 0, 0], [0.041, 0, 0]])
+    tracks = np.repeat(pts[None], T, axis=0)
+    q = tracks.copy()
+    cov = np.ones((T, 4), bool)
+    gtc = np.zeros((T, 4, 2), bool)
+    gtc[3:, 0, 0] = True
+    gtc[3:, 2, 1] = True
+    contact = np.zeros((T, 4))
+    contact[3:, 1] = 0.9  # the first arm's region
+    contact[3:, 3] = 0.8  # the second arm's region (a smaller rise: without the split, both arms pick query 1)
+    gp = {"psm1": (0.0, 0.0, 0.0), "psm2": (0.040, 0.0, 0.0)}
+    e = grasp_point_errors_m(q, cov, contact, gtc, gp, tracks, arc=False)
+    assert e == [pytest.approx(0.001), pytest.approx(0.001)]
+    # Sequential grasps (the second 10 frames later, beyond the window) are not split: the rise tells them apart.
+    gtc2 = np.zeros((20, 4, 2), bool)
+    gtc2[3:, 0, 0] = True
+    gtc2[18:, 2, 1] = True
+    c2 = np.zeros((20, 4))
+    c2[3:, 1] = 0.9
+    c2[18:, 3] = 0.8
+    tr2 = np.repeat(pts[None], 20, axis=0)
+    e2 = grasp_point_errors_m(tr2, np.ones((20, 4), bool), c2, gtc2, gp, tr2, arc=False)
+    assert e2 == [pytest.approx(0.001), pytest.approx(0.001)]
