@@ -19,10 +19,36 @@ from rich.markup import escape
 from flowkit.cli.console import cli_console
 from flowkit.errors import FlowkitError
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, help=__doc__.splitlines()[0] if __doc__ else None,
-                  pretty_exceptions_enable=False)
+#: The root ``--help`` line (for users; the module docstring above is for developers).
+ROOT_HELP = ("flowkit: stereo surgical video -> 3D object-centric contact flow (SurgFlow) -> LeRobot datasets, "
+             "a trained generator and robot motion in simulation.")
+app = typer.Typer(add_completion=False, no_args_is_help=True, help=ROOT_HELP, pretty_exceptions_enable=False)
 console = cli_console(stderr=True)
 out_console = cli_console()
+
+
+def flowkit_version() -> str:
+    """The installed distribution's version (``importlib.metadata``), else the package's ``__version__``."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("flowkit")
+    except PackageNotFoundError:
+        from flowkit import __version__
+
+        return __version__
+
+
+def _print_version(value: bool) -> None:
+    if value:
+        out_console.print(f"flowkit {flowkit_version()}", highlight=False, markup=False)
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(version: bool = typer.Option(False, "--version", is_eager=True, callback=_print_version,
+                                       help="Print flowkit's version and exit.")) -> None:
+    """Root options (the commands are below)."""
 
 
 def _friendly(fn):
@@ -45,14 +71,14 @@ def _friendly(fn):
 def extract(
     input: Path = typer.Argument(..., help="An episode (folder, video, .mcap) or a folder of episodes."),
     out: Path = typer.Option(..., "--out", "-o", help="Output folder for the LeRobot dataset."),
-    cache: Optional[Path] = typer.Option(None, help="Stage cache folder [default: <out>.flowkit-cache]."),
+    cache: Optional[Path] = typer.Option(None, help="Stage cache folder (default: <out>.flowkit-cache)."),
     pipeline: str = typer.Option("default", help="Pipeline name in pipelines/ or a YAML path."),
     set_: list[str] = typer.Option([], "--set", help="Override, e.g. --set disparity.num_disparities=96."),
     until: Optional[str] = typer.Option(None, help="Stop after this stage."),
     from_stage: Optional[str] = typer.Option(None, "--from", help="Recompute from this stage on."),
     force: bool = typer.Option(False, help="Recompute every stage."),
-    workers: Optional[int] = typer.Option(None, help="Episodes processed in parallel processes [default: one per core, at most 8]."),
-    threads: Optional[int] = typer.Option(None, help="OpenCV/OpenMP threads per process [default: cores / workers]."),
+    workers: Optional[int] = typer.Option(None, help="Episodes processed in parallel processes (default: one per core, at most 8)."),
+    threads: Optional[int] = typer.Option(None, help="OpenCV/OpenMP threads per process (default: cores / workers)."),
     frame_memory_mb: int = typer.Option(1024, "--frame-memory-mb",
                                         help="Keep decoded frames in memory up to this many MiB (0: re-decode per stage)."),
     calibration: Optional[Path] = typer.Option(None, help="Calibration file for every episode."),

@@ -16,7 +16,7 @@ def register(app: typer.Typer, friendly) -> None:
     @friendly
     def train(
         dataset: Path = typer.Argument(..., help="A dataset written by flowkit extract."),
-        out: Optional[Path] = typer.Option(None, "--out", help="Run folder [default: runs/<name>]."),
+        out: Optional[Path] = typer.Option(None, "--out", help="Run folder (default: runs/<name>)."),
         config: str = typer.Option("cpu_small", "--config", help="Preset in pipelines/train/ or a YAML path."),
         device: str = typer.Option("auto", help="cpu, cuda or auto."),
         steps: Optional[int] = typer.Option(None, help="Training steps (overrides the preset)."),

@@ -2,6 +2,11 @@
 
 from __future__ import annotations
 
+import re
+import subprocess
+import sys
+from importlib.metadata import version
+
 from typer.testing import CliRunner
 
 from flowkit.cli.main import app
@@ -74,3 +79,20 @@ def test_square_brackets_in_flowkit_errors_are_printed(tmp_path):
     bad = tmp_path / "[take 1]"
     r = runner.invoke(app, ["extract", str(bad), "--out", str(tmp_path / "ds")])
     assert r.exit_code == 2 and "".join(f"{bad}: input not found".split()) in "".join(r.output.split()), r.output
+
+
+def test_version_and_python_dash_m():
+    res = runner.invoke(app, ["--version"])
+    assert res.exit_code == 0 and res.output.strip() == f"flowkit {version('flowkit')}"
+    proc = subprocess.run([sys.executable, "-m", "flowkit", "--version"], capture_output=True, text=True, timeout=120,
+                          check=False)
+    assert proc.returncode == 0 and proc.stdout.strip() == f"flowkit {version('flowkit')}", proc.stderr
+
+
+def test_help_keeps_its_defaults_and_speaks_to_users():
+    root = runner.invoke(app, ["--help"], env={"COLUMNS": "200"})
+    assert "contact flow" in root.output and "thin typer layer" not in root.output  # not the developer docstring
+    extract_help = runner.invoke(app, ["extract", "--help"], env={"COLUMNS": "200"}).output
+    # rich used to read "[default: ...]" as markup and print "Stage cache folder ."
+    assert "<out>.flowkit-cache" in extract_help and "cores / workers" in extract_help
+    assert not re.search(r"folder \.|processes \.|process \.", extract_help)
