@@ -9,13 +9,13 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from functools import cache
-from pathlib import Path
 from typing import Any
 
 from flowkit.dataset import keys
 from flowkit.errors import ConfigError
+from flowkit.resources import data_dir
 
-SCHEMA_PATH = Path(__file__).resolve().parents[2] / "schemas" / "dataset.schema.json"
+SCHEMA_PATH = data_dir("schemas") / "dataset.schema.json"
 
 
 @dataclass(frozen=True, kw_only=True)

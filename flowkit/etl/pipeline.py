@@ -30,9 +30,10 @@ import yaml
 from flowkit.errors import ConfigError
 from flowkit.etl.registry import get_stage
 from flowkit.etl.stage import Stage, StageConfig
+from flowkit.resources import data_dir
 
 SPECIAL_INPUTS = ("frames", "prompts")
-PIPELINES_DIR = Path(__file__).resolve().parents[2] / "pipelines"
+PIPELINES_DIR = data_dir("pipelines")
 
 
 @dataclass(frozen=True)

@@ -15,10 +15,11 @@ import yaml
 
 from flowkit.errors import ConfigError
 from flowkit.model.config import Config, ModelConfig, _check
+from flowkit.resources import data_dir
 
 BEST_METRICS = frozenset({"", "ade_mm", "fde_mm", "grasp_error_median_mm", "grasp_error_mm", "val_loss", "contact_f1"})
 
-PRESETS_DIR = Path(__file__).resolve().parents[2] / "pipelines" / "train"
+PRESETS_DIR = data_dir("pipelines") / "train"
 
 
 @dataclass(frozen=True, kw_only=True)
