@@ -108,11 +108,14 @@ class ToolsStereoConfig(StageConfig):
     """Half-size of the square around a keypoint whose tool-mask depths are pooled, pixels."""
     min_mask_pixels: int = 3
     """Fewest valid tool-mask depths for a keypoint (else the radius doubles, then the fallbacks apply)."""
-    base_depth_offset_mm: float = 4.5
+    base_depth_offset_mm: float = 3.0
     """Added to the base's tool-mask depth, millimetres: the pivot lies on the instrument's axis, behind the
     visible clevis surface by about the wrist radius (dVRK PSM: 2.8 mm), and an active tool's axis points
     along the view ray, so the pooled window also sees the wrist in front of the pivot (measured on the
-    simulator: a further 1.2-2.8 mm). Used with ``depth_source: tool_mask``."""
+    simulator: a further 1.2-2.8 mm). 3.0, not the 4.5 that the jaw-midpoint error alone chose at 640x480
+    (session 3): against the perception grade of the contact, 3.0 gains at 320x240 (needle_pickup F1 0.62 ->
+    0.68, single_reveal 0.37 -> 0.44, bimanual_reveal 0.23 -> 0.30) and is even at 640x480 (docs/benchmarks.md,
+    session 6). Used with ``depth_source: tool_mask``."""
     jaw_length_mm: float = 10.0
     """Pivot-to-tip length of a jaw branch, millimetres (as ``tracks2d.jaw_length_mm``); with
     ``depth_source: tool_mask`` the tips' midpoint is put this far from the base in 3D (its depth from the
