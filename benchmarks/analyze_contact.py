@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from flowkit.etl.stages.contact import ContactFilteredConfig, contact_evidence, contact_filter
+from flowkit.etl.stages.contact import ContactFilteredConfig
 from flowkit.sim.grading import (
     ContactGrade,
     attach_queries,
@@ -41,17 +41,13 @@ from flowkit.sim.grading import (
     grasp_point_errors_m,
     true_input_contact,
 )
+from flowkit.sim.truth_dataset import filtered_contact, jaw_midpoint_world, recording_tool_arms
 
 _spec = importlib.util.spec_from_file_location("bench_extraction", Path(__file__).with_name("bench_extraction.py"))
 bench = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(bench)  # type: ignore[union-attr]
 
 STEPS = ("extracted", "+gt closure", "+gt p^jaw", "+true visibility", "+true query pos (= true inputs)")
-
-
-def _gt_center(jaw_pts: np.ndarray) -> np.ndarray:
-    """(T, A, 3, 3) gt (tip a, tip b, base) -> (T, A, 3) grasp centre (halfway base - tips midpoint)."""
-    return 0.5 * (jaw_pts[:, :, 2] + 0.5 * (jaw_pts[:, :, 0] + jaw_pts[:, :, 1]))
 
 
 def analyze_episode(rec: Path, cache: Path, params: dict) -> dict:
@@ -75,14 +71,13 @@ def analyze_episode(rec: Path, cache: Path, params: dict) -> dict:
     gt_pts = np.load(gt / "jaw_points_world_m.npy").astype(np.float64)
     outcome = json.loads((gt / "outcome.json").read_text())
     phases = json.loads((gt / "phases.json").read_text())["phases"]
-    T, K = cov.shape
+    T = cov.shape[0]
     # Extracted tool i is the prompts' tool i, the recording's arm tools[i].
-    meta = json.loads((rec / "meta.json").read_text())
-    task, arms = meta.get("task_name", ""), meta["arms"]
-    tools = [arms.index(t["name"]) for t in json.loads((rec / "prompts.json").read_text()).get("tools", [])]
+    task = json.loads((rec / "meta.json").read_text()).get("task_name", "")
+    tools = recording_tool_arms(rec)
     n = min(closed.shape[1], len(tools))
     tools = tools[:n]
-    center_obj = _gt_center(gt_pts[:, tools]) - origin
+    center_obj = jaw_midpoint_world(gt_pts[:, tools]) - origin
     holding = gt_contact.any(axis=1)[:, tools]
     gt_pts_all = gt_pts
     gt_jaw, gt_pts = gt_jaw[:, tools], gt_pts[:, tools]
@@ -107,8 +102,6 @@ def analyze_episode(rec: Path, cache: Path, params: dict) -> dict:
     engaged = engaged_queries(tq, gt_contact, gt_pts_all, rigid=task in bench.NEEDLE_TASKS)
     cfg = ContactFilteredConfig(**params)
     c_true = true_input_contact(tq, gt_pts, gt_jaw, cfg)
-    gtc = engaged
-    dp, lam = params["d_prox_mm"] * 1e-3, params["lambda_mm"] * 1e-3
     out["steps"], out["perception"] = [], []
     points = outcome.get("grasp_point_world_m", {}) or {}
     for s in range(len(STEPS)):
@@ -116,10 +109,7 @@ def analyze_episode(rec: Path, cache: Path, params: dict) -> dict:
         p = center_obj if s >= 2 else mid[:, :n]
         v = tq.visible if s >= 3 else vis
         qq = pos_true if s >= 4 else q
-        cc = np.zeros((T, K))
-        for i in range(p.shape[1]):
-            e = contact_evidence(np.nan_to_num(qq, nan=np.inf), p[:, i], d_prox_m=dp, lambda_m=lam)
-            cc = np.maximum(cc, contact_filter(e, g[:, i], v, alpha=params["alpha"], gamma=params["gamma"]))
+        cc = filtered_contact(np.nan_to_num(qq, nan=np.inf), v, p, g, cfg)
         eg = grade_contact(cc, engaged, cov)
         out["steps"].append(np.array([eg.tp, eg.fp, eg.fn]))
         out["perception"].append(grade_contact(cc, c_true, cov))
@@ -128,15 +118,13 @@ def analyze_episode(rec: Path, cache: Path, params: dict) -> dict:
             qpos, cov, cc, gt_contact, points, gt_tracks, arc=task in bench.NEEDLE_TASKS)])
     # Bias of the positions Eq. (3) compares, on the gt-contact samples: query (smoothed - true) and
     # p^jaw (extracted - gt centre), object frame (= world orientation), mean vector, mm.
-    sel = gtc & cov
+    sel = engaged & cov
     out["q_bias"] = 1000 * (q - pos_true)[sel]
     jb = []
     for i in range(n):
         ok = gt_jaw[:, i] & holding[:, i] & np.all(np.isfinite(mid[:, i]), axis=-1)
         jb.append(1000 * (mid[ok, i] - center_obj[ok, i]))
     out["jaw_bias"] = np.concatenate(jb) if jb else np.zeros((0, 3))
-
-
     return out
 
 

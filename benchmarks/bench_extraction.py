@@ -54,17 +54,11 @@ NEEDLE_TASKS = ("needle_pickup", "needle_handover")  # rigid objects: the bar ru
 
 
 def contact_config(overrides: list[str]):
-    """The contact stage's parameters of this run: defaults with the ``--set contact.field=value`` overrides."""
-    import dataclasses
+    """The contact stage's config of this run: the default pipeline's, with the same ``--set`` overrides."""
+    from flowkit.etl.pipeline import load_pipeline
 
-    from flowkit.etl.stages.contact import ContactFilteredConfig
-
-    kw = {}
-    for o in overrides:
-        key, _, value = o.partition("=")
-        if key.startswith("contact.") and key[8:] in ("d_prox_mm", "lambda_mm", "alpha", "gamma"):
-            kw[key[8:]] = float(value)
-    return dataclasses.replace(ContactFilteredConfig(), **kw)
+    pipeline = load_pipeline("default", overrides)
+    return pipeline.stages[pipeline.index("contact")].config
 
 
 def evaluate_episode(rec_dir: Path, cache_dir: Path, task: str = "", contact_cfg=None) -> dict:
@@ -76,6 +70,7 @@ def evaluate_episode(rec_dir: Path, cache_dir: Path, task: str = "", contact_cfg
         grasp_point_errors_m,
         true_input_contact,
     )
+    from flowkit.sim.truth_dataset import recording_tool_arms
 
     ep = rec_dir.name
     c = cache_dir / "episodes" / ep
@@ -92,8 +87,7 @@ def evaluate_episode(rec_dir: Path, cache_dir: Path, task: str = "", contact_cfg
     gt_jaw = np.load(gt / "jaw_closed.npy").astype(bool)
     gt_jaw_pts = np.load(gt / "jaw_points_world_m.npy").astype(np.float64)  # (T, A, 3, 3)
     outcome = json.loads((gt / "outcome.json").read_text())
-    arms = json.loads((rec_dir / "meta.json").read_text())["arms"]
-    tools = [arms.index(t["name"]) for t in json.loads((rec_dir / "prompts.json").read_text()).get("tools", [])]
+    tools = recording_tool_arms(rec_dir)
     qw = q + origin
     tq = attach_queries(qw, cov, gt_tracks, gt_vis)
     out: dict = {"episode": ep}

@@ -19,7 +19,7 @@ def data_dir(name: str) -> Path:
     source tree, else the installed package's ``flowkit/_data/<name>``."""
     if name not in DATA_FOLDERS:
         raise ValueError(f"data_dir: unknown data folder {name!r}; one of {DATA_FOLDERS}")
-    source = Path(__file__).resolve().parents[1] / name
-    if (Path(__file__).resolve().parents[1] / "pyproject.toml").is_file() and source.is_dir():
-        return source
+    checkout = Path(__file__).resolve().parents[1]
+    if (checkout / "pyproject.toml").is_file() and (checkout / name).is_dir():
+        return checkout / name
     return Path(str(files("flowkit") / "_data" / name))

@@ -11,8 +11,8 @@ A pipeline file::
 Stages run in file order; each stage's inputs must come earlier. Any value can be overridden from the
 command line with ``--set disparity.num_disparities=96`` or ``--set disparity.impl=sgbm``.
 
-``pixel_scale: {reference_width_px: 640}`` says that the stages' pixel lengths (windows, radii, pixel
-thresholds: each config's ``pixel_fields``) are given for 640-pixel-wide images; the drivers scale them to
+``pixel_scale: {reference_width_px: 640}`` says that the stages' pixel lengths (windows and radii: each
+config's ``pixel_fields``) are given for 640-pixel-wide images; the drivers scale them to
 each episode's width (:meth:`Pipeline.at_image_width`). ``--set pixel_scale.reference_width_px=null`` makes
 them absolute.
 """

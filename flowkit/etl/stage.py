@@ -69,8 +69,8 @@ class StageConfig:
     def at_pixel_scale(self, factor: float) -> StageConfig:
         """A copy whose :attr:`pixel_fields` are multiplied by ``factor`` (the image width over the reference
         width): floats exactly, integers rounded half up (at least 1), window sides (names with ``win_size``)
-        to the smallest odd number covering the scaled side (at least 3). A value <= 0 (off, or "under the mask only") is kept. ``factor``
-        1 returns ``self``."""
+        to the smallest odd number covering the scaled side (at least 3). A value <= 0 (off, or "under the
+        mask only") is kept. ``factor`` 1 returns ``self``."""
         if not factor > 0:
             raise ValueError(f"at_pixel_scale: factor must be > 0, got {factor!r}")
         if factor == 1.0 or not self.pixel_fields:

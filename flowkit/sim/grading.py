@@ -98,7 +98,9 @@ def attach_queries(queries_world_m: np.ndarray, coverage: np.ndarray, tracks_wor
         if not np.all(np.isfinite(q[t0, i])):
             attached[i] = False
             continue
-        tree = trees.get(t0) or trees.setdefault(t0, cKDTree(tracks[t0]))
+        if t0 not in trees:
+            trees[t0] = cKDTree(tracks[t0])
+        tree = trees[t0]
         d, idx = tree.query(q[t0, i], k=k)
         d, idx = np.atleast_1d(d), np.atleast_1d(idx)
         w = 1.0 / np.maximum(d, 1e-4)
@@ -222,6 +224,15 @@ GRASP_WINDOW = 15
 PLATEAU_TOLERANCE = 0.01
 
 
+def _positions_near(q: np.ndarray, coverage: np.ndarray, t: int) -> np.ndarray:
+    """(K, 3) each query's position at frame ``t``, or at its covered frame nearest ``t``; inf if never covered."""
+    out = np.full((q.shape[1], 3), np.inf)
+    for j in np.flatnonzero(coverage.any(axis=0)):
+        covered = np.flatnonzero(coverage[:, j])
+        out[j] = q[covered[np.argmin(np.abs(covered - t))], j]
+    return out
+
+
 def grasp_point_errors_m(queries_world_m: np.ndarray, coverage: np.ndarray, contact: np.ndarray,
                          gt_contact: np.ndarray, grasp_points_world_m: dict, tracks_world_m: np.ndarray, *,
                          arc: bool, window: int = GRASP_WINDOW) -> list[float]:
@@ -259,12 +270,10 @@ def grasp_point_errors_m(queries_world_m: np.ndarray, coverage: np.ndarray, cont
         # Arms that grasp within the same window (bimanual_reveal's two arms close together) rise together in
         # the per-query maximum over tools: each takes the queries nearer its own true grasp point than the
         # others' (at t_on, or a query's nearest covered frame). Sequential grasps are told apart by the rise.
+        at_on = _positions_near(q, coverage, t_on)
         rivals = [np.asarray(grasp_points_world_m[o], np.float64) for o, t in onsets.items()
                   if o != arm and abs(t - t_on) < window]
         if rivals:
-            at_on = np.array([q[t_on, j] if coverage[t_on, j] else
-                              (q[np.flatnonzero(coverage[:, j])[0], j] if coverage[:, j].any() else np.full(3, np.inf))
-                              for j in range(q.shape[1])])
             own = np.linalg.norm(at_on - np.asarray(gp, np.float64), axis=1)
             nearest_rival = np.min([np.linalg.norm(at_on - r, axis=1) for r in rivals], axis=0)
             rise = np.where(own <= nearest_rival, rise, -np.inf)
@@ -274,11 +283,8 @@ def grasp_point_errors_m(queries_world_m: np.ndarray, coverage: np.ndarray, cont
         # Eq. (3)'s plateau (every query within d_prox of the jaw) rises alike: of the queries within
         # PLATEAU_TOLERANCE of the largest rise, the one nearest their mean position (the plateau's middle).
         top = np.flatnonzero(rise >= rise.max() - PLATEAU_TOLERANCE)
-        at = np.array([q[t_on, j] if coverage[t_on, j] else q[np.flatnonzero(coverage[:, j])[0], j] for j in top])
-        i = int(top[np.argmin(np.linalg.norm(at - at.mean(axis=0), axis=1))])
-        covered = np.flatnonzero(coverage[:, i])
-        t = t_on if coverage[t_on, i] else int(covered[np.argmin(np.abs(covered - t_on))])
-        p, g = q[t, i], np.asarray(gp, np.float64)
+        i = int(top[np.argmin(np.linalg.norm(at_on[top] - at_on[top].mean(axis=0), axis=1))])
+        p, g = at_on[i], np.asarray(gp, np.float64)
         if arc:
             errs.append(arc_distance_m(p, g, *fit_circle(np.asarray(tracks_world_m[t_on], np.float64))))
         else:

@@ -114,6 +114,23 @@ def _load_gt(gt: Path, name: str) -> np.ndarray:
     return np.load(path)
 
 
+def prompt_tool_arms(meta: dict[str, Any], prompts: dict[str, Any], folder: Path) -> list[int]:
+    """Which arm of ``meta.json: arms`` each tool of ``prompts.json`` is, in the prompts' order (extracted tool i is
+    the recording's arm ``result[i]``; every arm when the prompts name no tool)."""
+    arms = list(meta.get("arms", []))
+    tool_names = [t["name"] for t in prompts.get("tools", [])] or arms
+    missing = [n for n in tool_names if n not in arms]
+    if missing:
+        raise InputError(f"{Path(folder) / 'prompts.json'}: tools {missing} are not arms of meta.json {arms}")
+    return [arms.index(n) for n in tool_names]
+
+
+def recording_tool_arms(folder: str | Path) -> list[int]:
+    """:func:`prompt_tool_arms` of one ``flowkit sim record`` folder (reads its meta.json and prompts.json)."""
+    folder = Path(folder)
+    return prompt_tool_arms(_load_json(folder / "meta.json"), _load_json(folder / "prompts.json"), folder)
+
+
 def truth_episode_arrays(folder: str | Path, cfg: TruthDatasetConfig) -> EpisodeArrays:
     """The writer's :class:`EpisodeArrays` of one ``flowkit sim record`` folder, from its ``gt/``."""
     from flowkit.calib.loaders import load_calibration
@@ -143,12 +160,8 @@ def truth_episode_arrays(folder: str | Path, cfg: TruthDatasetConfig) -> Episode
     queries = tracks[:, idx] - origin  # (T, K', 3), known at every frame
     vis_q = visible[:, idx]
 
-    arms = list(meta.get("arms", []))
-    tool_names = [t["name"] for t in prompts.get("tools", [])] or arms
-    missing = [n for n in tool_names if n not in arms]
-    if missing:
-        raise InputError(f"{folder / 'prompts.json'}: tools {missing} are not arms of meta.json {arms}")
-    tools = [arms.index(n) for n in tool_names]
+    tools = prompt_tool_arms(meta, prompts, folder)
+    tool_names = [meta["arms"][i] for i in tools]
     mid = jaw_midpoint_world(jaw_pts[:, tools], cfg.midpoint) - origin  # (T, n, 3)
     closed = jaw_closed[:, tools]
     contact = filtered_contact(queries, vis_q, mid, closed, cfg.contact)
@@ -214,7 +227,9 @@ __all__ = [
     "TruthDatasetConfig",
     "filtered_contact",
     "jaw_midpoint_world",
+    "prompt_tool_arms",
     "recording_folders",
+    "recording_tool_arms",
     "truth_episode_arrays",
     "write_truth_dataset",
 ]

@@ -110,6 +110,7 @@ def test_contact_grades_on_the_short_recordings(run):
     extracted contact against Eqs. 3-4 on the true inputs (perception grade), and the grasp point along the
     needle's arc. Bounds from the measured values (printed on failure) with a margin."""
     from flowkit.sim.grading import attach_queries, grade_contact, grasp_point_errors_m, true_input_contact
+    from flowkit.sim.truth_dataset import recording_tool_arms
 
     _, videos, report = run
     grades, grasp = [], []
@@ -120,8 +121,7 @@ def test_contact_grades_on_the_short_recordings(run):
         contact = _stage(report, ep, "contact", "contact")
         tracks = np.load(gt / "tracks_world_m.npy")
         tq = attach_queries(q, cov, tracks, np.load(gt / "track_visible.npy"))
-        arms = json.loads((videos / ep / "meta.json").read_text())["arms"]
-        tools = [arms.index(t["name"]) for t in json.loads((videos / ep / "prompts.json").read_text())["tools"]]
+        tools = recording_tool_arms(videos / ep)
         jaw = np.load(gt / "jaw_points_world_m.npy")
         c_true = true_input_contact(tq, jaw[:, tools], np.load(gt / "jaw_closed.npy")[:, tools])
         grades.append(grade_contact(contact, c_true, cov))
