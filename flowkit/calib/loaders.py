@@ -3,6 +3,8 @@
 * flowkit JSON (``.json``, ``schemas/calibration.schema.json``) -- :func:`load_flowkit_json`
 * OpenCV ``FileStorage`` YAML/XML (``stereoCalibrate`` output) -- :func:`load_opencv`
 * a pair of ROS ``camera_info`` YAML files -- :func:`load_ros_camera_info_pair`
+* scikit-surgery text files (``*left.intrinsics.txt``, ``*left.distortion.txt``, ..., ``*l2r.txt`` in mm)
+  -- :func:`load_sksurgery`
 * ``sensor_msgs/CameraInfo`` messages in an ``.mcap`` recording -- via ``flowkit.io.mcap``
 
 :func:`load_calibration` picks the reader from the extension and the content. Key names accepted by
@@ -13,6 +15,8 @@ from __future__ import annotations
 
 import json
 import re
+import warnings
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -23,6 +27,8 @@ import yaml
 from flowkit.calib.ros import CameraInfoFields
 from flowkit.calib.stereo import (
     CALIBRATION_FORMAT,
+    MIN_BASELINE_M,
+    CalibrationWarning,
     StereoCalibration,
     _check_rotation,
     calibration_error,
@@ -33,10 +39,10 @@ from flowkit.calib.stereo import (
 
 #: Accepted key names per field, first one preferred (documented in docs/calibration.md).
 OPENCV_KEYS: dict[str, tuple[str, ...]] = {
-    "K1": ("K1", "M1", "cameraMatrix1", "camera_matrix_left", "left_camera_matrix"),
-    "D1": ("D1", "distCoeffs1", "dist_coeffs_left", "distortion_coefficients_left", "left_dist_coeffs"),
-    "K2": ("K2", "M2", "cameraMatrix2", "camera_matrix_right", "right_camera_matrix"),
-    "D2": ("D2", "distCoeffs2", "dist_coeffs_right", "distortion_coefficients_right", "right_dist_coeffs"),
+    "K1": ("K1", "M1", "cameraMatrix1", "camera_matrix_left", "left_camera_matrix", "M_l", "K_l"),
+    "D1": ("D1", "distCoeffs1", "dist_coeffs_left", "distortion_coefficients_left", "left_dist_coeffs", "D_l"),
+    "K2": ("K2", "M2", "cameraMatrix2", "camera_matrix_right", "right_camera_matrix", "M_r", "K_r"),
+    "D2": ("D2", "distCoeffs2", "dist_coeffs_right", "distortion_coefficients_right", "right_dist_coeffs", "D_r"),
     "R": ("R", "rotation", "R_right_left"),
     "T": ("T", "translation", "T_right_left"),
     "T_world_cam": ("T_world_cam",),
@@ -105,20 +111,37 @@ def _require_file(path: Path, what: str) -> Path:
 # --------------------------------------------------------------------------- dispatcher
 
 
-def load_calibration(path: Path | str, *, right_path: Path | str | None = None) -> StereoCalibration:
+def load_calibration(
+    path: Path | str,
+    *,
+    right_path: Path | str | None = None,
+    default_image_size: tuple[int, int] | None = None,
+    default_image_size_from: str = "the caller",
+    warn: Callable[[str], None] | None = None,
+) -> StereoCalibration:
     """Read a stereo calibration in any supported format, detected from extension and content.
 
     ``.json``: flowkit JSON. ``.xml``: OpenCV FileStorage. ``.yaml``/``.yml``: OpenCV FileStorage if it
     has a ``%YAML`` header or ``opencv-matrix`` nodes or OpenCV key names; a ROS ``camera_info`` file
     otherwise, with ``path`` the left eye and the right eye at ``right_path`` or at the sibling whose name
     has ``left`` swapped for ``right``. ``.mcap``: the left/right ``CameraInfo`` topics of the recording.
+    A folder, or a ``.txt`` file: the scikit-surgery text layout (:func:`load_sksurgery`).
+
+    ``default_image_size`` (width, height) px is used by the formats that may lack an image size (OpenCV
+    files, scikit-surgery files, which never have one) when the file gives none; ``warn`` then receives a
+    message naming the file and ``default_image_size_from`` (e.g. ``"the recording ep0"``). ``warn``
+    defaults to ``warnings.warn(..., CalibrationWarning)``. Without ``default_image_size`` a missing size is
+    a ``CalibrationError``.
     """
+    size_default = _SizeDefault(default_image_size, default_image_size_from, warn)
+    if Path(path).is_dir() or (Path(path).suffix.lower() == ".txt" and _sks_role(Path(path).name) is not None):
+        return load_sksurgery(path, _size_default=size_default)
     path = _require_file(Path(path), "calibration file")
     suffix = path.suffix.lower()
     if suffix == ".json":
         return load_flowkit_json(path)
     if suffix == ".xml":
-        return load_opencv(path)
+        return load_opencv(path, _size_default=size_default)
     if suffix == ".mcap":
         try:
             from flowkit.io.mcap import read_camera_infos  # lazy: pulls in the mcap readers
@@ -134,7 +157,7 @@ def load_calibration(path: Path | str, *, right_path: Path | str | None = None) 
     if suffix in (".yaml", ".yml"):
         text = _read_text(path)
         if _looks_like_opencv_filestorage(text):
-            return load_opencv(path)
+            return load_opencv(path, _size_default=size_default)
         data = _parse_yaml(text, path)
         if isinstance(data, dict) and data.get("format") == CALIBRATION_FORMAT:
             return StereoCalibration.from_dict(data, source=str(path))
@@ -142,7 +165,7 @@ def load_calibration(path: Path | str, *, right_path: Path | str | None = None) 
             right = Path(right_path) if right_path is not None else _ros_sibling(path)
             return load_ros_camera_info_pair(path, right)
         if isinstance(data, dict) and _find_key(data, OPENCV_KEYS["K1"]) is not None:
-            return load_opencv(path)
+            return load_opencv(path, _size_default=size_default)
         raise calibration_error(
             str(path),
             "<root>",
@@ -155,8 +178,39 @@ def load_calibration(path: Path | str, *, right_path: Path | str | None = None) 
         str(path),
         "<file>",
         f"unknown calibration file extension {path.suffix!r}",
-        "use .json (flowkit), .yaml/.yml/.xml (OpenCV or ROS camera_info) or .mcap",
+        "use .json (flowkit), .yaml/.yml/.xml (OpenCV or ROS camera_info), .mcap, or a folder of "
+        "scikit-surgery .txt files (*left.intrinsics.txt, ..., *l2r.txt)",
     )
+
+
+class _SizeDefault:
+    """The image size to use when a calibration file has none, and where to report that it was used."""
+
+    def __init__(self, size: tuple[int, int] | None, origin: str, warn: Callable[[str], None] | None):
+        self.size = None if size is None else (int(size[0]), int(size[1]))
+        self.origin = origin
+        self.warn = warn
+
+    def take(self, source: str, problem: str, fix: str) -> tuple[int, int]:
+        """The default size with a warning naming ``source``, or a ``CalibrationError`` when there is none."""
+        if self.size is None:
+            raise calibration_error(
+                source, "image_size", problem,
+                f"{fix} (flowkit extract takes it from the recording, with a warning)",
+            )
+        w, h = self.size
+        message = (
+            f"{source} gives no image size; using {w}x{h} from {self.origin}. If the calibration was made "
+            "at another resolution, pass --calibration-scale / --calibration-crop (docs/calibration.md)"
+        )
+        if self.warn is not None:
+            self.warn(message)
+        else:
+            warnings.warn(message, CalibrationWarning, stacklevel=3)
+        return self.size
+
+
+_NO_SIZE_DEFAULT = _SizeDefault(None, "", None)
 
 
 def _looks_like_opencv_filestorage(text: str) -> bool:
@@ -219,13 +273,22 @@ def load_flowkit_json(path: Path | str) -> StereoCalibration:
 # --------------------------------------------------------------------------- OpenCV FileStorage
 
 
-def load_opencv(path: Path | str) -> StereoCalibration:
+def load_opencv(
+    path: Path | str,
+    *,
+    default_image_size: tuple[int, int] | None = None,
+    default_image_size_from: str = "the caller",
+    warn: Callable[[str], None] | None = None,
+    _size_default: _SizeDefault | None = None,
+) -> StereoCalibration:
     """Read an OpenCV ``FileStorage`` YAML or XML file (``cv2.stereoCalibrate`` outputs).
 
     Accepted key names are in ``OPENCV_KEYS`` / ``OPENCV_SIZE_KEYS`` / ``OPENCV_SIZE_PAIRS``. ``T`` is in
     metres unless a ``T_units`` (or ``units``) string says ``mm`` or ``cm``. A YAML file without the
-    ``%YAML:1.0`` header is read as plain YAML with nested lists.
+    ``%YAML:1.0`` header is read as plain YAML with nested lists. A file without an image size takes
+    ``default_image_size`` with a warning, as in :func:`load_calibration`.
     """
+    size_default = _size_default or _SizeDefault(default_image_size, default_image_size_from, warn)
     path = _require_file(Path(path), "calibration file")
     text = _read_text(path)
     if path.suffix.lower() == ".xml" or _looks_like_opencv_filestorage(text):
@@ -235,7 +298,7 @@ def load_opencv(path: Path | str) -> StereoCalibration:
         if not isinstance(data, dict):
             raise calibration_error(str(path), "<root>", "expected a mapping of key: value", _OPENCV_FIX)
         values = data
-    return _calibration_from_opencv_values(values, source=str(path))
+    return _calibration_from_opencv_values(values, source=str(path), size_default=size_default)
 
 
 _OPENCV_FIX = "write it with cv2.FileStorage after cv2.stereoCalibrate (see docs/calibration.md)"
@@ -324,7 +387,9 @@ def _matrix_value(value: Any) -> Any:
     return value
 
 
-def _calibration_from_opencv_values(values: dict[str, Any], *, source: str) -> StereoCalibration:
+def _calibration_from_opencv_values(
+    values: dict[str, Any], *, source: str, size_default: _SizeDefault = _NO_SIZE_DEFAULT
+) -> StereoCalibration:
     refuse_unknown_keys(values, _opencv_valid_keys(), source=source, where="", fix=_OPENCV_FIX,
                         ignored=OPENCV_IGNORED_KEYS)
     found: dict[str, Any] = {}
@@ -341,7 +406,7 @@ def _calibration_from_opencv_values(values: dict[str, Any], *, source: str) -> S
             )
         found[field_name] = _matrix_value(values[key])
 
-    found["image_size"] = _opencv_image_size(values, source=source)
+    found["image_size"] = _opencv_image_size(values, source=source, size_default=size_default)
 
     unit_key = _find_key(values, OPENCV_UNIT_KEYS)
     if unit_key is not None:
@@ -367,7 +432,7 @@ def _calibration_from_opencv_values(values: dict[str, Any], *, source: str) -> S
     return StereoCalibration(source=source, **found)
 
 
-def _opencv_image_size(values: dict[str, Any], *, source: str) -> Any:
+def _opencv_image_size(values: dict[str, Any], *, source: str, size_default: _SizeDefault) -> Any:
     key = _find_key(values, OPENCV_SIZE_KEYS)
     if key is not None:
         return _matrix_value(values[key])
@@ -375,9 +440,8 @@ def _opencv_image_size(values: dict[str, Any], *, source: str) -> Any:
         if wk in values and hk in values:
             return (values[wk], values[hk])
     accepted = ", ".join(OPENCV_SIZE_KEYS) + " or " + " or ".join(f"({w}, {h})" for w, h in OPENCV_SIZE_PAIRS)
-    raise calibration_error(
+    return size_default.take(
         source,
-        "image_size",
         f"missing image size (accepted key names: {accepted})",
         "add image_size: [width, height] of one eye in pixels",
     )
@@ -542,6 +606,185 @@ def from_camera_info(left: CameraInfoFields, right: CameraInfoFields) -> StereoC
         R=R,
         T=T,
         source=f"{left.source} + {right.source}",
+    )
+
+
+# --------------------------------------------------------------------------- scikit-surgery text files
+
+#: File-name patterns of scikit-surgery's stereo calibration output (``sksurgerycalibration``'s
+#: ``StereoCalibrationData.save_data``: ``<prefix>.left.intrinsics.txt`` ... ``<prefix>.l2r.txt``), matched
+#: case-insensitively; ``left_intrinsics.txt``, ``stereo-extrinsics.txt`` and the like are accepted too.
+SKSURGERY_FILES: dict[str, re.Pattern[str]] = {
+    "K1": re.compile(r"^(?P<prefix>.*?)left[._-]?intrinsics\.txt$", re.IGNORECASE),
+    "D1": re.compile(r"^(?P<prefix>.*?)left[._-]?distortion\.txt$", re.IGNORECASE),
+    "K2": re.compile(r"^(?P<prefix>.*?)right[._-]?intrinsics\.txt$", re.IGNORECASE),
+    "D2": re.compile(r"^(?P<prefix>.*?)right[._-]?distortion\.txt$", re.IGNORECASE),
+    "l2r": re.compile(r"^(?P<prefix>.*?)(?:l2r|stereo[._-]?extrinsics)\.txt$", re.IGNORECASE),
+}
+_SKS_WHAT = {
+    "K1": "left intrinsics (3x3)", "D1": "left distortion (1xN)", "K2": "right intrinsics (3x3)",
+    "D2": "right distortion (1xN)", "l2r": "left-to-right transform (4x4, mm)",
+}
+_SKS_EXAMPLE = {
+    "K1": "left.intrinsics.txt", "D1": "left.distortion.txt", "K2": "right.intrinsics.txt",
+    "D2": "right.distortion.txt", "l2r": "l2r.txt",
+}
+#: scikit-surgery measures the calibration pattern, hence the l2r translation, in millimetres.
+SKSURGERY_T_TO_M = 1e-3
+
+
+def _sks_role(name: str) -> tuple[str, str] | None:
+    """(role, prefix) of a scikit-surgery file name, the prefix without its trailing separator."""
+    for role, pattern in SKSURGERY_FILES.items():
+        m = pattern.match(name)
+        if m:
+            return role, m.group("prefix").rstrip("._-")
+    return None
+
+
+def load_sksurgery(
+    path: Path | str,
+    *,
+    default_image_size: tuple[int, int] | None = None,
+    default_image_size_from: str = "the caller",
+    warn: Callable[[str], None] | None = None,
+    _size_default: _SizeDefault | None = None,
+) -> StereoCalibration:
+    """Read the scikit-surgery text layout: plain ``np.savetxt`` matrices, one per file.
+
+    ``path`` is the folder holding ``<prefix>.left.intrinsics.txt`` (3x3), ``<prefix>.left.distortion.txt``
+    (1xN), the same two for the right eye, and ``<prefix>.l2r.txt``: the 4x4 left-to-right rigid transform
+    ``x_right = l2r @ [x_left; 1]`` with its translation in **millimetres** (converted to metres here); or
+    any one of those files, whose prefix then picks the set when a folder holds several. ``l2r`` may also
+    be 3x4 ``[R | t]`` or SmartLiver's 4x3 (``R`` over a row ``t``); ``stereo-extrinsics.txt`` is accepted
+    as its name. These files carry no image size: ``default_image_size`` is used, with a warning (see
+    :func:`load_calibration`), and without it the size is a ``CalibrationError``.
+    """
+    size_default = _size_default or _SizeDefault(default_image_size, default_image_size_from, warn)
+    path = Path(path)
+    if not path.exists():
+        raise calibration_error(
+            str(path), "<file>", "scikit-surgery calibration not found",
+            "pass the folder holding *left.intrinsics.txt, *left.distortion.txt, *right.*, *l2r.txt, or one "
+            "of these files",
+        )
+    folder = path if path.is_dir() else path.parent
+    want_prefix: str | None = None
+    if path.is_file():
+        role = _sks_role(path.name)
+        if role is None:
+            raise calibration_error(
+                str(path), "<file>",
+                "this .txt file is not part of a scikit-surgery calibration (expected a name ending in "
+                "left.intrinsics.txt, left.distortion.txt, right.intrinsics.txt, right.distortion.txt or l2r.txt)",
+                "pass the calibration folder, or one of those files",
+            )
+        want_prefix = role[1]
+    groups: dict[str, dict[str, list[Path]]] = {}
+    try:
+        entries = sorted(folder.iterdir())
+    except OSError as exc:
+        raise calibration_error(str(folder), "<folder>", f"cannot list: {exc.strerror}", "check permissions") from None
+    for entry in entries:
+        role = _sks_role(entry.name)
+        if role is not None and entry.is_file():
+            groups.setdefault(role[1], {}).setdefault(role[0], []).append(entry)
+    if want_prefix is None:
+        if not groups:
+            raise calibration_error(
+                str(folder), "<folder>", "no scikit-surgery calibration files in this folder "
+                "(*left.intrinsics.txt, *left.distortion.txt, *right.intrinsics.txt, *right.distortion.txt, "
+                "*l2r.txt)",
+                "pass the calibration file itself, or the folder that holds these files",
+            )
+        if len(groups) > 1:
+            names = ", ".join(repr(p or "(none)") for p in sorted(groups))
+            raise calibration_error(
+                str(folder), "<folder>", f"this folder holds several scikit-surgery calibrations (prefixes {names})",
+                "pass one of its files, e.g. <prefix>.l2r.txt, to pick one",
+            )
+        want_prefix = next(iter(groups))
+    group = groups.get(want_prefix, {})
+    label = f"{want_prefix}." if want_prefix else ""
+    source = str(folder / f"{label}*.txt")
+    files: dict[str, Path] = {}
+    for role in SKSURGERY_FILES:
+        found = group.get(role, [])
+        if not found:
+            raise calibration_error(
+                source, role, f"missing the {_SKS_WHAT[role]} file",
+                f"add {label}{_SKS_EXAMPLE[role]} next to the other files (scikit-surgery's np.savetxt output)",
+            )
+        if len(found) > 1:
+            raise calibration_error(
+                source, role, f"several {_SKS_WHAT[role]} files: {', '.join(p.name for p in found)}",
+                "keep one of them",
+            )
+        files[role] = found[0]
+
+    K1 = _sks_matrix(files["K1"], (3, 3))
+    K2 = _sks_matrix(files["K2"], (3, 3))
+    D1 = _sks_matrix(files["D1"], None).reshape(-1)
+    D2 = _sks_matrix(files["D2"], None).reshape(-1)
+    R, t_mm = _sks_l2r(files["l2r"])
+    baseline_mm = float(np.linalg.norm(t_mm))
+    if 0.0 < baseline_mm * SKSURGERY_T_TO_M < MIN_BASELINE_M:
+        raise calibration_error(
+            str(files["l2r"]), "translation",
+            f"the left-to-right translation is {baseline_mm:g} long, and scikit-surgery files are in "
+            f"millimetres: a {baseline_mm:g} mm baseline is smaller than any stereo endoscope's",
+            "was it written in metres? multiply the translation by 1000",
+        )
+    image_size = size_default.take(
+        source,
+        "scikit-surgery calibration files carry no image size",
+        "pass default_image_size=(width, height) of one eye, or save the calibration as flowkit JSON "
+        "with StereoCalibration.save()",
+    )
+    return StereoCalibration(
+        K1=K1, D1=D1, K2=K2, D2=D2, image_size=image_size, R=R, T=t_mm * SKSURGERY_T_TO_M, source=source
+    )
+
+
+def _sks_matrix(path: Path, shape: tuple[int, int] | None) -> np.ndarray:
+    """One ``np.savetxt`` matrix; ``CalibrationError`` naming the file when it is not numeric or of ``shape``."""
+    text = _read_text(path)
+    try:
+        arr = np.loadtxt(text.splitlines(), dtype=np.float64, ndmin=2)
+    except (ValueError, OverflowError) as exc:
+        raise calibration_error(
+            str(path), "<file>", f"not a whitespace-separated numeric matrix ({str(exc).strip()[:120]})",
+            "write it with np.savetxt (one matrix row per line)",
+        ) from None
+    if shape is not None and arr.shape != shape:
+        raise calibration_error(
+            str(path), "<file>", f"holds a {arr.shape[0]}x{arr.shape[1] if arr.ndim > 1 else 0} matrix "
+            f"but must be {shape[0]}x{shape[1]}",
+            "write the 3x3 camera matrix [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] in pixels",
+        )
+    if not np.all(np.isfinite(arr)):
+        raise calibration_error(str(path), "<file>", "contains NaN or inf", "recalibrate")
+    return arr
+
+
+def _sks_l2r(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """``R`` (3, 3) and ``t`` (3,) in mm of a 4x4 ``[[R, t], [0, 1]]``, a 3x4 ``[R | t]`` or a 4x3 ``[R; t]``."""
+    m = _sks_matrix(path, None)
+    if m.shape == (4, 4):
+        if np.max(np.abs(m[3] - (0.0, 0.0, 0.0, 1.0))) > 1e-9:
+            raise calibration_error(
+                str(path), "<file>", f"last row is {m[3].tolist()}, not [0, 0, 0, 1]",
+                "write the 4x4 rigid transform [[R, t], [0, 0, 0, 1]] (t in mm)",
+            )
+        return m[:3, :3], m[:3, 3]
+    if m.shape == (3, 4):
+        return m[:, :3], m[:, 3]
+    if m.shape == (4, 3):  # SmartLiver: the rotation's three rows, then the translation as a row
+        return m[:3], m[3]
+    raise calibration_error(
+        str(path), "<file>", f"holds a {m.shape[0]}x{m.shape[1]} matrix",
+        "write the 4x4 left-to-right transform [[R, t], [0, 0, 0, 1]] with t in mm (3x4 [R | t] and "
+        "SmartLiver's 4x3 [R; t] are accepted too)",
     )
 
 

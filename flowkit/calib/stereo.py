@@ -49,6 +49,11 @@ PRINCIPAL_POINT_MARGIN = 0.05
 ROTATION_TOL = 1e-6
 
 
+class CalibrationWarning(UserWarning):
+    """A calibration was used on an assumption the user should confirm (e.g. an image size taken from the
+    recording because the file has none)."""
+
+
 def calibration_error(source: str, field_name: str, problem: str, fix: str) -> CalibrationError:
     """Build a ``CalibrationError`` that reads ``<problem> (<source>: <field>); <fix>``."""
     return CalibrationError(f"{problem} ({source}: {field_name}); {fix}")
@@ -275,10 +280,9 @@ class StereoCalibration:
         if (int(width), int(height)) == (w, h):
             return
         fix = "recalibrate or pass the calibration that matches this recording"
-        if abs(width * h - height * w) <= max(w, h) // 100 + 1:
-            fix += (
-                f" (same aspect ratio: if the video was resized, use calibration.scaled({width}, {height}))"
-            )
+        hint = size_mismatch_hint(self.image_size, (int(width), int(height)))
+        if hint:
+            fix = f"{hint}; otherwise {fix}"
         raise calibration_error(
             self.source, "image_size", f"{what} is {width}x{height} but calibration says {w}x{h}", fix
         )
@@ -325,6 +329,61 @@ class StereoCalibration:
             T=self.T,
             T_world_cam=self.T_world_cam,
             source=f"{self.source} scaled to {new_size[0]}x{new_size[1]}",
+        )
+
+    def scaled_by(self, factor: float) -> StereoCalibration:
+        """The same rig on images resized by ``factor`` (``flowkit extract --calibration-scale``).
+
+        The new size is ``image_size * factor`` rounded to whole pixels, and the intrinsics follow that
+        size exactly as in :meth:`scaled` (``fx' = fx * w' / w``, ``cx' = (cx + 0.5) * w' / w - 0.5``).
+        """
+        f = float(factor)
+        if not (np.isfinite(f) and f > 0):
+            raise calibration_error(
+                self.source, "calibration_scale", f"scale factor is {factor!r}",
+                "give a positive number, e.g. 0.5 for a video at half the calibrated resolution",
+            )
+        w, h = self.image_size
+        return self.scaled(max(1, round(w * f)), max(1, round(h * f)))
+
+    def cropped(self, x: int, y: int, width: int, height: int) -> StereoCalibration:
+        """The same rig seen through a crop of both eyes (``flowkit extract --calibration-crop``).
+
+        ``(x, y)`` is the crop's top-left pixel in the calibrated image and ``width x height`` its size,
+        pixels. A pixel ``(u, v)`` of the calibrated image is ``(u - x, v - y)`` in the crop, so
+        ``cx' = cx - x``, ``cy' = cy - y`` in both eyes; focal lengths, distortion, ``R``, ``T`` and
+        ``T_world_cam`` are unchanged. The crop must lie inside the calibrated image.
+        """
+        fix = (
+            "give the crop as X,Y,W,H in pixels of the calibrated image: its top-left corner and its size "
+            f"(inside {self.width}x{self.height})"
+        )
+        try:
+            vals = [int(v) for v in (x, y, width, height)]
+            exact = all(float(v) == float(i) for v, i in zip((x, y, width, height), vals))
+        except (TypeError, ValueError, OverflowError):
+            exact = False
+        if not exact:
+            raise calibration_error(self.source, "calibration_crop", f"crop is {(x, y, width, height)!r}", fix)
+        x, y, width, height = vals
+        if x < 0 or y < 0 or width <= 0 or height <= 0 or x + width > self.width or y + height > self.height:
+            raise calibration_error(
+                self.source, "calibration_crop",
+                f"crop {x},{y},{width},{height} (x, y, width, height) is not inside the calibrated "
+                f"{self.width}x{self.height} image",
+                fix,
+            )
+        shift = np.array([[1.0, 0.0, -x], [0.0, 1.0, -y], [0.0, 0.0, 1.0]])
+        return StereoCalibration(
+            K1=shift @ self.K1,
+            D1=self.D1,
+            K2=shift @ self.K2,
+            D2=self.D2,
+            image_size=(width, height),
+            R=self.R,
+            T=self.T,
+            T_world_cam=self.T_world_cam,
+            source=f"{self.source} cropped to {x},{y},{width},{height}",
         )
 
     # ------------------------------------------------------------------ serialisation
@@ -437,6 +496,64 @@ def refuse_unknown_keys(node: dict, valid: tuple[str, ...] | list[str], *, sourc
         near = difflib.get_close_matches(str(key), list(valid), n=1, cutoff=0.6)
         hint = f"did you mean {near[0]!r}?" if near else f"valid keys: {', '.join(valid)}"
         raise calibration_error(source, f"{where}{key}", f"unknown key {key!r} ({hint})", f"rename or remove it; {fix}")
+
+
+def _short_factor(value: float, ok) -> str:
+    """The shortest decimal writing of ``value`` (up to 12 significant digits) for which ``ok(float)`` holds."""
+    for digits in range(1, 13):
+        text = f"{value:.{digits}g}"
+        if ok(float(text)):
+            return text
+    return repr(value)
+
+
+def size_mismatch_hint(calib_size: tuple[int, int], image_size: tuple[int, int]) -> str | None:
+    """The ``flowkit extract`` flags that make a calibration of ``calib_size`` fit ``image_size``, as a
+    sentence, or None when no crop or resize of the calibrated image gives that size.
+
+    The hint offers each that fits: a resize, ``--calibration-scale S`` (same aspect ratio); a crop,
+    ``--calibration-crop X,Y,w,h`` (the video fits inside the calibrated image); else a crop resized by
+    ``S = max(w / W, h / H) < 1``, ``--calibration-crop X,Y,W',H' --calibration-scale S``. ``X,Y`` is given
+    for a centred crop, as a guess: which one made the video only its maker knows.
+    """
+    W, H = calib_size
+    w, h = image_size
+    if (w, h) == (W, H) or min(w, h, W, H) <= 0:
+        return None
+    head = f"the calibration is {W}x{H}, the video {w}x{h}"
+
+    def resized(s: float) -> bool:
+        return round(W * s) == w and round(H * s) == h
+
+    options = []
+    same_aspect = resized(w / W)
+    if same_aspect:
+        s = _short_factor(w / W, resized)
+        options.append(
+            f"if the video was resized after calibration, pass --calibration-scale {s} "
+            f"(Python: calibration.scaled_by({s}))"
+        )
+    if w <= W and h <= H:
+        options.append(
+            f"if the video is a crop of the calibrated image, pass --calibration-crop X,Y,{w},{h} with X,Y its "
+            f"top-left corner in the calibrated image ({(W - w) // 2},{(H - h) // 2} if it was centred)"
+        )
+    scale = max(w / W, h / H)
+    cw, ch = min(W, round(w / scale)), min(H, round(h / scale))
+
+    def crop_resized(s: float) -> bool:
+        return round(cw * s) == w and round(ch * s) == h
+
+    if not same_aspect and scale < 1 and (cw, ch) != (w, h) and crop_resized(scale):  # a crop, then a downscale
+        s = _short_factor(scale, crop_resized)
+        options.append(
+            f"if it is a {cw}x{ch} crop of the calibrated image resized by {s}, pass --calibration-crop "
+            f"X,Y,{cw},{ch} --calibration-scale {s} with X,Y the crop's top-left corner in the calibrated image "
+            f"({(W - cw) // 2},{(H - ch) // 2} if it was centred)"
+        )
+    if not options:
+        return None
+    return f"{head}: " + "; ".join(options)
 
 
 def _round12(x: float) -> str:

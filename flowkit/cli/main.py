@@ -81,10 +81,17 @@ def extract(
     threads: Optional[int] = typer.Option(None, help="OpenCV/OpenMP threads per process (default: cores / workers)."),
     frame_memory_mb: int = typer.Option(1024, "--frame-memory-mb",
                                         help="Keep decoded frames in memory up to this many MiB (0: re-decode per stage)."),
-    calibration: Optional[Path] = typer.Option(None, help="Calibration file for every episode."),
+    calibration: Optional[Path] = typer.Option(None, help="Calibration file (or scikit-surgery folder) for every episode."),
+    calibration_crop: Optional[str] = typer.Option(
+        None, "--calibration-crop", metavar="X,Y,W,H",
+        help="The video is this crop of the calibrated image (top-left corner and size, calibrated pixels)."),
+    calibration_scale: Optional[float] = typer.Option(
+        None, "--calibration-scale", help="The video is the calibrated image (after --calibration-crop) resized by this factor."),
     left_topic: Optional[str] = typer.Option(None, help="MCAP left image topic (auto-detected)."),
     right_topic: Optional[str] = typer.Option(None, help="MCAP right image topic (auto-detected)."),
     stamp_tolerance: Optional[float] = typer.Option(None, help="MCAP stereo pairing tolerance, seconds."),
+    stamp_offset: Optional[float] = typer.Option(
+        None, help="MCAP/ROS bag right-minus-left header stamp offset, seconds (default: estimated)."),
     task: Optional[str] = typer.Option(None, help="Task string for every episode of the dataset."),
     rerun: bool = typer.Option(False, "--rerun", help="Stream every stage to a rerun viewer."),
     save: Optional[Path] = typer.Option(None, "--save", help="Save a rerun recording (.rrd) of every stage."),
@@ -92,19 +99,34 @@ def extract(
     overlap_write: bool = typer.Option(True, "--overlap-write/--no-overlap-write",
                                        help="Write finished episodes into the dataset while the next ones extract."),
     verify: str = typer.Option("full", help="Cache verification: full (sha256) or size."),
+    executor: str = typer.Option("local", help="Where episodes run: local (processes here) or ray (Ray tasks; "
+                                               "the cache must be on a filesystem every node shares)."),
+    address: Optional[str] = typer.Option(None, help="With --executor ray: 'auto' (this machine's running "
+                                                     "cluster) or the head's host:port; default: start Ray here."),
 ) -> None:
     """Extract contact flow from stereo recordings into a LeRobot dataset (every stage cached, resumable)."""
-    from flowkit.cli.progress import RichExtractProgress, stage_table, summary_table
-    from flowkit.etl.runner import ExtractOptions, default_workers, extract as run_extract, resume_command
+    from flowkit.calib.adapt import parse_crop
+    from flowkit.cli.progress import (
+        RichExtractProgress,
+        cache_line,
+        stage_table,
+        stereo_check_table,
+        summary_table,
+    )
+    from flowkit.etl.runner import ExtractOptions, default_workers, resume_command
+    from flowkit.etl.runner import extract as run_extract
 
     opts = ExtractOptions(input=input, out=out, cache=cache, pipeline=pipeline, overrides=tuple(set_),
                           until=until, from_stage=from_stage, force=force,
                           workers=workers if workers is not None else default_workers(),
                           threads=threads, frame_memory_mb=frame_memory_mb,
                           calibration=calibration, left_topic=left_topic, right_topic=right_topic,
-                          stamp_tolerance_s=stamp_tolerance, rerun_save=save, rerun_spawn=rerun,
+                          calibration_crop=parse_crop(calibration_crop) if calibration_crop is not None else None,
+                          calibration_scale=calibration_scale,
+                          stamp_tolerance_s=stamp_tolerance, stamp_offset_s=stamp_offset,
+                          rerun_save=save, rerun_spawn=rerun,
                           write_dataset=not no_dataset, overlap_write=overlap_write,
-                          task=task, verify=verify)
+                          task=task, verify=verify, executor=executor, ray_address=address)
     progress = RichExtractProgress(console)
     t0 = time.perf_counter()
     try:
@@ -113,12 +135,15 @@ def extract(
         progress.stop()
     wall_s = time.perf_counter() - t0
     out_console.print(summary_table(report))
+    check = stereo_check_table(report)
+    if check is not None:
+        out_console.print(check)
     if any(s.status == "computed" for e in report.episodes for s in e.stages):
         out_console.print(stage_table(report))
     for e in report.episodes:
         for w in e.warnings:
             console.print(f"[yellow]warning[/] {escape(f'[{e.episode}] {w}')}", highlight=False)
-    out_console.print(f"stage cache: {report.cache_dir}")
+    out_console.print(cache_line(report))
     if report.dataset is not None:
         ds = report.dataset
         line = f"dataset: {report.out}"

@@ -71,6 +71,17 @@ def summary_table(report) -> Table:
     return table
 
 
+def cache_line(report) -> str:
+    """``stage cache: DIR (X MB for these N episodes, Y MB per frame)``: what the cache holds for this run."""
+    from flowkit.etl.cache import StageCache
+
+    cache = StageCache(report.cache_dir)
+    total = sum(cache.episode_bytes(e.episode) for e in report.episodes)
+    frames = sum(e.num_frames for e in report.episodes if e.num_frames)
+    per = f", {total / frames / 1e6:.3f} MB per frame" if frames else ""
+    return f"stage cache: {report.cache_dir}  ({total / 1e6:.1f} MB for these {len(report.episodes)} episode(s){per})"
+
+
 def stage_table(report) -> Table:
     """Where the time went: per computed stage, wall and CPU milliseconds per frame over all episodes."""
     table = Table(title="stage times (computed stages, all episodes)")
@@ -89,4 +100,51 @@ def stage_table(report) -> Table:
     for stage, (n, frames, wall, cpu) in totals.items():
         per = (lambda x: f"{1e3 * x / frames:.1f}") if frames else (lambda x: "-")
         table.add_row(stage, str(n), str(frames), f"{wall:.2f}", f"{cpu:.2f}", per(wall), per(cpu))
+    return table
+
+
+STEREO_CHECK_COLUMNS = (
+    ("valid %", lambda m: m.get("valid_fraction"), lambda v: f"{100 * v:.1f}"),
+    ("depth mm p5/p50/p95", lambda m: (m.get("depth_mm_p5"), m.get("depth_mm_p50"), m.get("depth_mm_p95")),
+     lambda v: "/".join(f"{x:.0f}" for x in v)),
+    ("disparity px p5/p95", lambda m: (m.get("disparity_px_p5"), m.get("disparity_px_p95")),
+     lambda v: "/".join(f"{x:.1f}" for x in v)),
+    ("search px", lambda m: (m.get("min_disparity_px"), m.get("num_disparities")),
+     lambda v: f"{v[0]}-{v[0] + v[1] - 1}"),
+    ("row residual px p50/p95", lambda m: (m.get("vertical_residual_px_median"), m.get("vertical_residual_px_p95")),
+     lambda v: "/".join(f"{x:.2f}" for x in v)),
+    ("pose rot / dir deg", lambda m: (m.get("rotation_error_deg"), m.get("translation_direction_error_deg")),
+     lambda v: "/".join(f"{x:.2f}" for x in v)),
+    ("neg. disp. %", lambda m: m.get("negative_disparity_fraction"), lambda v: f"{100 * v:.0f}"),
+    ("matches", lambda m: m.get("matches"), lambda v: f"{v:.0f}"),
+)
+"""The stereo check table's columns: name, value from the merged disparity + stereo_check meta, format."""
+
+
+def stereo_check_table(report) -> Table | None:
+    """Per-episode calibration check (``--pipeline stereo``): valid fraction, depth and disparity percentiles,
+    the disparity search range, the rectified rows' residual, the relative-pose error, negative disparities.
+
+    None when no episode ran the ``stereo_check`` stage.
+    """
+    rows = []
+    for e in report.episodes:
+        metas = {s.stage: s.meta for s in e.stages}
+        if "stereo_check" not in metas:
+            continue
+        merged = {**metas.get("disparity", {}), **metas["stereo_check"]}
+        cells = []
+        for _, get, fmt in STEREO_CHECK_COLUMNS:
+            v = get(merged)
+            missing = v is None or (isinstance(v, tuple) and any(x is None for x in v))
+            cells.append("-" if missing else fmt(v))
+        rows.append((e.episode, cells))
+    if not rows:
+        return None
+    table = Table(title="stereo check (does the calibration fit the images?)")
+    table.add_column("episode")
+    for name, _, _ in STEREO_CHECK_COLUMNS:
+        table.add_column(name, justify="right")
+    for episode, cells in rows:
+        table.add_row(Text(episode), *cells)
     return table

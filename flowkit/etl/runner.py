@@ -64,12 +64,21 @@ class ExtractOptions:
     """OpenCV / OpenMP threads per process; None: the machine's cores divided by ``workers`` (at least 1)."""
     calibration: Path | None = None
     """Calibration file for every episode, instead of the one found next to each recording."""
+    calibration_crop: tuple[int, int, int, int] | None = None
+    """``(x, y, width, height)``, pixels of the calibrated image: the recording is this window of the images
+    the calibration was made on (both eyes); shifts ``cx, cy`` by ``-x, -y``. Applied before
+    ``calibration_scale`` (:func:`flowkit.calib.adapt.fit_calibration`)."""
+    calibration_scale: float | None = None
+    """The recording's images are the calibrated ones (after ``calibration_crop``) resized by this factor:
+    multiplies ``fx, fy, cx, cy`` (pixel-centre convention) and the image size."""
     left_topic: str | None = None
     """MCAP left image topic (auto-detected when None)."""
     right_topic: str | None = None
     """MCAP right image topic (auto-detected when None)."""
     stamp_tolerance_s: float | None = None
     """MCAP left/right pairing tolerance (default: half the median frame period)."""
+    stamp_offset_s: float | None = None
+    """MCAP / ROS bag right-minus-left header stamp offset, seconds (default: estimated, flowkit.io.stamps)."""
     verify: str = "full"
     """Cache verification: ``full`` (sha256 of every file) or ``size``."""
     rerun_save: Path | None = None
@@ -84,8 +93,21 @@ class ExtractOptions:
     The dataset is the same either way (episodes in input order)."""
     task: str | None = None
     """Task string for every episode (default: meta.json of the recording, else the folder name)."""
+    executor: str = "local"
+    """Where episodes run: ``local`` (this process, or ``workers`` processes) or ``ray`` (Ray tasks of
+    ``threads`` CPUs each, default 1, :mod:`flowkit.etl.executors`; the cache must be on a filesystem every
+    node shares)."""
+    ray_address: str | None = None
+    """With ``executor="ray"``: ``auto`` (the running cluster this machine belongs to), ``host:port`` of
+    its head, or None (start a Ray instance on this machine for the run)."""
 
     def __post_init__(self) -> None:
+        from flowkit.etl.executors import EXECUTORS  # imports no executor itself (Ray loads on use)
+
+        if self.executor not in EXECUTORS:
+            raise ConfigError(f"--executor must be one of {', '.join(EXECUTORS)}, got {self.executor!r}")
+        if self.ray_address is not None and self.executor != "ray":
+            raise ConfigError(f"--address {self.ray_address!r} is for --executor ray; add --executor ray or drop it")
         if self.workers < 1:
             raise ConfigError(f"--workers must be >= 1, got {self.workers}")
         if self.frame_memory_mb < 0:
@@ -94,6 +116,9 @@ class ExtractOptions:
             raise ConfigError(f"threads must be >= 1 or None, got {self.threads}")
         if self.verify not in ("full", "size"):
             raise ConfigError(f"verify must be 'full' or 'size', got {self.verify!r}")
+        from flowkit.calib.adapt import check_crop_and_scale
+
+        check_crop_and_scale(self.calibration_crop, self.calibration_scale)
         if self.until and self.from_stage and self.until == self.from_stage:
             pass
 
@@ -131,6 +156,8 @@ class StageRun:
     """CPU time of this process over the same span (all its threads)."""
     frames: int = 0
     warnings: list[str] = field(default_factory=list)
+    meta: dict[str, Any] = field(default_factory=dict)
+    """The stage's JSON metadata (from its manifest when cached), e.g. the stereo check's figures."""
 
 
 @dataclass
@@ -183,21 +210,49 @@ def _prompts_for(source, episode: str):
     return load_prompts(Path(path), episode=episode), digest
 
 
-def _calibration_for(source, opts: ExtractOptions):
+def _calibration_for(source, opts: ExtractOptions, warnings: list[str] | None = None):
+    """The episode's calibration fitted to its images: ``opts.calibration_crop`` / ``calibration_scale``
+    applied, the size checked; a file without an image size takes the recording's, with a warning."""
+    from flowkit.calib.adapt import calibration_size_before, describe_flags, fit_calibration
     from flowkit.calib.loaders import load_calibration
 
-    if opts.calibration is not None:
-        return load_calibration(Path(opts.calibration))
-    path = source.calibration_path()
+    w, h = (int(v) for v in source.image_size)
+    crop, scale = opts.calibration_crop, opts.calibration_scale
+    flags = describe_flags(crop, scale)
+    size_kw = {
+        "default_image_size": calibration_size_before((w, h), crop_px=crop, scale=scale),
+        "default_image_size_from": f"the recording {source.spec.name} ({w}x{h} left image"
+                                   + (f", with {flags} undone)" if flags else ")"),
+        "warn": warnings.append if warnings is not None else None,
+    }
+    path = opts.calibration if opts.calibration is not None else source.calibration_path()
+    if path is None and source.spec.kind == "mcap":
+        path = source.spec.path if source.spec.path.is_file() else source.spec.files[0]
     if path is not None:
-        return load_calibration(Path(path))
-    if source.spec.kind == "mcap":
-        return load_calibration(Path(source.spec.path if source.spec.path.is_file() else source.spec.files[0]))
+        return fit_calibration(load_calibration(Path(path), **size_kw), (w, h), crop_px=crop, scale=scale,
+                               what=f"episode {source.spec.name} left image")
+    if source.spec.kind in ("rosbag1", "rosbag2"):  # CameraInfo topics of the bag
+        return fit_calibration(source.embedded_calibration(), (w, h), crop_px=crop, scale=scale,
+                               what=f"episode {source.spec.name} left image")
     raise InputError(
         f"episode {source.spec.name}: no calibration found next to {source.spec.path} "
         "(expected calibration.json, calibration.yaml, calib.yaml, stereo.yaml or a left/right camera_info "
         "pair); put one there or pass --calibration FILE"
     )
+
+
+def _episode_meta(source, opts: ExtractOptions, warnings: list[str] | None) -> dict[str, Any]:
+    """``meta.json`` of the recording; with ``warnings`` (a dataset is written), its ``task`` resolved by
+    :func:`flowkit.io.checks.resolve_task` (prompts.json, else the folder name with a warning)."""
+    meta = _read_meta(source)
+    if warnings is None:
+        return meta
+    from flowkit.io.checks import resolve_task
+
+    choice = resolve_task(source, meta, override=opts.task)
+    if choice.warning:
+        warnings.append(choice.warning)
+    return {**meta, "task": choice.task} if choice.origin in ("prompts.json", "folder name") else meta
 
 
 def _read_meta(source) -> dict[str, Any]:
@@ -356,13 +411,18 @@ def run_episode(spec, pipeline: Pipeline, opts: ExtractOptions, progress: Progre
         from flowkit.io import open_source
 
         source = open_source(spec, left_topic=opts.left_topic, right_topic=opts.right_topic,
-                             stamp_tolerance_s=opts.stamp_tolerance_s)
+                             stamp_tolerance_s=opts.stamp_tolerance_s, stamp_offset_s=opts.stamp_offset_s)
         result.warnings.extend(getattr(source, "warnings", []))
+        makes_dataset = opts.write_dataset and _pipeline_makes_dataset(pipeline, opts)
+        if makes_dataset:  # before any stage runs: LeRobot needs an integer fps
+            from flowkit.io.checks import check_dataset_fps
+
+            check_dataset_fps(source)
         num_frames = len(source)
         if num_frames == 0:
             raise InputError(f"episode {spec.name}: {spec.path} holds no frames; remove it or re-record it")
         result.num_frames = num_frames
-        calib = _calibration_for(source, opts)
+        calib = _calibration_for(source, opts, result.warnings)
         w, h = source.image_size
         calib.check_image_size(w, h, what=f"episode {spec.name} left image")
         pipeline = pipeline.at_image_width(int(w))  # pixel lengths for this episode's images (cache keys too)
@@ -375,7 +435,7 @@ def run_episode(spec, pipeline: Pipeline, opts: ExtractOptions, progress: Progre
             prompts, prompts_digest = _prompts_for(source, spec.name)
         ctx = EpisodeContext(episode=spec.name, num_frames=num_frames, fps=float(source.fps),
                              image_size=(int(w), int(h)), calibration=calib, rect=rect, prompts=prompts,
-                             meta=_read_meta(source))
+                             meta=_episode_meta(source, opts, result.warnings if makes_dataset else None))
         cache = StageCache(opts.cache_dir)
         cache.clean_stale(spec.name)
         _write_episode_record(cache, spec, source, calib, opts, ctx)
@@ -410,7 +470,8 @@ def run_episode(spec, pipeline: Pipeline, opts: ExtractOptions, progress: Progre
                 if entry is not None:
                     keys[stage_name] = key
                     entries[stage_name] = entry
-                    result.stages.append(StageRun(stage_name, "cached", warnings=entry.manifest.get("warnings", [])))
+                    result.stages.append(StageRun(stage_name, "cached", warnings=entry.manifest.get("warnings", []),
+                                                  meta=entry.manifest.get("meta", {})))
                     if stage_name == "rectify" and "left" in entry.manifest["arrays"]:
                         feeder.cached = entry
                     continue
@@ -424,7 +485,7 @@ def run_episode(spec, pipeline: Pipeline, opts: ExtractOptions, progress: Progre
                 feeder.cached = entry
             result.stages.append(StageRun(stage_name, "computed", seconds=time.perf_counter() - ts,
                                           cpu_seconds=time.process_time() - cs, frames=num_frames,
-                                          warnings=list(out.warnings)))
+                                          warnings=list(out.warnings), meta=dict(out.meta)))
             result.warnings.extend(f"{stage_name}: {w}" for w in out.warnings)
         stage_name = None
         result.ok = True
@@ -654,7 +715,7 @@ def _extract(opts: ExtractOptions, pipeline: Pipeline, specs, skipped, cache_dir
                                                                          if opts.until else None])
         write = opts.write_dataset and _pipeline_makes_dataset(pipeline, opts)
         writer = _OverlappedWriter(pipeline, opts, specs, cache_dir) if write and opts.overlap_write and len(specs) > 1 else None
-        if writer is None and (opts.workers == 1 or len(specs) == 1):
+        if opts.executor == "local" and writer is None and (opts.workers == 1 or len(specs) == 1):
             _worker_init(opts.threads or os.cpu_count() or 1)
             for spec in specs:
                 cb = (lambda ep, st, d, n: progress.update(ep, st, d, n)) if progress is not None else None
@@ -666,8 +727,11 @@ def _extract(opts: ExtractOptions, pipeline: Pipeline, specs, skipped, cache_dir
             if writer is not None:
                 writer.start()
             try:
-                results = _extract_parallel(specs, pipeline, opts, progress,
-                                            on_result=writer.episode_done if writer is not None else None)
+                run_many = _extract_parallel
+                if opts.executor == "ray":
+                    from flowkit.etl.executors import extract_ray as run_many
+                results = run_many(specs, pipeline, opts, progress,
+                                   on_result=writer.episode_done if writer is not None else None)
             except BaseException:
                 if writer is not None:
                     writer.abandon()
@@ -873,11 +937,17 @@ def resume_command(opts: ExtractOptions) -> str:
     add("--threads", opts.threads)
     add("--frame-memory-mb", opts.frame_memory_mb, 1024)
     add("--calibration", opts.calibration)
+    if opts.calibration_crop is not None:
+        parts += ["--calibration-crop", ",".join(str(v) for v in opts.calibration_crop)]
+    add("--calibration-scale", opts.calibration_scale)
     add("--left-topic", opts.left_topic)
     add("--right-topic", opts.right_topic)
     add("--stamp-tolerance", opts.stamp_tolerance_s)
+    add("--stamp-offset", opts.stamp_offset_s)
     add("--task", opts.task)
     add("--verify", opts.verify, "full")
+    add("--executor", opts.executor, "local")
+    add("--address", opts.ray_address)
     if not opts.write_dataset:
         parts.append("--no-dataset")
     if not opts.overlap_write:

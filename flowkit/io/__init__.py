@@ -1,4 +1,4 @@
-"""flowkit.io: reading stereo recordings (video pair, side-by-side video, frame folders, ROS 2 MCAP).
+"""flowkit.io: reading stereo recordings (video pair, side-by-side video, frame folders, MCAP, ROS bags).
 
 ``discover_episodes(path)`` finds episodes, ``open_source(spec)`` opens one as a lazily streamed
 :class:`StereoSource` of raw RGB :class:`StereoFrame` pairs. See ``docs/inputs.md`` for accepted forms.

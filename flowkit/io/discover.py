@@ -14,15 +14,19 @@ from pathlib import Path
 from flowkit.errors import InputError
 from flowkit.io.paths import (
     IMAGE_SUFFIXES,
+    ROSBAG2_METADATA,
     SBS_WORDS,
     VIDEO_SUFFIXES,
+    is_db3,
     is_hidden,
     is_image,
     is_mcap,
+    is_rosbag1,
     is_video,
     name_words,
     natural_key,
     natural_sorted,
+    rosbag2_files,
 )
 from flowkit.io.source import EpisodeSpec, StereoSource, source_factory
 
@@ -31,8 +35,9 @@ ACCEPTED_FORMS = (
     f"(e.g. left.mp4 + right.mp4; {'/'.join(VIDEO_SUFFIXES)}); (2) one side-by-side video (left half | right "
     "half): a video file given directly, a folder holding exactly one video, or a video whose name contains "
     f"'sbs' or 'stereo'; (3) an episode folder with left/ and right/ folders of {'/'.join(IMAGE_SUFFIXES)} "
-    "frames; (4) an .mcap file with ROS 2 sensor_msgs/msg/Image or CompressedImage topics; or a folder whose "
-    "entries are such episodes (see docs/inputs.md)"
+    "frames; (4) an .mcap file with ROS 2 sensor_msgs/msg/Image or CompressedImage topics; (5) a ROS 1 .bag "
+    "file or a ROS 2 bag folder (metadata.yaml + .db3) with such topics; or a folder holding such episodes, "
+    "at any depth (e.g. videos/<task>/<episode>/; see docs/inputs.md)"
 )
 
 
@@ -51,8 +56,13 @@ def classify_episode_dir(folder: Path, *, check_subfolders: bool = True) -> Epis
     Checked in order: ``left/`` + ``right/`` frame folders; one left and one right video (names containing
     the word ``left``/``right``); then, only when no sub-folder is itself an episode (so that a folder of
     episodes holding one loose video stays a folder of episodes): exactly one ``.mcap`` file (and no
-    videos); exactly one video; exactly one video whose name contains ``sbs`` or ``stereo``.
+    videos); exactly one video; exactly one video whose name contains ``sbs`` or ``stereo``. A ROS 2 bag
+    folder (``metadata.yaml`` + ``.db3``) is checked first, a folder holding exactly one ROS 1 ``.bag`` (and
+    no videos or ``.mcap``) with the single-file forms.
     """
+    bag2 = rosbag2_files(folder)
+    if bag2:
+        return EpisodeSpec(name=folder.name, path=folder, kind="rosbag2", files=tuple(bag2))
     left_dir, right_dir = folder / "left", folder / "right"
     if left_dir.is_dir() and right_dir.is_dir():
         lefts = natural_sorted([p for p in left_dir.iterdir() if is_image(p)])
@@ -71,8 +81,11 @@ def classify_episode_dir(folder: Path, *, check_subfolders: bool = True) -> Epis
         return EpisodeSpec(name=folder.name, path=folder, kind="video_pair", files=(lefts[0], rights[0]))
     if check_subfolders and any(p.is_dir() and _is_episode_dir(p) for p in entries):
         return None
-    if len(mcaps) == 1 and not videos:
+    bags = [p for p in entries if is_rosbag1(p)]
+    if len(mcaps) == 1 and not videos and not bags:
         return EpisodeSpec(name=folder.name, path=folder, kind="mcap", files=(mcaps[0],))
+    if len(bags) == 1 and not videos and not mcaps:
+        return EpisodeSpec(name=folder.name, path=folder, kind="rosbag1", files=(bags[0],))
     if len(videos) == 1 and not mcaps:
         return EpisodeSpec(name=folder.name, path=folder, kind="sbs", files=(videos[0],))
     sbs = [v for v in videos if name_words(v) & set(SBS_WORDS)]
@@ -104,13 +117,25 @@ class SkippedEpisode:
 def _file_episode(path: Path) -> EpisodeSpec | None:
     if is_mcap(path):
         return EpisodeSpec(name=path.stem, path=path, kind="mcap", files=(path,))
+    if is_rosbag1(path):
+        return EpisodeSpec(name=path.stem, path=path, kind="rosbag1", files=(path,))
+    if is_db3(path):
+        bag2 = rosbag2_files(path.parent)
+        if not bag2:
+            raise InputError(
+                f"{path}: a ROS 2 .db3 file without {ROSBAG2_METADATA} next to it; rosbags needs the bag "
+                f"folder: run `ros2 bag reindex {path.parent}` to write it, then pass the folder"
+            )
+        return EpisodeSpec(name=path.parent.name, path=path.parent, kind="rosbag2", files=tuple(bag2))
     if is_video(path):
         return EpisodeSpec(name=path.stem, path=path, kind="sbs", files=(path,))
     return None
 
 
-def _unique_names(specs: list[EpisodeSpec]) -> list[EpisodeSpec]:
-    """Rename file episodes whose stem collides with another episode (``ep1.mp4`` -> ``ep1_mp4``)."""
+def _unique_names(specs: list[EpisodeSpec], root: Path) -> list[EpisodeSpec]:
+    """Make episode names unique: a file episode whose stem collides gets its suffix (``ep1.mp4`` ->
+    ``ep1_mp4``); episodes still colliding in different sub-folders of ``root`` get their folder path
+    (``videos/suturing/ep1`` -> ``suturing_ep1``)."""
     counts = Counter(s.name for s in specs)
     out = []
     for s in specs:
@@ -122,6 +147,15 @@ def _unique_names(specs: list[EpisodeSpec]) -> list[EpisodeSpec]:
                 files=s.files,
             )
         out.append(s)
+    counts = Counter(s.name for s in out)
+    for i, s in enumerate(out):
+        if counts[s.name] > 1:
+            try:
+                parents = s.path.parent.relative_to(root).parts
+            except ValueError:
+                parents = ()
+            if parents:
+                out[i] = EpisodeSpec(name="_".join([*parents, s.name]), path=s.path, kind=s.kind, files=s.files)
     dupes = sorted(n for n, c in Counter(s.name for s in out).items() if c > 1)
     if dupes:
         paths = [str(s.path) for s in out if s.name in dupes]
@@ -146,9 +180,11 @@ def scan_episodes(path: Path) -> tuple[list[EpisodeSpec], list[SkippedEpisode]]:
     """Episodes at ``path``: one episode (file or folder), or a folder of episodes, naturally sorted.
 
     Nothing is decoded; :func:`open_source` does the checks that need the data. Within a folder of
-    episodes each entry is one episode: a sub-folder in one of the episode forms, an ``.mcap`` file or a
-    side-by-side video; other entries (sidecar files such as ``calibration.json``, unrecognised folders)
-    are skipped. A sub-folder that is an episode but a broken one (``left/`` and ``right/`` without
+    episodes each entry is one episode: a sub-folder in one of the episode forms, an ``.mcap`` or ``.bag``
+    file or a side-by-side video; a sub-folder that is not an episode is searched the same way, at any
+    depth (``videos/<task>/<episode>/``); other entries (sidecar files such as ``calibration.json``)
+    are skipped. Episodes are named by their folder or file stem; names that collide across sub-folders
+    get the sub-folder path (``suturing_ep1``). A sub-folder that is an episode but a broken one (``left/`` and ``right/`` without
     frames), and an empty sub-folder, are returned as :class:`SkippedEpisode` entries beside the good
     episodes, so that one bad episode does not stop the others. Raises :class:`InputError` on a missing
     path, an empty folder, or when nothing is recognisable (the message lists the accepted forms).
@@ -176,10 +212,36 @@ def scan_episodes(path: Path) -> tuple[list[EpisodeSpec], list[SkippedEpisode]]:
         return [spec], []
     specs: list[EpisodeSpec] = []
     skipped: list[SkippedEpisode] = []
+    _scan_folder(path, entries, specs, skipped, {path.resolve()})
+    if not specs and any(not s.empty for s in skipped):
+        return [], skipped
+    if not specs:
+        found = ", ".join(e.name + ("/" if e.is_dir() else "") for e in entries[:12])
+        more = f" and {len(entries) - 12} more" if len(entries) > 12 else ""
+        raise InputError(f"{path}: no stereo recording found (entries: {found}{more}); {ACCEPTED_FORMS}")
+    specs = _unique_names(specs, path)
+    specs.sort(key=lambda s: (natural_key(s.name), str(s.path)))
+    return specs, skipped
+
+
+def _scan_folder(
+    folder: Path,
+    entries: list[Path],
+    specs: list[EpisodeSpec],
+    skipped: list[SkippedEpisode],
+    seen: set[Path],
+) -> None:
+    """Collect the episodes among ``entries`` of ``folder``, descending into sub-folders that are not
+    episodes themselves (``videos/<task>/<episode>/``, any depth); ``seen`` stops symlink loops."""
     for entry in entries:
         if entry.is_dir():
+            real = entry.resolve()
+            if real in seen:
+                continue
+            seen.add(real)
             try:
-                if not _visible(entry):
+                inner = _visible(entry)
+                if not inner:
                     skipped.append(SkippedEpisode(entry.name, entry, f"{entry}: {EMPTY_EPISODE_FOLDER}", empty=True))
                     continue
                 child = classify_episode_dir(entry)
@@ -187,18 +249,17 @@ def scan_episodes(path: Path) -> tuple[list[EpisodeSpec], list[SkippedEpisode]]:
                 reason = str(exc) if isinstance(exc, InputError) else f"{entry}: cannot list folder ({exc})"
                 skipped.append(SkippedEpisode(entry.name, entry, reason))
                 continue
+            if child is None:
+                _scan_folder(entry, inner, specs, skipped, seen)
+                continue
         else:
-            child = _file_episode(entry)
+            try:
+                child = _file_episode(entry)
+            except InputError as exc:
+                skipped.append(SkippedEpisode(entry.stem, entry, str(exc)))
+                continue
         if child is not None:
             specs.append(child)
-    if not specs and any(not s.empty for s in skipped):
-        return [], skipped
-    if not specs:
-        found = ", ".join(e.name + ("/" if e.is_dir() else "") for e in entries[:12])
-        more = f" and {len(entries) - 12} more" if len(entries) > 12 else ""
-        raise InputError(f"{path}: no stereo recording found (entries: {found}{more}); {ACCEPTED_FORMS}")
-    specs.sort(key=lambda s: (natural_key(s.name), str(s.path)))
-    return _unique_names(specs), skipped
 
 
 def open_source(
@@ -207,16 +268,23 @@ def open_source(
     left_topic: str | None = None,
     right_topic: str | None = None,
     stamp_tolerance_s: float | None = None,
+    stamp_offset_s: float | None = None,
     fps: float | None = None,
 ) -> StereoSource:
     """Open the episode ``spec`` as a lazily streamed :class:`StereoSource` (registered by ``spec.kind``).
 
-    ``left_topic``/``right_topic``/``stamp_tolerance_s`` apply to MCAP episodes (topics are auto-detected
-    when omitted; the tolerance defaults to half the median frame period); ``fps`` sets the frame rate of
+    ``left_topic``/``right_topic``/``stamp_tolerance_s``/``stamp_offset_s`` apply to MCAP and ROS bag
+    episodes (topics are auto-detected when omitted; the tolerance defaults to half the median frame
+    period; the right-minus-left stamp offset is estimated when None, see :mod:`flowkit.io.stamps`); ``fps`` sets the frame rate of
     frame-folder episodes (else ``fps.txt``, else 30 with a warning). Options that do not apply to the
     episode's kind are ignored. Raises :class:`InputError` when the recording is unreadable or inconsistent.
     """
     # Every source takes all options and ignores those that do not apply to it.
     return source_factory(spec.kind)(
-        spec, left_topic=left_topic, right_topic=right_topic, stamp_tolerance_s=stamp_tolerance_s, fps=fps
+        spec,
+        left_topic=left_topic,
+        right_topic=right_topic,
+        stamp_tolerance_s=stamp_tolerance_s,
+        stamp_offset_s=stamp_offset_s,
+        fps=fps,
     )

@@ -2,8 +2,9 @@
 
 Reading makes one cheap first pass that collects only each image message's log time and header stamp
 (parsed from the first bytes of the CDR payload, the image itself is not decoded); images are decoded
-while iterating, two messages at a time. Left and right frames are paired by header stamp within a
-tolerance (default: half the median frame period); frames left without a partner are counted in
+while iterating, two messages at a time. Left and right frames are paired by header stamp after
+correcting a constant left/right offset, within a tolerance (default: half the median frame period;
+see :mod:`flowkit.io.stamps`); frames left without a partner are counted in
 ``unpaired_left``/``unpaired_right`` and reported in ``warnings``.
 
 Topics are chosen with ``left_topic``/``right_topic`` or auto-detected: image topics whose names contain
@@ -14,12 +15,9 @@ from __future__ import annotations
 
 import bisect
 import inspect
-import itertools
-import math
 import os
 import struct
 from collections.abc import Iterable, Iterator
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -32,7 +30,15 @@ from mcap_ros2.writer import Writer as Ros2Writer
 
 from flowkit.calib.ros import CameraInfoFields
 from flowkit.errors import InputError
-from flowkit.io.source import EpisodeSpec, StereoFrame, StereoSource, register_source
+from flowkit.io.source import EpisodeSpec, register_source
+from flowkit.io.stamps import (  # noqa: F401  (pair_by_stamp & co. were defined here first)
+    ImageReader,
+    StampedStereoSource,
+    StampPairing,
+    check_stamps,
+    median_period_ns,
+    pair_by_stamp,
+)
 
 IMAGE_SCHEMA = "sensor_msgs/msg/Image"
 COMPRESSED_IMAGE_SCHEMA = "sensor_msgs/msg/CompressedImage"
@@ -101,65 +107,6 @@ def header_stamp_ns(cdr: bytes) -> int:
     little = cdr[1] & 1 == 1  # encapsulation kind: 0x0000 CDR_BE, 0x0001 CDR_LE
     sec, nanosec = struct.unpack_from("<iI" if little else ">iI", cdr, 4)
     return sec * 1_000_000_000 + nanosec
-
-
-def median_period_ns(*stamps_ns: list[int]) -> float | None:
-    """Median positive difference between consecutive sorted stamps of each list; None without any."""
-    diffs: list[int] = []
-    for stamps in stamps_ns:
-        s = sorted(stamps)
-        diffs.extend(b - a for a, b in itertools.pairwise(s) if b > a)
-    return float(np.median(diffs)) if diffs else None
-
-
-@dataclass(frozen=True, kw_only=True)
-class StampPairing:
-    """Result of :func:`pair_by_stamp`: ``pairs`` of (left, right) message ordinals, sorted by left stamp,
-    and the ordinals of the left and right messages that found no partner."""
-
-    pairs: tuple[tuple[int, int], ...]
-    unpaired_left: tuple[int, ...]
-    unpaired_right: tuple[int, ...]
-
-
-def pair_by_stamp(left_ns: list[int], right_ns: list[int], tolerance_ns: float) -> StampPairing:
-    """Pair left and right messages whose stamps differ by at most ``tolerance_ns``.
-
-    ``left_ns``/``right_ns``: header stamps (ns) indexed by message ordinal, in any order. Walks both lists
-    in stamp order and pairs the closest candidates; each message is used at most once.
-    """
-    lo = sorted(range(len(left_ns)), key=lambda i: (left_ns[i], i))
-    ro = sorted(range(len(right_ns)), key=lambda i: (right_ns[i], i))
-    pairs: list[tuple[int, int]] = []
-    un_l: list[int] = []
-    un_r: list[int] = []
-    a = b = 0
-    while a < len(lo) and b < len(ro):
-        tl, tr = left_ns[lo[a]], right_ns[ro[b]]
-        if abs(tl - tr) <= tolerance_ns:
-            # Prefer a strictly closer partner for either side before committing.
-            if b + 1 < len(ro) and abs(right_ns[ro[b + 1]] - tl) < abs(tr - tl):
-                un_r.append(ro[b])
-                b += 1
-                continue
-            if a + 1 < len(lo) and abs(left_ns[lo[a + 1]] - tr) < abs(tl - tr):
-                un_l.append(lo[a])
-                a += 1
-                continue
-            pairs.append((lo[a], ro[b]))
-            a += 1
-            b += 1
-        elif tl < tr:
-            un_l.append(lo[a])
-            a += 1
-        else:
-            un_r.append(ro[b])
-            b += 1
-    un_l.extend(lo[a:])
-    un_r.extend(ro[b:])
-    return StampPairing(
-        pairs=tuple(pairs), unpaired_left=tuple(sorted(un_l)), unpaired_right=tuple(sorted(un_r))
-    )
 
 
 def ros_image_to_rgb(msg: Any, schema_name: str, where: str) -> np.ndarray:
@@ -342,12 +289,40 @@ class _TopicCursor:
             ) from exc
 
 
+class _McapImageReader(ImageReader):
+    """Decoded images of one MCAP topic by ordinal (a :class:`_TopicCursor` plus the CDR decoder)."""
+
+    def __init__(self, path: Path, topic: str, log_times: list[int], schema_name: str) -> None:
+        self._cursor = _TopicCursor(path, topic, log_times)
+        self._factory = DecoderFactory()
+        self._path, self._schema_name = path, schema_name
+
+    def close(self) -> None:
+        self._cursor.close()
+
+    def image(self, ordinal: int) -> np.ndarray:
+        schema, channel, message = self._cursor.get(ordinal)
+        where = f"{self._path}:{channel.topic}"
+        decoder = self._factory.decoder_for(channel.message_encoding, schema)
+        if decoder is None:
+            raise InputError(
+                f"{where}: messages are not ROS 2 CDR with a ros2msg schema; re-record with ROS 2"
+            )
+        try:
+            msg = decoder(message.data)
+        except Exception as exc:  # the CDR decoder raises assorted errors on corrupt payloads
+            raise InputError(
+                f"{where}: cannot decode message {ordinal} ({type(exc).__name__}: {exc}); the file is corrupt"
+            ) from exc
+        return ros_image_to_rgb(msg, self._schema_name, where)
+
+
 @register_source("mcap")
-class McapSource(StereoSource):
+class McapSource(StampedStereoSource):
     """Stereo frames from two ROS 2 image topics of one MCAP file, paired by header stamp.
 
-    Extra attributes: ``left_topic``, ``right_topic``, ``stamp_tolerance_s`` (the tolerance used),
-    ``unpaired_left``/``unpaired_right`` (counts of frames without a partner).
+    Pairing corrects a constant left/right stamp offset (:mod:`flowkit.io.stamps`). Extra attributes:
+    see :class:`~flowkit.io.stamps.StampedStereoSource`.
     """
 
     def __init__(
@@ -357,11 +332,11 @@ class McapSource(StereoSource):
         left_topic: str | None = None,
         right_topic: str | None = None,
         stamp_tolerance_s: float | None = None,
+        stamp_offset_s: float | None = None,
         **_options,
     ) -> None:
         super().__init__(spec)
         path = spec.files[0]
-        self._path = path
         topics = list_topics(path)
         image_topics = {t: s for t, s in topics.items() if s in (IMAGE_SCHEMA, COMPRESSED_IMAGE_SCHEMA)}
         if not image_topics:
@@ -393,107 +368,34 @@ class McapSource(StereoSource):
                 raise InputError(
                     f"{path}: MCAP file is truncated or corrupt ({_why(exc)}); run `mcap recover` on it"
                 ) from exc
-        for topic in (self.left_topic, self.right_topic):
-            if not log_times[topic]:
-                raise InputError(f"{path}:{topic}: topic holds no messages; choose another topic")
-            if not any(stamps[topic]):
-                stamps[topic] = list(log_times[topic])
-                self.warnings.append(
-                    f"{path}:{topic}: all header stamps are zero; pairing by log time instead"
-                )
+        check_stamps(path, stamps, log_times, self.warnings)
         self._log_times = log_times
-        left_ns, right_ns = stamps[self.left_topic], stamps[self.right_topic]
+        self._pair_and_check(
+            path,
+            stamps[self.left_topic],
+            stamps[self.right_topic],
+            stamp_tolerance_s=stamp_tolerance_s,
+            stamp_offset_s=stamp_offset_s,
+        )
 
-        if stamp_tolerance_s is None:
-            period = median_period_ns(left_ns, right_ns)
-            tolerance_ns = math.inf if period is None else period / 2
-        else:
-            if not math.isfinite(stamp_tolerance_s) or stamp_tolerance_s < 0:
-                raise InputError(
-                    f"{path}: stamp_tolerance_s must be a non-negative number of seconds, got "
-                    f"{stamp_tolerance_s}"
-                )
-            tolerance_ns = stamp_tolerance_s * 1e9
-        self.stamp_tolerance_s = tolerance_ns / 1e9
-        pairing = pair_by_stamp(left_ns, right_ns, tolerance_ns)
-        if not pairing.pairs:
-            raise InputError(
-                f"{path}: no left frame on {self.left_topic} has a right frame on {self.right_topic} "
-                f"within {self.stamp_tolerance_s:.6f} s; pass stamp_tolerance_s=... or other topics"
-            )
-        self._pairs = pairing.pairs
-        self.unpaired_left = len(pairing.unpaired_left)
-        self.unpaired_right = len(pairing.unpaired_right)
-        if self.unpaired_left or self.unpaired_right:
-            self.warnings.append(
-                f"{path}: {self.unpaired_left} left frames ({self.left_topic}) and {self.unpaired_right} right "
-                f"frames ({self.right_topic}) have no partner within {self.stamp_tolerance_s * 1e3:.3f} ms and "
-                f"were dropped; {len(self._pairs)} stereo frames remain"
-            )
-        paired_left_ns = [left_ns[i] for i, _ in self._pairs]
-        t0 = paired_left_ns[0]
-        self._stamps_s = [(t - t0) / 1e9 for t in paired_left_ns]
-        period = median_period_ns(paired_left_ns)
-        if period is None:
-            self.fps = 30.0
-            self.warnings.append(f"{path}: only one stereo frame; assuming 30 fps")
-        else:
-            self.fps = 1e9 / period
-
-        # Decode the first pair now: catches unsupported encodings and size mismatches at open time.
-        first = next(self._iter_frames(0, 1))
-        self.image_size = (int(first.left.shape[1]), int(first.left.shape[0]))
-
-    def __len__(self) -> int:
-        return len(self._pairs)
-
-    def _fingerprint_extra(self) -> str:
-        return f"|{self.left_topic}|{self.right_topic}|{self.stamp_tolerance_s!r}"
-
-    def _decode(self, factory: DecoderFactory, cursor: _TopicCursor, ordinal: int) -> np.ndarray:
-        schema, channel, message = cursor.get(ordinal)
-        where = f"{self._path}:{channel.topic}"
-        decoder = factory.decoder_for(channel.message_encoding, schema)
-        if decoder is None:
-            raise InputError(
-                f"{where}: messages are not ROS 2 CDR with a ros2msg schema; re-record with ROS 2"
-            )
+    def _image_readers(self) -> tuple[ImageReader, ImageReader]:
+        left = _McapImageReader(self._path, self.left_topic, self._log_times[self.left_topic],
+                                self._schemas[self.left_topic])
         try:
-            msg = decoder(message.data)
-        except Exception as exc:  # the CDR decoder raises assorted errors on corrupt payloads
-            raise InputError(
-                f"{where}: cannot decode message {ordinal} ({type(exc).__name__}: {exc}); the file is corrupt"
-            ) from exc
-        return ros_image_to_rgb(msg, self._schemas[channel.topic], where)
-
-    def _iter_frames(self, start: int, stop: int) -> Iterator[StereoFrame]:
-        factory = DecoderFactory()
-        left = _TopicCursor(self._path, self.left_topic, self._log_times[self.left_topic])
-        try:
-            right = _TopicCursor(self._path, self.right_topic, self._log_times[self.right_topic])
+            right = _McapImageReader(self._path, self.right_topic, self._log_times[self.right_topic],
+                                     self._schemas[self.right_topic])
         except InputError:
             left.close()
             raise
-        size = getattr(self, "image_size", None)  # unset while __init__ decodes the first pair
+        return left, right
+
+    def read_camera_infos(self) -> tuple[CameraInfoFields, CameraInfoFields]:
+        """The recording's left/right CameraInfo, in the namespaces of the chosen image topics (else the
+        CameraInfo topics named ``left``/``right``)."""
         try:
-            for index in range(start, stop):
-                li, ri = self._pairs[index]
-                lrgb, rrgb = self._decode(factory, left, li), self._decode(factory, right, ri)
-                if lrgb.shape != rrgb.shape:
-                    raise InputError(
-                        f"{self._path}: frame size mismatch at frame {index}: {self.left_topic} is "
-                        f"{lrgb.shape[1]}x{lrgb.shape[0]}, {self.right_topic} is {rrgb.shape[1]}x{rrgb.shape[0]}; "
-                        f"both eyes must have the same resolution"
-                    )
-                if size is not None and (lrgb.shape[1], lrgb.shape[0]) != size:
-                    raise InputError(
-                        f"{self._path}: frame {index} is {lrgb.shape[1]}x{lrgb.shape[0]} but the "
-                        f"episode started at {size[0]}x{size[1]}; all frames must have the same size"
-                    )
-                yield StereoFrame(index=index, stamp_s=self._stamps_s[index], left=lrgb, right=rrgb)
-        finally:
-            left.close()
-            right.close()
+            return read_camera_infos(self._path, left_topic=self.left_topic, right_topic=self.right_topic)
+        except InputError:
+            return read_camera_infos(self._path)
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -657,6 +559,7 @@ def write_stereo_mcap(
     left_info_topic: str | None = None,
     right_info_topic: str | None = None,
     start_time_ns: int = 0,
+    right_stamp_offset_s: float = 0.0,
 ) -> None:
     """Write a ROS 2 stereo recording to ``path`` (atomically: a temp file renamed at the end).
 
@@ -666,6 +569,8 @@ def write_stereo_mcap(
     ``compressed=True``, ``sensor_msgs/msg/CompressedImage`` (``compressed_format``: ``"jpeg"`` or ``"png"``).
     With every image, the side's ``sensor_msgs/msg/CameraInfo`` is written to ``*_info_topic`` (default:
     ``camera_info`` next to the image topic, e.g. ``/stereo/left/camera_info``).
+    ``right_stamp_offset_s`` is added to the right images' header stamps only (not to their log times):
+    a right camera whose driver stamps late, as in recordings whose eyes are offset by a constant.
     """
     if compressed_format not in ("jpeg", "png"):
         raise ValueError(f"compressed_format must be 'jpeg' or 'png', got {compressed_format!r}")
@@ -690,9 +595,10 @@ def write_stereo_mcap(
                     raise ValueError(
                         f"frame {k}: stamp {stamp_s} s gives a negative time; raise start_time_ns"
                     )
-                for image, topic, info, info_topic in (
-                    (left, left_topic, left_info, left_info_topic),
-                    (right, right_topic, right_info, right_info_topic),
+                right_ns = stamp_ns + round(right_stamp_offset_s * 1e9)
+                for image, topic, info, info_topic, header_ns in (
+                    (left, left_topic, left_info, left_info_topic, stamp_ns),
+                    (right, right_topic, right_info, right_info_topic, right_ns),
                 ):
                     if image is None:
                         continue
@@ -700,7 +606,7 @@ def write_stereo_mcap(
                     writer.write_message(
                         info_topic,
                         info_schema,
-                        _camera_info_msg(info, stamp_ns),
+                        _camera_info_msg(info, header_ns),
                         log_time=stamp_ns,
                         publish_time=stamp_ns,
                         sequence=sequence[topic],
@@ -708,7 +614,7 @@ def write_stereo_mcap(
                     writer.write_message(
                         topic,
                         image_schema,
-                        _image_msg(image, stamp_ns, info.frame_id, fmt),
+                        _image_msg(image, header_ns, info.frame_id, fmt),
                         log_time=stamp_ns,
                         publish_time=stamp_ns,
                         sequence=sequence[topic],

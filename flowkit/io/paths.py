@@ -12,6 +12,10 @@ from pathlib import Path
 VIDEO_SUFFIXES: tuple[str, ...] = (".mp4", ".avi", ".mkv", ".mov")
 IMAGE_SUFFIXES: tuple[str, ...] = (".png", ".jpg", ".jpeg")
 MCAP_SUFFIXES: tuple[str, ...] = (".mcap",)
+ROSBAG1_SUFFIXES: tuple[str, ...] = (".bag",)
+# A ROS 2 bag is a folder: this metadata file plus its SQLite ``.db3`` storage files.
+ROSBAG2_METADATA = "metadata.yaml"
+ROSBAG2_SUFFIXES: tuple[str, ...] = (".db3",)
 
 # A single calibration file next to the recording, in order of preference.
 CALIBRATION_NAMES: tuple[str, ...] = (
@@ -70,6 +74,25 @@ def is_image(path: Path) -> bool:
 def is_mcap(path: Path) -> bool:
     """True when ``path`` is a file with the ``.mcap`` extension."""
     return path.is_file() and path.suffix.lower() in MCAP_SUFFIXES and not is_hidden(path)
+
+
+def is_rosbag1(path: Path) -> bool:
+    """True when ``path`` is a file with the ROS 1 ``.bag`` extension."""
+    return path.is_file() and path.suffix.lower() in ROSBAG1_SUFFIXES and not is_hidden(path)
+
+
+def is_db3(path: Path) -> bool:
+    """True when ``path`` is a ROS 2 SQLite storage file (``.db3``)."""
+    return path.is_file() and path.suffix.lower() in ROSBAG2_SUFFIXES and not is_hidden(path)
+
+
+def rosbag2_files(folder: Path) -> list[Path]:
+    """``metadata.yaml`` and the ``.db3`` files of the ROS 2 bag ``folder``; [] when it is not one."""
+    meta = folder / ROSBAG2_METADATA
+    if not meta.is_file():
+        return []
+    db3 = natural_sorted([p for p in folder.iterdir() if is_db3(p)])
+    return [meta, *db3] if db3 else []
 
 
 def name_words(path: Path) -> set[str]:

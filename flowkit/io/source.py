@@ -2,7 +2,7 @@
 
 A :class:`StereoSource` streams raw (unrectified) RGB stereo pairs lazily; nothing here holds a whole
 recording in memory. Concrete sources live next to their format (:mod:`flowkit.io.video`,
-:mod:`flowkit.io.frames`, :mod:`flowkit.io.mcap`) and register themselves by ``EpisodeSpec.kind``.
+:mod:`flowkit.io.frames`, :mod:`flowkit.io.mcap`, :mod:`flowkit.io.rosbag`) and register themselves by ``EpisodeSpec.kind``.
 """
 
 from __future__ import annotations
@@ -12,12 +12,16 @@ from abc import ABC, abstractmethod
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from flowkit.io.paths import find_calibration, find_prompts
 
-EPISODE_KINDS: tuple[str, ...] = ("video_pair", "sbs", "frame_dirs", "mcap")
+if TYPE_CHECKING:
+    from flowkit.calib.stereo import StereoCalibration
+
+EPISODE_KINDS: tuple[str, ...] = ("video_pair", "sbs", "frame_dirs", "mcap", "rosbag1", "rosbag2")
 
 # Bytes hashed from the head and from the tail of each file by StereoSource.fingerprint(); frame folders
 # hold thousands of files, so each contributes less.
@@ -148,6 +152,14 @@ class StereoSource(ABC):
         """
         return find_calibration(self.spec.path)
 
+    def embedded_calibration(self) -> StereoCalibration | None:
+        """The calibration the recording itself carries (ROS ``CameraInfo`` topics), else None.
+
+        Recordings with topics (MCAP, ROS bags) override this and raise
+        :class:`~flowkit.errors.InputError` when they hold no ``CameraInfo``.
+        """
+        return None
+
     def prompts_path(self) -> Path | None:
         """``prompts.json`` next to the recording (same folder rule as :meth:`calibration_path`), else None."""
         return find_prompts(self.spec.path)
@@ -186,6 +198,7 @@ def source_factory(kind: str) -> SourceFactory:
     # Importing the source modules registers them (kept lazy so `import flowkit.io` stays light).
     import flowkit.io.frames
     import flowkit.io.mcap
+    import flowkit.io.rosbag
     import flowkit.io.video  # noqa: F401
 
     try:

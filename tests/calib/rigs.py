@@ -59,3 +59,19 @@ def project(calib: StereoCalibration, X_left: np.ndarray) -> tuple[np.ndarray, n
     rvec, _ = cv2.Rodrigues(calib.R)
     uv_r, _ = cv2.projectPoints(X_left, rvec, calib.T, calib.K2, calib.D2)
     return uv_l.reshape(-1, 2), uv_r.reshape(-1, 2)
+
+
+def full_frame_rig(*, source: str = "full.yaml") -> StereoCalibration:
+    """A 1280x1024 rig calibrated on the full sensor (dVRK-like: fx ~ 1228 px, 4.1 mm baseline), with
+    distortion and a small relative rotation; videos made from it are crops and/or resizes."""
+    R, _ = cv2.Rodrigues(np.array([0.004, -0.008, 0.002]))
+    return StereoCalibration(
+        K1=np.array([[1228.0, 0.0, 633.4], [0.0, 1230.5, 519.8], [0.0, 0.0, 1.0]]),
+        D1=np.array([-0.21, 0.11, 0.0006, -0.0004, 0.0]),
+        K2=np.array([[1231.2, 0.0, 648.9], [0.0, 1233.0, 507.1], [0.0, 0.0, 1.0]]),
+        D2=np.array([-0.19, 0.09, -0.0005, 0.0003, 0.0]),
+        image_size=(1280, 1024),
+        R=R,
+        T=np.array([-0.0041, 0.00005, -0.00002]),
+        source=source,
+    )

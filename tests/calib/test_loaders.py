@@ -11,6 +11,7 @@ import pytest
 import yaml
 
 from flowkit.calib import (
+    CalibrationWarning,
     CameraInfoFields,
     StereoCalibration,
     from_camera_info,
@@ -18,6 +19,7 @@ from flowkit.calib import (
     load_flowkit_json,
     load_opencv,
     load_ros_camera_info_pair,
+    load_sksurgery,
 )
 from flowkit.errors import CalibrationError
 
@@ -417,3 +419,100 @@ def test_out_of_range_values_and_empty_matrices_are_calibration_errors(tmp_path:
     assert str(tmp_path / name) in str(e.value)
     if field is not None:
         assert f"{name}: {field})" in str(e.value)
+
+
+# --------------------------------------------------------------------------- scikit-surgery text files
+
+
+def write_sksurgery(folder: Path, calib: StereoCalibration, *, prefix: str = "calib.", l2r_name: str = "l2r.txt",
+                    l2r_layout: str = "4x4") -> Path:
+    """Write ``calib`` as scikit-surgery's StereoCalibrationData.save_data does: np.savetxt, fmt %.8f, T in mm."""
+    folder.mkdir(parents=True, exist_ok=True)
+    for eye, K, D in (("left", calib.K1, calib.D1), ("right", calib.K2, calib.D2)):
+        np.savetxt(folder / f"{prefix}{eye}.intrinsics.txt", K, fmt="%.8f")
+        np.savetxt(folder / f"{prefix}{eye}.distortion.txt", D.reshape(1, -1), fmt="%.8f")
+    t_mm = calib.T * 1000.0
+    if l2r_layout == "4x4":
+        m = np.eye(4)
+        m[:3, :3], m[:3, 3] = calib.R, t_mm
+    else:  # SmartLiver's 4x3: the rotation's rows, then the translation
+        m = np.vstack([calib.R, t_mm])
+    np.savetxt(folder / f"{prefix}{l2r_name}", m, fmt="%.8f")
+    np.savetxt(folder / f"{prefix}essential.txt", np.eye(3), fmt="%.8f")  # written beside, not read
+    return folder
+
+
+def test_sksurgery_folder_known_answer(tmp_path: Path, rig: StereoCalibration) -> None:
+    folder = write_sksurgery(tmp_path / "calib", rig)
+    with pytest.warns(CalibrationWarning, match=r"calib\.\*\.txt gives no image size; using 320x240 from the test"):
+        got = load_calibration(folder, default_image_size=(320, 240), default_image_size_from="the test")
+    assert got.baseline_m == pytest.approx(np.linalg.norm([-0.0045, 0.0002, -0.0001]), abs=1e-10)
+    assert_same_rig(got, rig, atol=1e-8)
+    assert got.source == str(folder / "calib.*.txt")
+    # One of the files picks the same set; the warning goes to ``warn`` when given.
+    seen: list[str] = []
+    got = load_calibration(folder / "calib.l2r.txt", default_image_size=(320, 240), warn=seen.append)
+    assert_same_rig(got, rig, atol=1e-8)
+    assert len(seen) == 1 and "no image size" in seen[0]
+
+
+def test_sksurgery_name_variants_and_smartliver_layout(tmp_path: Path, rig: StereoCalibration) -> None:
+    folder = write_sksurgery(tmp_path / "a", rig, prefix="", l2r_name="stereo-extrinsics.txt", l2r_layout="4x3")
+    got = load_sksurgery(folder, default_image_size=(320, 240), warn=lambda _: None)
+    assert_same_rig(got, rig, atol=1e-8)
+    # Two calibrations in one folder: the folder is ambiguous, a file is not.
+    write_sksurgery(tmp_path / "b", rig, prefix="old.")
+    write_sksurgery(tmp_path / "b", rig.scaled(*rig.image_size), prefix="new.")
+    with pytest.raises(CalibrationError, match=r"several scikit-surgery calibrations \(prefixes 'new', 'old'\)"):
+        load_calibration(tmp_path / "b", default_image_size=(320, 240))
+    got = load_calibration(tmp_path / "b" / "new.left.intrinsics.txt", default_image_size=(320, 240),
+                           warn=lambda _: None)
+    assert got.source.endswith("new.*.txt")
+
+
+def test_sksurgery_errors_name_the_file(tmp_path: Path, rig: StereoCalibration) -> None:
+    folder = write_sksurgery(tmp_path / "c", rig)
+    with pytest.raises(CalibrationError) as e:
+        load_calibration(folder)  # no size in the files, none given
+    assert "(" + str(folder / "calib.*.txt") + ": image_size)" in str(e.value)
+    assert "flowkit extract takes it from the recording" in str(e.value)
+    (folder / "calib.right.distortion.txt").unlink()
+    with pytest.raises(CalibrationError, match=r"missing the right distortion \(1xN\) file .*calib\.right\.distortion\.txt"):
+        load_calibration(folder, default_image_size=(320, 240))
+    folder = write_sksurgery(tmp_path / "d", rig)
+    np.savetxt(folder / "calib.left.intrinsics.txt", np.eye(2))
+    with pytest.raises(CalibrationError, match=r"2x2 matrix but must be 3x3 \(.*calib\.left\.intrinsics\.txt: <file>\)"):
+        load_calibration(folder, default_image_size=(320, 240))
+    folder = write_sksurgery(tmp_path / "e", rig)
+    m = np.eye(4)
+    m[:3, :3], m[:3, 3] = rig.R, rig.T  # metres where scikit-surgery writes millimetres
+    np.savetxt(folder / "calib.l2r.txt", m)
+    with pytest.raises(CalibrationError, match=r"millimetres.*calib\.l2r\.txt: translation\); was it written in metres"):
+        load_calibration(folder, default_image_size=(320, 240))
+    (tmp_path / "f").mkdir()
+    with pytest.raises(CalibrationError, match="no scikit-surgery calibration files in this folder"):
+        load_calibration(tmp_path / "f")
+
+
+# --------------------------------------------------------------------------- M_l/M_r keys, missing size
+
+
+def test_opencv_M_l_M_r_keys(tmp_path: Path, rig: StereoCalibration) -> None:
+    names = {"K1": "M_l", "D1": "D_l", "K2": "M_r", "D2": "D_r"}
+    for suffix in (".yaml", ".xml"):
+        path = write_opencv(tmp_path / f"mlr{suffix}", rig, names=names)
+        assert_same_rig(load_calibration(path), rig)
+
+
+def test_opencv_missing_image_size_taken_from_the_caller_with_a_warning(tmp_path: Path, rig: StereoCalibration) -> None:
+    path = write_opencv(tmp_path / "nosize.yaml", rig, size="rms,nframes")
+    seen: list[str] = []
+    got = load_calibration(path, default_image_size=(320, 240), default_image_size_from="the recording ep0",
+                           warn=seen.append)
+    assert_same_rig(got, rig)
+    assert seen == [(f"{path} gives no image size; using 320x240 from the recording ep0. If the calibration was "
+                     "made at another resolution, pass --calibration-scale / --calibration-crop (docs/calibration.md)")]
+    seen.clear()
+    write_opencv(tmp_path / "withsize.yaml", rig)
+    load_calibration(tmp_path / "withsize.yaml", default_image_size=(640, 480), warn=seen.append)
+    assert seen == []  # the file's own size wins, silently

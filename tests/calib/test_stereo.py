@@ -100,10 +100,23 @@ def test_check_image_size_message() -> None:
         calib.check_image_size(640, 480, what="left video")
     assert str(e.value) == (
         "left video is 640x480 but calibration says 1280x1024 (calib.yaml: image_size); "
-        "recalibrate or pass the calibration that matches this recording"
+        "the calibration is 1280x1024, the video 640x480: if the video is a crop of the calibrated image, pass "
+        "--calibration-crop X,Y,640,480 with X,Y its top-left corner in the calibrated image (320,272 if it was "
+        "centred); if it is a 1280x960 crop of the calibrated image resized by 0.5, pass --calibration-crop "
+        "X,Y,1280,960 --calibration-scale 0.5 with X,Y the crop's top-left corner in the calibrated image "
+        "(0,32 if it was centred); otherwise recalibrate or pass the calibration that matches this recording"
     )
-    with pytest.raises(CalibrationError, match=r"scaled\(640, 512\)"):
+    with pytest.raises(CalibrationError) as e:
         calib.check_image_size(640, 512, what="right video")  # same aspect: suggest scaling
+    assert "the calibration is 1280x1024, the video 640x512: if the video was resized after calibration, " \
+        "pass --calibration-scale 0.5 (Python: calibration.scaled_by(0.5))" in str(e.value)
+    with pytest.raises(CalibrationError) as e:
+        calib.check_image_size(800, 600, what="left video")  # a plain crop
+    assert "--calibration-crop X,Y,800,600 with X,Y its top-left corner in the calibrated image " \
+        "(240,212 if it was centred)" in str(e.value)
+    with pytest.raises(CalibrationError) as e:
+        calib.check_image_size(2000, 600, what="left video")  # wider than the calibration: no hint fits
+    assert "--calibration" not in str(e.value) and "recalibrate" in str(e.value)
 
 
 def test_fingerprint_known_value_and_sensitivity(rig: StereoCalibration) -> None:

@@ -215,3 +215,34 @@ def test_only_empty_sub_folders_is_nothing_recognisable(tmp_path: Path) -> None:
     (tmp_path / "b").mkdir()
     with pytest.raises(InputError, match="no stereo recording found"):
         discover_episodes(tmp_path)
+
+
+def test_task_folders_are_searched_recursively(tmp_path: Path) -> None:
+    root = tmp_path / "videos"
+    left, right = _lr()
+    write_video_pair(root / "suturing" / "ep1", left, right, fps=10)
+    write_video_pair(root / "suturing" / "ep2", left, right, fps=10)
+    write_video_pair(root / "knot_tying" / "ep1", left, right, fps=10)
+    _mcap(root / "retraction" / "day1" / "ep7.mcap")  # a deeper level (two files: not one episode folder)
+    _mcap(root / "retraction" / "day1" / "ep8.mcap")
+    (root / "README.txt").write_text("not an episode")
+    specs = discover_episodes(root)
+    # Names collide across task folders: those get their folder path, the others keep their own name.
+    assert [(s.name, s.kind) for s in specs] == [
+        ("ep2", "video_pair"), ("ep7", "mcap"), ("ep8", "mcap"), ("knot_tying_ep1", "video_pair"),
+        ("suturing_ep1", "video_pair"),
+    ]
+    assert specs[1].path == root / "retraction" / "day1" / "ep7.mcap"
+    assert len(open_source(specs[3])) == N
+
+
+def test_a_broken_episode_deep_down_is_reported_not_fatal(tmp_path: Path) -> None:
+    from flowkit.io import scan_episodes
+
+    root = tmp_path / "videos"
+    write_video_pair(root / "task_a" / "ep1", *_lr(), fps=10)
+    (root / "task_b" / "ep2" / "left").mkdir(parents=True)
+    (root / "task_b" / "ep2" / "right").mkdir()
+    specs, skipped = scan_episodes(root)
+    assert [s.name for s in specs] == ["ep1"]
+    assert [s.name for s in skipped] == ["ep2"] and "hold no" in skipped[0].reason

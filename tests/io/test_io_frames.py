@@ -105,3 +105,11 @@ def test_bad_fps_file_raises(tmp_path: Path) -> None:
     (tmp_path / "ep" / "fps.txt").write_text("fast\n")
     with pytest.raises(InputError, match=r"fps\.txt.*one number"):
         _open(tmp_path / "ep")
+
+
+def test_missing_frame_is_named_by_its_file(tmp_path: Path) -> None:
+    _, rights = write_frame_dirs(tmp_path / "ep", make_frames(4), make_frames(4, side="right"))
+    src = _open(tmp_path / "ep")
+    rights[3].unlink()  # deleted after opening (e.g. an unmounted disk)
+    with pytest.raises(InputError, match=r"right/frame_3\.png: frame image not found"):
+        list(src.frames())

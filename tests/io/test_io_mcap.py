@@ -90,12 +90,18 @@ def test_pairing_by_stamp_counts_unpaired_frames(tmp_path: Path) -> None:
         if k == 2:
             continue  # right frame 2 dropped
         # Right stamps lag by 0.2 periods (within the default tolerance of half a period), except frame 4,
-        # which lags 0.55 periods: too late for left 4, and right 5 is closer to left 5.
+        # which lags 0.55 periods: on raw stamps (offset 0) too late for left 4, and right 5 is closer
+        # to left 5.
         lag = 0.55 if k == 4 else 0.2
         frames.append(((k + lag) * period, None, right[k]))
     path = tmp_path / "rec.mcap"
     _write(path, frames)
-    src = open_source(_spec(path))
+    # The estimated 0.2-period offset brings right 4 within 0.35 periods of left 4: it pairs, correctly.
+    estimated = open_source(_spec(path))
+    assert estimated.stamp_offset_s == pytest.approx(0.2 * period)
+    assert [round((frame_level(f.right) - 29) / 28) for f in estimated.frames()] == [0, 1, 3, 4, 5]
+    src = open_source(_spec(path), stamp_offset_s=0.0)
+    assert src.stamp_offset_s == 0.0
     assert len(src) == N - 2
     assert (src.unpaired_left, src.unpaired_right) == (2, 1)
     assert len(src.warnings) == 1 and "2 left frames" in src.warnings[0] and "1 right" in src.warnings[0]
@@ -105,7 +111,7 @@ def test_pairing_by_stamp_counts_unpaired_frames(tmp_path: Path) -> None:
     assert [f.stamp_s for f in got] == pytest.approx([0, 1 / FPS, 3 / FPS, 5 / FPS])
     # A tolerance tighter than the jitter pairs nothing, which is an error naming the option.
     with pytest.raises(InputError, match="stamp_tolerance_s"):
-        open_source(_spec(path), stamp_tolerance_s=0.001)
+        open_source(_spec(path), stamp_tolerance_s=0.001, stamp_offset_s=0.0)
 
 
 def test_pair_by_stamp_unit() -> None:
