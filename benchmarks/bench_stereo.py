@@ -26,10 +26,13 @@ def motorcycle() -> None:
     print("\n### SGBM on Middlebury motorcycle (skimage.data.stereo_motorcycle, 741x500)\n")
     print("| config | bad > 2 px (valid px with GT) | bad > 2 px (all GT px, invalid = bad) | density | ms/pair |")
     print("|---|---|---|---|---|")
-    for name, cfg in [("default (sgbm_3way, 64 disp, block 5)", SGBMConfig()),
-                      ("mode=sgbm", SGBMConfig(mode="sgbm")),
-                      ("lr_check_px=1", SGBMConfig(lr_check_px=1.0)),
-                      ("color=true", SGBMConfig(color=True))]:
+    # The pair is 2-5 m away with its own calibration: the endoscope working distance does not apply, the
+    # fixed 64-disparity search it was measured with is kept (benchmarks/bench_stereo_check.py: the range).
+    base = SGBMConfig(num_disparities=64)
+    for name, cfg in [("sgbm_3way, 64 disp, block 5", base),
+                      ("mode=sgbm", base.replace(mode="sgbm")),
+                      ("lr_check_px=1", base.replace(lr_check_px=1.0)),
+                      ("color=true", base.replace(color=True))]:
         times = []
         for _ in range(3):
             t = time.perf_counter()
@@ -42,9 +45,10 @@ def motorcycle() -> None:
 
 
 def make_episodes(root: Path, n_episodes: int, n_frames: int) -> None:
+    import json
+
     from flowkit.io.writers import write_video_pair
     from flowkit.testing.synthetic import SyntheticStereoSpec, calibration_dict, render_frames
-    import json
 
     for i in range(n_episodes):
         spec = SyntheticStereoSpec(width=640, height=480, num_frames=n_frames, fps=30.0, fx_px=560.0,
@@ -65,7 +69,7 @@ def micro(root: Path) -> None:
     spec = discover_episodes(root / "ep0")[0]
     src = open_source(spec)
     rect = compute_rectification(load_calibration(root / "ep0" / "calibration.json"))
-    cfg = SGBMConfig()
+    cfg = SGBMConfig(num_disparities=64)
     matcher = make_sgbm(cfg)
     t_dec = t_rect = t_sgbm = t_depth = 0.0
     n = 0

@@ -20,7 +20,7 @@ stages:
     config: {}
   disparity:
     impl: sgbm
-    config: {num_disparities: 64, block_size: 5, mode: sgbm_3way, uniqueness_ratio: 10,
+    config: {working_distance_mm: [30, 200], block_size: 5, mode: sgbm_3way, uniqueness_ratio: 10,
              disp12_max_diff: 1, speckle_window_size: 100, speckle_range: 2, use_roi: true}
   depth:
     impl: stereo

@@ -24,6 +24,9 @@ def test_extract_then_inspect(tmp_path):
     assert "ok" in r.output
     # where the time went: one row per computed stage
     assert "stage times" in r.output and all(s in r.output for s in ("rectify", "disparity", "depth"))
+    # the calibration check of the stereo pipeline, and what the cache holds (issue 13 §1, §5)
+    assert "stereo check" in r.output and "row residual" in r.output.replace("\n", " ")
+    assert "for these 1 episode(s)" in r.output and "MB per frame" in r.output
     r = runner.invoke(app, ["extract", str(tmp_path / "in"), "--out", str(tmp_path / "ds"), "--pipeline", "stereo",
                             "--threads", "0"])
     assert r.exit_code == 2 and "threads" in r.output

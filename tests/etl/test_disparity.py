@@ -19,7 +19,7 @@ MOTORCYCLE_DENSITY_MIN = 0.84
 def test_motorcycle_bad_pixel_rate():
     skdata = pytest.importorskip("skimage.data")
     left, right, gt = skdata.stereo_motorcycle()
-    disp, valid = compute_disparity(left, right, SGBMConfig())
+    disp, valid = compute_disparity(left, right, SGBMConfig(num_disparities=64))
     has_gt = np.isfinite(gt)
     err = np.abs(disp - gt)
     bad = np.mean(err[has_gt & valid] > 2.0)
@@ -133,7 +133,8 @@ def test_right_crops_on_demand_give_the_same_disparity():
     eye = _RightEye(right, maps)
     rectified = eye.full()
     np.testing.assert_array_equal(eye.region(30, 20, 90, 70), rectified[20:70, 30:90])
-    cfg = SGBMConfig(num_disparities=32, roi_margin_px=0)
+    # (the range check matches features on the whole of frame 0, so it rectifies that one frame whole)
+    cfg = SGBMConfig(num_disparities=32, roi_margin_px=0, range_check=False)
     obj = np.zeros((120, 160), np.uint8)
     obj[70:100, 120:150] = 1
     tools = np.zeros((120, 160), np.uint8)
@@ -171,3 +172,91 @@ def test_a_box_at_the_left_border_narrower_than_the_search_range_is_matched_not_
     # An image narrower than the search range: the box is left unmatched, never an error.
     disp, valid = compute_disparity(np.ascontiguousarray(left[:, :40]), np.ascontiguousarray(right[:, :40]), cfg, roi=(0, 0, 30, 30))
     assert not valid.any()
+
+
+def test_search_range_from_the_calibration_known_answers():
+    from flowkit.etl.stages.disparity import disparity_range_px
+
+    # dVRK endoscope (issue 13): fx = 1228 px, B = 4.1 mm; d = fx B / Z: 167.8 px at 30 mm, 25.2 px at 200 mm
+    assert disparity_range_px(1228.0, 0.0041, (30.0, 200.0)) == (24, 160)  # 24 + 160 - 1 = 183 >= 169
+    # the simulator at 640 px (hfov 60 deg: fx = 554.3 px, B = 5 mm): 92.4 px .. 13.9 px
+    assert disparity_range_px(320 / np.tan(np.radians(30)), 0.005, (30.0, 200.0)) == (12, 96)
+    # far away and tiny: never less than one block of 16
+    assert disparity_range_px(100.0, 0.001, (500.0, 1000.0)) == (0, 16)
+    with pytest.raises(ConfigError, match="baseline"):
+        disparity_range_px(1228.0, 0.0, (30.0, 200.0))
+
+
+def test_config_resolution_rules():
+    auto = SGBMConfig()
+    assert auto.num_disparities is None and auto.min_disparity is None
+    r = auto.resolved(1228.0, 0.0041)
+    assert (r.min_disparity, r.num_disparities) == (24, 160)
+    # an explicit search range is kept; num alone keeps the old min 0
+    assert SGBMConfig(num_disparities=64).resolved(1228.0, 0.0041).min_disparity == 0
+    assert SGBMConfig(num_disparities=64, min_disparity=8).resolved(1.0, 1.0).num_disparities == 64
+    # min alone: the span reaches the near end from that min (24 + 160 = 184 -> 184 - 0 -> 192)
+    m = SGBMConfig(min_disparity=0).resolved(1228.0, 0.0041)
+    assert (m.min_disparity, m.num_disparities) == (0, 192)
+    with pytest.raises(ConfigError, match="search range is not set"):
+        compute_disparity(np.zeros((8, 8), np.uint8), np.zeros((8, 8), np.uint8), auto)
+    with pytest.raises(ConfigError, match="working_distance_mm"):
+        SGBMConfig(working_distance_mm=(200.0, 30.0))
+
+
+class _Rect:
+    def __init__(self, fx_px: float, baseline_m: float):
+        self.K_rect = np.array([[fx_px, 0, 0], [0, fx_px, 0], [0, 0, 1]], float)
+        self.baseline_m = baseline_m
+
+
+class _Ctx:
+    def __init__(self, fx_px: float, baseline_m: float):
+        self.rect, self.episode = _Rect(fx_px, baseline_m), "ep"
+
+
+def _run_stage(cfg: SGBMConfig, spec: SyntheticStereoSpec):
+    (left, right), = render_frames(spec)
+    stage = SGBMDisparityStage(cfg)
+    (out,) = stage.process_frames(_Ctx(spec.fx_px, spec.baseline_m), {}, iter([{"left": left, "right": right}]))
+    return out, stage.finalize(_Ctx(spec.fx_px, spec.baseline_m))[1]
+
+
+def test_a_close_range_rig_beyond_64_disparities_is_covered_and_a_saturated_search_warns():
+    """Issue 13: tissue at ~40 mm in front of a dVRK-like rig has disparities beyond 64 px. The old fixed 64
+    saturated silently (depth wrong by ~50 %); the default range from the calibration covers it, and a range
+    that is too short now warns and names the fix."""
+    spec = SyntheticStereoSpec(width=320, height=64, num_frames=1, fx_px=600.0, baseline_m=0.005,
+                               disparity_px=75.0, slope_u=0.0, seed=2)
+    z_true_m = spec.fx_px * spec.baseline_m / spec.disparity_px  # 40 mm
+    out, info = _run_stage(SGBMConfig(), spec)
+    d = out["disparity_px"][:, 200:]
+    assert np.isfinite(d).mean() > 0.8
+    z = spec.fx_px * spec.baseline_m / np.nanmedian(d)
+    assert abs(z - z_true_m) / z_true_m < 0.02
+    assert info.warnings == []
+    assert info.meta["num_disparities"] >= 96 and info.meta["near_edge_fraction"] < 0.01
+
+    # the old fixed range: SGBM leaves most of it invalid (3.7 % valid, median 38 px here), never at the edge,
+    # so only the sparse same-row feature matches of frame 0 can tell; the warning names the fix
+    out64, info64 = _run_stage(SGBMConfig(num_disparities=64), spec)
+    assert np.isfinite(out64["disparity_px"][:, 200:]).mean() < 0.2
+    assert info64.meta["sparse_beyond_fraction"] > 0.9
+    (w,) = info64.warnings
+    assert "nearer than the disparity search covers (largest disparity 63 px" in w
+    assert "lie beyond it, up to 75 px (40 mm)" in w and "--set disparity.num_disparities=96" in w
+    # a working distance that is too far: the hint is a working distance that covers 75 px (40 mm)
+    _, info_far = _run_stage(SGBMConfig(working_distance_mm=(60.0, 200.0)), spec)
+    (w,) = info_far.warnings  # and no far-edge warning: the matches show the scene is near, not far
+    assert "working_distance_mm=[31,200]" in w  # 3000 px mm / 31 mm = 97 px >= 1.25 x 75
+    # without the feature check nothing warns: the check is what catches it
+    _, info_off = _run_stage(SGBMConfig(num_disparities=64, range_check=False), spec)
+    assert info_off.warnings == []
+
+
+def test_pixels_at_the_edge_of_the_search_are_counted():
+    from flowkit.etl.stages.disparity import edge_counts
+
+    d = np.array([[np.nan, 14.0, 14.9, 20.0], [60.0, 61.0, 61.5, np.nan]], np.float32)
+    # range 14 .. 14 + 48 - 1 = 61: near edge d >= 60, far edge d <= 15
+    assert edge_counts(d, 14, 48).tolist() == [6, 3, 2]

@@ -16,7 +16,9 @@ def test_default_pipeline_resolves_with_every_field():
                              "splines", "tools", "contact", "pointclouds"]
     resolved = p.resolved()
     assert resolved["stages"]["disparity"]["impl"] == "sgbm"
-    assert resolved["stages"]["disparity"]["config"]["num_disparities"] == 64
+    # the search range comes from each episode's calibration over the working distance (issue 13)
+    assert resolved["stages"]["disparity"]["config"]["num_disparities"] is None
+    assert list(resolved["stages"]["disparity"]["config"]["working_distance_mm"]) == [30.0, 200.0]
     assert "uniqueness_ratio" in resolved["stages"]["disparity"]["config"]
 
 
