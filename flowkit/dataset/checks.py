@@ -32,7 +32,8 @@ def check_episode(
     ``image_hw``: (height, width) of one rectified eye, pixels. ``dataset``: the (layout, fps) the
     dataset already has (from its ``meta/flowkit/dataset.json`` or from the first episode of this run);
     None for the first episode. Returns this episode's (layout, integer fps). Checks: at least
-    ``MIN_FRAMES`` frames; at least one tool; finite cloud rows within ``count``; finite covered
+    ``MIN_FRAMES`` frames; no contact without a tool (a tool-free recording
+    is allowed and has contact 0 everywhere); finite cloud rows within ``count``; finite covered
     queries (finite contact is checked by :class:`EpisodeArrays` itself); the same N, H, tools, image size and fps as the dataset (fewer queries K are padded
     by the writer, more are refused).
     """
@@ -43,10 +44,12 @@ def check_episode(
             f"{where}: has {T} frame(s) but a dataset episode needs at least {MIN_FRAMES} (LeRobot's statistics "
             "and the contact-flow targets need motion); record a longer episode or remove it from the input"
         )
-    if arrays.num_tools < 1:
+    if arrays.num_tools == 0 and np.any(np.asarray(arrays.contact) > 0):
+        t, k = (int(i) for i in np.argwhere(np.asarray(arrays.contact) > 0)[0])
         raise InputError(
-            f"{where}: has no tools, so no jaw to take contact from; give at least one tool under \"tools\" "
-            "in its prompts.json"
+            f"{where}: has no tools but contact[{t}, {k}] > 0; a tool-free recording has no contact (contact "
+            "comes from a jaw, Eqs. 3-4): the contact stage's cache entry is stale, rerun flowkit extract with "
+            "--from contact"
         )
     points = np.asarray(arrays.points_obj_m, dtype=np.float64)
     count = np.asarray(arrays.count)

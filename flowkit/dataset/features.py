@@ -22,7 +22,8 @@ SCHEMA_PATH = data_dir("schemas") / "dataset.schema.json"
 class DatasetLayout:
     """Sizes that fix a dataset's features; every episode of one dataset shares them.
 
-    ``K`` queries, ``N`` cloud points, ``H`` horizon steps, ``n_tools`` tools, ``image_hw`` (height,
+    ``K`` queries, ``N`` cloud points, ``H`` horizon steps, ``n_tools`` tools (0 for a tool-free
+    recording: no ``observation.tool{i}.*`` features, see docs/dataset.md), ``image_hw`` (height,
     width) of one rectified eye in pixels, ``n_arms`` arms of the optional action labels (None: no
     ``observation.state``/``action``).
     """
@@ -35,10 +36,13 @@ class DatasetLayout:
     n_arms: int | None = None
 
     def __post_init__(self) -> None:
-        for name in ("K", "N", "H", "n_tools"):
+        for name in ("K", "N", "H"):
             value = getattr(self, name)
             if not isinstance(value, int) or value < 1:
                 raise ConfigError(f"DatasetLayout.{name} must be an integer >= 1, got {value!r}")
+        if not isinstance(self.n_tools, int) or self.n_tools < 0:
+            # 0: a tool-free recording (tissue motion only): no per-tool features, contact all 0 (absent)
+            raise ConfigError(f"DatasetLayout.n_tools must be an integer >= 0, got {self.n_tools!r}")
         if len(self.image_hw) != 2 or min(self.image_hw) < 1:
             raise ConfigError(f"DatasetLayout.image_hw must be (height, width) > 0, got {self.image_hw!r}")
         if self.n_arms is not None and self.n_arms < 1:

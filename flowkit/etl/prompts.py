@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import difflib
 import json
+import warnings
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -29,6 +30,12 @@ PROMPTS_FORMAT = "flowkit.prompts"
 PROMPTS_VERSION = 1
 
 UV = tuple[float, float]
+
+
+class PromptWarning(UserWarning):
+    """A prompt flowkit changed to use it (an object box clipped to the image); the message names the
+    file, the episode, the prompt and the change."""
+
 
 MAX_OBJECT_FRACTION = 0.5
 """Largest share of the image the frame-0 object mask may cover: a manipulated object (needle, tissue
@@ -100,7 +107,9 @@ class Prompts:
     def check_inside(self, width: int, height: int) -> None:
         """Raise :class:`InputError` unless every prompt pixel lies inside a ``width x height`` image.
 
-        The image spans ``[-0.5, width - 0.5] x [-0.5, height - 0.5]`` (pixel centres at integers).
+        The image spans ``[-0.5, width - 0.5] x [-0.5, height - 0.5]`` (pixel centres at integers). The
+        object box is the exception: one that crosses the border only warns (:class:`PromptWarning`, the
+        stages use it clipped, see :meth:`clipped_to`); one wholly outside is refused.
         """
         def check(what: str, uv: np.ndarray) -> None:
             for u, v in np.asarray(uv, dtype=np.float64).reshape(-1, 2):
@@ -114,10 +123,39 @@ class Prompts:
         check("object.points", self.object.points_array())
         check("object.negative_points", self.object.negative_array())
         if self.object.box is not None:
-            u0, v0, u1, v1 = self.object.box
-            check("object.box", np.array([[u0, v0], [u1, v1]]))
+            _, message = self.clipped_to(width, height)  # raises when the box lies wholly outside
+            if message:
+                warnings.warn(message, PromptWarning, stacklevel=2)
         for i, tool in enumerate(self.tools):
             check(f"tools[{i}] ({tool.name}) jaw keypoints", tool.keypoints())
+
+    def clipped_to(self, width: int, height: int) -> tuple[Prompts, str | None]:
+        """These prompts with ``object.box`` clipped to a ``width x height`` image, and a warning naming the
+        file, the episode, the box and the clip (None when the box is inside or absent).
+
+        Pixel centres of the image run over ``[0, width - 1] x [0, height - 1]``; the box is clipped to
+        that. A box that keeps less than one pixel of the image in either direction (wholly outside) is
+        refused with :class:`InputError`: the object cannot be where the box says.
+        """
+        if self.object.box is None:
+            return self, None
+        u0, v0, u1, v1 = self.object.box
+        c = (min(max(u0, 0.0), width - 1.0), min(max(v0, 0.0), height - 1.0),
+             min(max(u1, 0.0), width - 1.0), min(max(v1, 0.0), height - 1.0))
+        box = [f"{x:g}" for x in self.object.box]
+        if c[2] - c[0] < 1.0 or c[3] - c[1] < 1.0:
+            raise InputError(
+                f"{self.source} (episode {self.episode}): object.box [{', '.join(box)}] lies outside the "
+                f"{width}x{height} {self.space} left image (u in [0, {width - 1}], v in [0, {height - 1}]); "
+                f"give the box around the object in pixels of the left image at frame {self.frame}, or drop it"
+            )
+        if c == (u0, v0, u1, v1):
+            return self, None
+        message = (
+            f"{self.source} (episode {self.episode}): object.box [{', '.join(box)}] crosses the border of the "
+            f"{width}x{height} {self.space} left image; clipped to [{', '.join(f'{x:g}' for x in c)}]"
+        )
+        return replace(self, object=replace(self.object, box=c)), message
 
     def check_object_mask(self, mask: np.ndarray, *, max_fraction: float = MAX_OBJECT_FRACTION) -> None:
         """Raise :class:`InputError` when the frame-0 object mask grown from these prompts is background.
@@ -144,8 +182,8 @@ class Prompts:
     def to_rectified(self, calibration: Any, rect: Any) -> Prompts:
         """The same prompts in RECTIFIED left-image pixels (a no-op when already rectified).
 
-        Uses ``cv2.undistortPoints(pts, K1, D1, R=R1, P=P1)``; a box maps to the bounding box of its
-        four mapped corners.
+        Uses ``cv2.undistortPoints(pts, K1, D1, R=R1, P=P1)``; a box is first clipped to the raw image,
+        then maps to the bounding box of its four mapped corners, clipped to the rectified image.
         """
         if self.space == "rectified":
             return self
@@ -167,7 +205,7 @@ class Prompts:
 
         box = None
         if self.object.box is not None:
-            u0, v0, u1, v1 = self.object.box
+            u0, v0, u1, v1 = self.clipped_to(*calibration.image_size)[0].object.box  # warned by check_inside
             c = m(np.array([[u0, v0], [u1, v0], [u0, v1], [u1, v1]]))
             box = (float(c[:, 0].min()), float(c[:, 1].min()), float(c[:, 0].max()), float(c[:, 1].max()))
         obj = ObjectPrompt(
@@ -179,7 +217,12 @@ class Prompts:
         for t in self.tools:
             kp = m(t.keypoints())
             tools.append(ToolPrompt(name=t.name, jaw_tips=(tuple(kp[0]), tuple(kp[1])), jaw_base=tuple(kp[2])))
-        return replace(self, object=obj, tools=tuple(tools), space="rectified")
+        out = replace(self, object=obj, tools=tuple(tools), space="rectified")
+        # rectification may move part of the box out of the image: clip it there too (and say so)
+        out, message = out.clipped_to(*calibration.image_size)
+        if message:
+            warnings.warn(message, PromptWarning, stacklevel=2)
+        return out
 
     # ------------------------------------------------------------------ serialisation
 

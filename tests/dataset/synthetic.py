@@ -56,10 +56,13 @@ def make_episode(
     contact = np.zeros((T, K), dtype=np.float32)
     contact[2:5, 2] = [0.3, 0.8, 0.9]  # one rising edge over 0.5 at t=3
     contact[6:, 3] = 0.7  # second rising edge at t=6
+    if not n_tools:
+        contact[:] = 0.0  # no tool, no contact
     jaw = rng.normal(scale=0.01, size=(T, n_tools, 3)).astype(np.float32)
-    jaw[0, n_tools - 1] = np.nan  # last tool not located at frame 0
     closed = np.zeros((T, n_tools), dtype=bool)
-    closed[3:, 0] = True
+    if n_tools:  # a tool-free recording (tissue motion only) has no jaw at all
+        jaw[0, n_tools - 1] = np.nan  # last tool not located at frame 0
+        closed[3:, 0] = True
     pose = None
     jaw_angle = None
     if with_actions:

@@ -74,7 +74,8 @@ def test_good_episode_gives_its_layout_and_fps() -> None:
     # NaN/inf contact used to be written as 0/1; EpisodeArrays itself refuses it now
     (lambda: _contact("nanc", np.nan), r"'nanc': contact\[4, 1\] is nan; contact must be a number in \[0, 1\]"),
     (lambda: _contact("infc", np.inf), r"'infc': contact\[4, 1\] is inf; .*\(1 non-finite value\(s\)\)"),
-    (lambda: _no_tools("bare"), r"'bare': has no tools, .*\"tools\" in its prompts.json"),
+    # a tool-free recording is fine (tests/dataset/test_tool_free.py); contact without a tool is not
+    (lambda: _no_tools("bare"), r"'bare': has no tools but contact\[2, 2\] > 0; .*--from contact"),
 ])
 def test_bad_episodes_are_refused_with_the_reason(make, message) -> None:
     with pytest.raises(InputError, match=message):

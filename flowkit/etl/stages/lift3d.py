@@ -5,7 +5,10 @@
 ``x_world = T_world_rect x_rect`` and ``x_obj = x_world - origin_world_m``. The object frame
 ``T_world_obj = (I, center(^wP_0))`` has the world's orientation and its origin at the centroid of the
 initial object point cloud ``^wP_0``: all frame-0 object-mask pixels (minus tools) with valid depth,
-back-projected into the world.
+back-projected into the world. Valid frame-0 depth is :func:`valid_object_depth`, the one rule the
+``queries`` stage samples from too: finite, positive and inside a median/MAD band of the object's depth
+(``depth_outlier_mads``, ``depth_outlier_min_mm``), so a patch of stereo outliers neither draws queries
+nor drags the origin.
 
 The per-query visibility ``v_t^i`` of Eq. (4) is 1 only when the query is tracked at ``t``, its disparity
 is valid, and its depth agrees with the median depth of the ``(2r+1)^2`` window around it within
@@ -32,6 +35,66 @@ from flowkit.etl.stage import Arrays, EpisodeStage, StageConfig, StageOutput
 from flowkit.geometry.frames import backproject, object_origin_world, transform_points
 from flowkit.geometry.lifting import LiftParams, lift_points
 
+DEPTH_OUTLIER_MADS = 4.0
+"""Default half-width of the accepted object depth band, in robust standard deviations (1.4826 MAD)."""
+DEPTH_OUTLIER_MIN_MM = 10.0
+"""Default smallest half-width of that band, millimetres (a flat, fronto-parallel object has MAD ~ 0)."""
+
+
+@dataclass(frozen=True)
+class ObjectDepth:
+    """Which frame-0 object pixels have valid depth (:func:`valid_object_depth`).
+
+    ``valid``: (H, W) bool. ``median_m``: median depth of the finite, positive object pixels, metres
+    (NaN when there are none). ``band_m``: half-width of the accepted band around it, metres (inf when
+    outlier rejection is off). ``num_outliers``: finite, positive object pixels outside the band.
+    """
+
+    valid: np.ndarray
+    median_m: float
+    band_m: float
+    num_outliers: int
+
+
+def valid_object_depth(
+    depth_m: np.ndarray, mask: np.ndarray, *, outlier_mads: float = DEPTH_OUTLIER_MADS,
+    outlier_min_mm: float = DEPTH_OUTLIER_MIN_MM,
+) -> ObjectDepth:
+    """THE definition of valid frame-0 object depth, shared by ``queries`` (FPS candidates) and ``lift3d``
+    (the object frame's origin, the centroid of ^wP_0).
+
+    A pixel of ``mask`` (H, W) bool is valid when its ``depth_m`` (H, W, metres) is finite, positive and
+    within ``max(outlier_mads * 1.4826 * MAD, outlier_min_mm)`` of the median depth of all such object
+    pixels (MAD: median absolute deviation from that median). A median/MAD band survives up to half the
+    object being outliers; it removes patches of stereo mismatches (e.g. 286-394 mm on a 109 mm surface)
+    that a local window test keeps, because such a patch is consistent with itself. ``outlier_mads`` 0
+    turns the band off (finite, positive depth only).
+    """
+    mask = np.asarray(mask, dtype=bool)
+    depth = np.asarray(depth_m, dtype=np.float64)
+    with np.errstate(invalid="ignore"):
+        valid = mask & np.isfinite(depth) & (depth > 0)
+    if not valid.any():
+        return ObjectDepth(valid=valid, median_m=float("nan"), band_m=float("inf"), num_outliers=0)
+    z = depth[valid]
+    med = float(np.median(z))
+    if outlier_mads <= 0:
+        return ObjectDepth(valid=valid, median_m=med, band_m=float("inf"), num_outliers=0)
+    mad = float(np.median(np.abs(z - med)))
+    band = max(outlier_mads * 1.4826 * mad, outlier_min_mm * 1e-3)
+    inside = np.abs(depth - med) <= band
+    out = valid & ~inside
+    return ObjectDepth(valid=valid & inside, median_m=med, band_m=band, num_outliers=int(out.sum()))
+
+
+def check_depth_outlier_fields(cfg: Any) -> None:
+    """Validate ``depth_outlier_mads`` and ``depth_outlier_min_mm`` of a stage config (queries, lift3d)."""
+    name = type(cfg).__name__
+    if not cfg.depth_outlier_mads >= 0:
+        raise ConfigError(f"{name}.depth_outlier_mads must be >= 0 (0 turns the band off), got {cfg.depth_outlier_mads!r}")
+    if not cfg.depth_outlier_min_mm > 0:
+        raise ConfigError(f"{name}.depth_outlier_min_mm must be > 0 (mm), got {cfg.depth_outlier_min_mm!r}")
+
 
 @dataclass(frozen=True, kw_only=True)
 class Lift3dStereoConfig(StageConfig):
@@ -43,8 +106,15 @@ class Lift3dStereoConfig(StageConfig):
     """Largest |z - median(window z)| of a visible query, millimetres."""
     min_valid_fraction: float = 0.5
     """Smallest fraction of the window with valid depth for a visible query."""
+    depth_outlier_mads: float = DEPTH_OUTLIER_MADS
+    """Frame-0 object pixels whose depth is more than this many robust standard deviations (1.4826 MAD)
+    from the object's median depth are outliers and stay out of the object frame's origin (0: off).
+    Keep it equal to ``queries.depth_outlier_mads``: both stages apply :func:`valid_object_depth`."""
+    depth_outlier_min_mm: float = DEPTH_OUTLIER_MIN_MM
+    """Smallest half-width of that band, millimetres. Keep it equal to ``queries.depth_outlier_min_mm``."""
 
     def __post_init__(self) -> None:
+        check_depth_outlier_fields(self)
         if self.window_radius_px < 0:
             raise ConfigError(f"Lift3dStereoConfig.window_radius_px must be >= 0, got {self.window_radius_px!r}")
         if not self.depth_tol_mm > 0:
@@ -63,17 +133,21 @@ class Lift3dStereoConfig(StageConfig):
         )
 
 
-def initial_object_origin(ctx: Any, object_mask0: np.ndarray, tool_mask0: np.ndarray | None, depth0_m: np.ndarray) -> np.ndarray:
+def initial_object_origin(
+    ctx: Any, object_mask0: np.ndarray, tool_mask0: np.ndarray | None, depth0_m: np.ndarray, *,
+    outlier_mads: float = DEPTH_OUTLIER_MADS, outlier_min_mm: float = DEPTH_OUTLIER_MIN_MM,
+) -> np.ndarray:
     """``center(^wP_0)``: centroid in the world of the frame-0 object pixels with valid depth, (3,) metres.
 
     ``object_mask0``/``tool_mask0``: (H, W) frame-0 masks; ``depth0_m``: (H, W) frame-0 depth, metres.
+    Valid depth is :func:`valid_object_depth` (the same rule as the ``queries`` stage's candidates).
     Raises :class:`StageError` naming the episode when no object pixel has valid depth.
     """
     mask = np.asarray(object_mask0) > 0
     if tool_mask0 is not None:
         mask &= np.asarray(tool_mask0) == 0
     depth = np.asarray(depth0_m, dtype=np.float64)
-    mask &= np.isfinite(depth) & (depth > 0)
+    mask = valid_object_depth(depth, mask, outlier_mads=outlier_mads, outlier_min_mm=outlier_min_mm).valid
     if not mask.any():
         raise StageError(
             "the frame-0 object mask has no pixel with valid depth, so the object frame (centroid of the "
@@ -102,7 +176,9 @@ class Lift3dCore:
         tools0 = frame0.get("masks.tool_mask")
         self.ctx = ctx
         self.params = config.lift_params()
-        self.origin_world_m = initial_object_origin(ctx, frame0["masks.object_mask"], tools0, frame0["depth.depth_m"])
+        self.origin_world_m = initial_object_origin(
+            ctx, frame0["masks.object_mask"], tools0, frame0["depth.depth_m"],
+            outlier_mads=config.depth_outlier_mads, outlier_min_mm=config.depth_outlier_min_mm)
         self.arrays: Arrays = {"origin_world_m": self.origin_world_m}
 
     def step(self, frame: Mapping[str, np.ndarray]) -> Arrays:
@@ -130,7 +206,7 @@ class Lift3dStereo(EpisodeStage):
 
     name = "lift3d"
     impl = "stereo"
-    version = "1"
+    version = "2"  # 2: frame-0 depth outliers (valid_object_depth) stay out of the origin
     config_cls = Lift3dStereoConfig
     inputs = ("tracks2d", "disparity", "depth", "masks")
     outputs = ("queries_obj_m", "visibility", "origin_world_m")

@@ -10,7 +10,11 @@ back-projected with ``K_rect`` and moved into the object frame (``lift3d.origin_
    ``max_voxels`` voxels remain, their centroids are voxelised again with a coarser edge (scaled by
    ``sqrt(count / max_voxels)``, since the points lie on a surface) until at most ``max_voxels`` do,
 2. statistical outlier removal (open3d ``remove_statistical_outlier(nb_neighbors, std_ratio)``) on the
-   voxel centroids: a flying pixel at a depth edge makes a voxel of its own, far from its neighbours,
+   voxel centroids: a flying pixel at a depth edge makes a voxel of its own, far from its neighbours;
+   then cluster-level removal: open3d's DBSCAN (``cluster_dbscan``, radius ``cluster_eps_mm`` or 3x the
+   point spacing, the larger of the voxel edge and the pixel pitch ``z / fx``, ``cluster_min_points``) keeps the largest cluster and every cluster or point
+   within ``cluster_keep_gap_mm`` of it, so a detached clump of stereo outliers (dense enough to pass
+   the statistical test, e.g. 28 of 1024 points 30 mm behind the surface) is removed,
 3. farthest point sampling down to ``num_points`` when more remain (open3d's, started like
    :func:`flowkit.geometry.fps.farthest_point_sampling` at the point nearest the centroid),
 4. exactly ``num_points`` rows: when fewer real points remain they are repeated cyclically
@@ -99,8 +103,30 @@ class PointcloudsMaskedDepthConfig(StageConfig):
     """A point is an outlier when its mean neighbour distance exceeds mean + std_ratio * std."""
     tool_margin_px: int = 2
     """Dilation of the tool mask before it is removed from the object mask, pixels."""
+    cluster_eps_mm: float = 3.0
+    """DBSCAN neighbourhood radius of the cluster-level outlier removal, millimetres (0 disables it);
+    raised to 3x the cloud's point spacing (the larger of the voxel edge and the pixel pitch z / fx) when
+    the cloud is sparser than that."""
+    cluster_min_points: int = 4
+    """DBSCAN's core-point count: a point with fewer neighbours within the radius joins no cluster alone."""
+    cluster_keep_gap_mm: float = 15.0
+    """Besides the largest cluster, keep every cluster (and unclustered point) within this distance of it,
+    millimetres: an object cut in two by a tool stays whole, a detached patch of stereo outliers farther
+    off goes."""
 
     def __post_init__(self) -> None:
+        if not self.cluster_eps_mm >= 0:
+            raise ConfigError(
+                f"PointcloudsMaskedDepthConfig.cluster_eps_mm must be >= 0 (mm; 0 disables), got {self.cluster_eps_mm!r}"
+            )
+        if self.cluster_min_points < 1:
+            raise ConfigError(
+                f"PointcloudsMaskedDepthConfig.cluster_min_points must be >= 1, got {self.cluster_min_points!r}"
+            )
+        if not self.cluster_keep_gap_mm >= 0:
+            raise ConfigError(
+                f"PointcloudsMaskedDepthConfig.cluster_keep_gap_mm must be >= 0 (mm), got {self.cluster_keep_gap_mm!r}"
+            )
         if self.num_points < 1:
             raise ConfigError(f"PointcloudsMaskedDepthConfig.num_points must be >= 1, got {self.num_points!r}")
         if not self.voxel_mm >= 0:
@@ -128,7 +154,7 @@ class PointcloudsMaskedDepth(FrameStage):
 
     name = "pointclouds"
     impl = "masked_depth"
-    version = "2"
+    version = "3"  # 3: cluster-level outlier removal (DBSCAN)
     config_cls = PointcloudsMaskedDepthConfig
     inputs = ("masks", "depth", "lift3d")
     outputs = ("points_obj_m", "count")
@@ -175,20 +201,25 @@ class PointcloudsMaskedDepth(FrameStage):
             ok = np.isfinite(z) & (z > 0)
             vs, us, z = vs[ok], us[ok], z[ok]
             pts = _pixels_to_object(us, vs, z, ctx.rect.K_rect, T_obj_rect)
-            pts = self._clean(pts)
+            # the cloud's point spacing before voxels: the pixel pitch on the surface, z / fx
+            pitch_m = float(np.median(z)) / float(ctx.rect.K_rect[0, 0]) if z.size else 0.0
+            pts = self._clean(pts, pixel_pitch_m=pitch_m)
             rows, count = resample_exact(pts, cfg.num_points, fast=True)
             if count == 0:
                 self._empty.append(t)
             yield {"points_obj_m": rows.astype(np.float32), "count": np.asarray(count, dtype=np.int32)}
 
-    def _clean(self, pts: np.ndarray) -> np.ndarray:
-        """Voxel downsampling then statistical outlier removal (open3d), (M, 3) metres -> (M', 3)."""
+    def _clean(self, pts: np.ndarray, *, pixel_pitch_m: float | None = None) -> np.ndarray:
+        """Voxel downsampling, statistical outlier removal, then cluster-level removal (open3d), (M, 3)
+        metres -> (M', 3). ``pixel_pitch_m``: the back-projected pixels' spacing (``z / fx``); with the
+        voxel edge it gives the cloud's spacing for DBSCAN's radius. None: measured (nearest neighbours)."""
         cfg = self.config
         if pts.shape[0] == 0:
             return pts
         import open3d as o3d
 
         pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+        edge = 0.0
         if cfg.voxel_mm > 0:
             edge = cfg.voxel_mm * 1e-3
             pcd = pcd.voxel_down_sample(edge)
@@ -200,4 +231,37 @@ class PointcloudsMaskedDepth(FrameStage):
                 pcd = pcd.voxel_down_sample(edge)
         if cfg.outlier_neighbors > 0 and len(pcd.points) > cfg.outlier_neighbors:
             pcd, _ = pcd.remove_statistical_outlier(nb_neighbors=cfg.outlier_neighbors, std_ratio=cfg.outlier_std_ratio)
+        if cfg.cluster_eps_mm > 0 and len(pcd.points) > cfg.cluster_min_points:
+            spacing = None if pixel_pitch_m is None else max(edge, pixel_pitch_m)
+            pcd = pcd.select_by_index(self._main_cluster(pcd, spacing).tolist())
         return np.asarray(pcd.points, dtype=np.float64)
+
+    def _main_cluster(self, pcd: Any, spacing_m: float | None) -> np.ndarray:
+        """Indices of the points kept by the cluster-level removal: open3d's DBSCAN (``cluster_dbscan``),
+        then the largest cluster and whatever lies within ``cluster_keep_gap_mm`` of it.
+
+        A clump of stereo outliers is dense enough to pass the statistical removal (its points are each
+        other's neighbours) but is detached from the surface; DBSCAN separates it.
+        """
+        from scipy.spatial import cKDTree
+
+        cfg = self.config
+        if spacing_m is None:
+            spacing_m = float(np.median(np.asarray(pcd.compute_nearest_neighbor_distance())))
+        eps = max(cfg.cluster_eps_mm * 1e-3, 3.0 * spacing_m)
+        labels = np.asarray(pcd.cluster_dbscan(eps=eps, min_points=cfg.cluster_min_points))
+        if labels.size == 0 or labels.max() < 0:
+            return np.arange(labels.size)  # no cluster at all: nothing to compare against, keep the cloud
+        sizes = np.bincount(labels[labels >= 0])
+        main = labels == int(np.argmax(sizes))
+        if main.all():
+            return np.arange(labels.size)
+        pts = np.asarray(pcd.points)
+        gap, _ = cKDTree(pts[main]).query(pts[~main], distance_upper_bound=cfg.cluster_keep_gap_mm * 1e-3 + 1e-12)
+        keep = main.copy()
+        near = np.isfinite(gap)
+        # a cluster stays whole or goes whole: kept when any of its points is near the main one
+        others = labels[~main]
+        near_labels = np.unique(others[near & (others >= 0)])
+        keep[~main] = near | np.isin(others, near_labels)
+        return np.flatnonzero(keep)

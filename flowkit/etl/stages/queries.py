@@ -2,7 +2,9 @@
 
 ``queries: fps`` runs farthest point sampling over the frame-0 object mask, eroded by ``erode_px`` so
 that queries keep off the object's silhouette (where depth mixes object and background), restricted to
-pixels with valid frame-0 depth. Sampling runs on the back-projected 3D points by default
+pixels with valid frame-0 depth (:func:`flowkit.etl.stages.lift3d.valid_object_depth`, the same rule
+the object frame's origin uses: finite, positive and within a median/MAD band of the object's depth, so a
+patch of stereo outliers draws no query). Sampling runs on the back-projected 3D points by default
 (``space: "3d"``) so queries spread evenly over the object's surface rather than over its image.
 
 Outputs:
@@ -25,8 +27,17 @@ import numpy as np
 from flowkit.errors import ConfigError, StageError
 from flowkit.etl.registry import register_stage
 from flowkit.etl.stage import Arrays, EpisodeStage, StageConfig, StageOutput
+from flowkit.etl.stages.lift3d import (
+    DEPTH_OUTLIER_MADS,
+    DEPTH_OUTLIER_MIN_MM,
+    check_depth_outlier_fields,
+    valid_object_depth,
+)
 from flowkit.geometry.fps import farthest_point_sampling
 from flowkit.geometry.frames import backproject
+
+OUTLIER_WARN_FRACTION = 0.01
+"""Warn when more than this share of the frame-0 object pixels are depth outliers."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -39,14 +50,25 @@ class QueriesFpsConfig(StageConfig):
     """Erosion radius applied to the frame-0 object mask before sampling, pixels."""
     space: str = "3d"
     """Where distances are measured: ``3d`` (rectified camera frame, metres) or ``image`` (pixels)."""
+    depth_outlier_mads: float = DEPTH_OUTLIER_MADS
+    """Frame-0 object pixels whose depth is more than this many robust standard deviations (1.4826 MAD)
+    from the object's median depth are outliers and never become queries (0: off). Keep it equal to
+    ``lift3d.depth_outlier_mads``: both stages apply :func:`flowkit.etl.stages.lift3d.valid_object_depth`."""
+    depth_outlier_min_mm: float = DEPTH_OUTLIER_MIN_MM
+    """Smallest half-width of that band, millimetres. Keep it equal to ``lift3d.depth_outlier_min_mm``."""
 
     def __post_init__(self) -> None:
+        check_depth_outlier_fields(self)
         if self.num_queries < 1:
             raise ConfigError(f"QueriesFpsConfig.num_queries must be >= 1, got {self.num_queries!r}")
         if self.erode_px < 0:
             raise ConfigError(f"QueriesFpsConfig.erode_px must be >= 0, got {self.erode_px!r}")
         if self.space not in ("3d", "image"):
             raise ConfigError(f"QueriesFpsConfig.space must be '3d' or 'image', got {self.space!r}")
+
+
+def _finite_or_none(x: float) -> float | None:
+    return float(x) if np.isfinite(x) else None
 
 
 class FrameZeroCore:
@@ -72,7 +94,7 @@ class QueriesFps(EpisodeStage):
 
     name = "queries"
     impl = "fps"
-    version = "1"
+    version = "2"  # 2: frame-0 depth outliers (lift3d.valid_object_depth) are never sampled
     config_cls = QueriesFpsConfig
     inputs = ("masks", "depth")
     outputs = ("queries_uv", "queries_rect_m")
@@ -94,11 +116,23 @@ class QueriesFps(EpisodeStage):
             eroded = cv2.erode(mask.astype(np.uint8), k, borderType=cv2.BORDER_CONSTANT, borderValue=0) > 0
         else:
             eroded = mask
-        cand = eroded & np.isfinite(depth) & (depth > 0)
+        # One rule for valid depth with lift3d's origin; the band comes from the whole (uneroded) mask.
+        good = valid_object_depth(depth, mask, outlier_mads=cfg.depth_outlier_mads,
+                                  outlier_min_mm=cfg.depth_outlier_min_mm)
+        cand = eroded & good.valid
         warnings: list[str] = []
+        if good.num_outliers:
+            share = good.num_outliers / max(int(mask.sum()), 1)
+            if share > OUTLIER_WARN_FRACTION:
+                warnings.append(
+                    f"episode {ctx.episode}: {good.num_outliers} frame-0 object pixels ({100 * share:.0f} %) have "
+                    f"depth more than {1e3 * good.band_m:.1f} mm from the object's median {1e3 * good.median_m:.1f} mm "
+                    "and were left out of the queries (stereo outliers? check the disparity stage; "
+                    "queries.depth_outlier_mads sets the band)"
+                )
         if not cand.any() and mask.any():
             # A thin object vanishes under erosion; sampling the uneroded mask beats failing.
-            cand = mask & np.isfinite(depth) & (depth > 0)
+            cand = good.valid
             if cand.any():
                 warnings.append(
                     f"episode {ctx.episode}: the frame-0 object mask eroded by queries.erode_px="
@@ -125,4 +159,6 @@ class QueriesFps(EpisodeStage):
             "queries_uv": uv[idx].astype(np.float32),
             "queries_rect_m": p_rect[idx].astype(np.float32),
         }
-        return arrays, StageOutput(meta={"num_queries": int(idx.size)}, warnings=warnings)
+        meta = {"num_queries": int(idx.size), "depth_outliers": good.num_outliers,
+                "depth_median_m": _finite_or_none(good.median_m), "depth_band_m": _finite_or_none(good.band_m)}
+        return arrays, StageOutput(meta=meta, warnings=warnings)

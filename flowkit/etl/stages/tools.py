@@ -133,8 +133,15 @@ class ToolsStereoConfig(StageConfig):
     tips towards the camera. 0: the tip pixel is the tip point (the behaviour before version 5)."""
     midpoint: str = "grasp_center"
     """p^jaw: ``grasp_center`` (halfway between base and tips midpoint) or ``tips`` (tips midpoint)."""
+    min_mask_coverage: float = 0.5
+    """Warn when a tool's mask lies within ``mask_radius_px`` of its tracked jaw keypoints in fewer than
+    this fraction of the frames (the meta's ``mask_coverage``; 0 never warns)."""
 
     def __post_init__(self) -> None:
+        if not 0.0 <= self.min_mask_coverage <= 1.0:
+            raise ConfigError(
+                f"ToolsStereoConfig.min_mask_coverage must be in [0, 1], got {self.min_mask_coverage!r}"
+            )
         if not self.d_closure_mm > 0:
             raise ConfigError(f"ToolsStereoConfig.d_closure_mm must be > 0 (mm), got {self.d_closure_mm!r}")
         if not self.hysteresis_mm >= 0:
@@ -226,6 +233,18 @@ class ToolsStereo(EpisodeStage):
                     "with valid depth in no frame); it contributes no contact. Check its jaw prompts and the "
                     "tracks2d/disparity stages"
                 )
+        coverage = None
+        if inputs.get("masks", {}).get("tool_mask") is not None:
+            covered = tool_mask_coverage(inputs["masks"]["tool_mask"], kp_uv, radius_px=cfg.mask_radius_px)
+            coverage = [float(covered[:, i].mean()) if T else 0.0 for i in range(n)]
+            for i in range(n):
+                if coverage[i] < cfg.min_mask_coverage:
+                    warnings.append(
+                        f"episode {ctx.episode}: tool {names[i]!r} has its mask near its tracked jaw keypoints in "
+                        f"{100 * coverage[i]:.0f} % of the frames (< tools.min_mask_coverage="
+                        f"{cfg.min_mask_coverage:g}); its depth and contact are weak there. Check its jaw prompts, "
+                        "the masks stage (did the tool mask take something else for the instrument?) and tracks2d"
+                    )
         arrays = {
             "jaw_points_obj_m": pts.astype(np.float32),
             "jaw_midpoint_obj_m": mid.astype(np.float32),
@@ -237,8 +256,42 @@ class ToolsStereo(EpisodeStage):
             "tools": list(names),
             "visible_fraction": [float(mid_ok[:, i].mean()) for i in range(n)],
             "closed_fraction": [float(closed[:, i].mean()) for i in range(n)],
+            "mask_coverage": coverage,
         }
         return arrays, StageOutput(meta=meta, warnings=warnings)
+
+
+def tool_mask_coverage(tool_mask: np.ndarray, kp_uv: np.ndarray, *, radius_px: int) -> np.ndarray:
+    """Per frame and tool: does the tool's mask lie near its tracked jaw keypoints?
+
+    ``tool_mask``: (T, H, W) uint8, bit ``i`` = tool ``i`` (the masks stage's ``tool_mask``);
+    ``kp_uv``: (T, n, 3, 2) pixels, tracked keypoints (tip 1, tip 2, base), NaN when lost. Tool ``i`` is
+    covered at ``t`` when its bit is set on a pixel of the ``(2 radius_px + 1)^2`` square around one of its
+    tracked keypoints. Returns (T, n) bool. Frames where the tool left the view count as uncovered.
+    """
+    kp_uv = np.asarray(kp_uv, dtype=np.float64)
+    T, n = kp_uv.shape[:2]
+    out = np.zeros((T, n), dtype=bool)
+    if n == 0:
+        return out
+    h, w = tool_mask.shape[1:]
+    r = int(radius_px)
+    for t in range(T):
+        frame = None
+        for i in range(n):
+            for u, v in kp_uv[t, i]:
+                if not (np.isfinite(u) and np.isfinite(v)):
+                    continue
+                cu, cv_ = int(np.rint(u)), int(np.rint(v))
+                v0, v1, u0, u1 = max(cv_ - r, 0), min(cv_ + r + 1, h), max(cu - r, 0), min(cu + r + 1, w)
+                if v0 >= v1 or u0 >= u1:
+                    continue
+                if frame is None:
+                    frame = np.asarray(tool_mask[t])
+                if np.any(frame[v0:v1, u0:u1] & np.uint8(1 << i)):
+                    out[t, i] = True
+                    break
+    return out
 
 
 def jaw_geometry(pts: np.ndarray, ok: np.ndarray, midpoint: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

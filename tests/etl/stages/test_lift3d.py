@@ -97,3 +97,18 @@ def test_empty_initial_cloud_is_a_stage_error():
     inputs["depth"]["depth_m"][:] = np.nan
     with pytest.raises(StageError, match="ep9.*object frame"):
         Lift3dStereo().process(ctx, inputs)
+
+
+def test_origin_leaves_out_frame0_depth_outliers_by_the_queries_rule():
+    ctx = make_ctx(1)
+    tracks = np.array([[[25.0, 25.0]]])
+    inputs = plane_inputs(1, tracks)
+    inputs["depth"]["depth_m"][0, 20:23, 36:40] = 0.35  # 12 of 200 object pixels: a patch of stereo outliers
+    arrays, _ = Lift3dStereo().process(ctx, inputs)
+    # the origin is the clean plane's centroid: mask pixels minus the patch, all at z = 0.1
+    vs, us = np.nonzero(inputs["masks"]["object_mask"][0] & (inputs["depth"]["depth_m"][0] < 0.2))
+    want = np.array([(us.mean() - 47.5) * Z / FX, (vs.mean() - 35.5) * Z / FX, Z])
+    np.testing.assert_allclose(arrays["origin_world_m"], want, atol=1e-9)
+    # with the band off the patch drags the origin ~15 mm back
+    off, _ = Lift3dStereo(Lift3dStereoConfig(depth_outlier_mads=0)).process(ctx, inputs)
+    assert off["origin_world_m"][2] > Z + 0.01

@@ -109,3 +109,57 @@ def test_pixels_to_object_is_backprojection_then_the_transform():
     want = np.stack([p_cam[:, 0] * T[i, 0] + p_cam[:, 1] * T[i, 1] + p_cam[:, 2] * T[i, 2] + T[i, 3]
                      for i in range(3)], axis=1)
     np.testing.assert_array_equal(got, want)
+
+
+def _plane_with_detached_clump(gap_z_m: float = 0.03):
+    """A 1 mm grid on a 48 x 40 mm plane (1920 points) and a 28-point clump ``gap_z_m`` behind it."""
+    g = np.stack(np.meshgrid(np.arange(48) * 1e-3, np.arange(40) * 1e-3, [0.0]), -1).reshape(-1, 3)
+    rng = np.random.default_rng(0)
+    clump = np.array([0.02, 0.02, gap_z_m]) + rng.uniform(-1.5e-3, 1.5e-3, (28, 3))
+    return g, clump
+
+
+def test_detached_outlier_clump_is_removed_by_dbscan():
+    plane, clump = _plane_with_detached_clump()
+    pts = np.concatenate([plane, clump])
+    # the statistical test alone keeps the clump: its points are each other's neighbours
+    off = PointcloudsMaskedDepth(PointcloudsMaskedDepthConfig(voxel_mm=0.0, cluster_eps_mm=0.0))._clean(pts)
+    assert (off[:, 2] > 0.02).sum() >= 20
+    got = PointcloudsMaskedDepth(PointcloudsMaskedDepthConfig(voxel_mm=0.0))._clean(pts)
+    assert (got[:, 2] > 0.005).sum() == 0
+    # every plane point the statistical test kept is still there
+    assert len(got) == int((off[:, 2] < 0.005).sum()) > 0.85 * len(plane)
+
+
+def test_dbscan_keeps_an_object_cut_in_two_by_a_tool():
+    plane, _ = _plane_with_detached_clump()
+    halves = plane[(plane[:, 0] < 0.015) | (plane[:, 0] > 0.024)]  # an 8 mm gap where a tool crosses
+    cfg = PointcloudsMaskedDepthConfig(voxel_mm=0.0)
+    got = PointcloudsMaskedDepth(cfg)._clean(halves)
+    stat_only = PointcloudsMaskedDepth(cfg.replace(cluster_eps_mm=0.0))._clean(halves)
+    assert len(got) == len(stat_only) and got[:, 0].min() < 0.002 and got[:, 0].max() > 0.045
+
+
+def test_detached_clump_in_the_depth_map_leaves_the_stage_cloud():
+    obj = np.zeros((1, H, W), np.uint8)
+    obj[0, 10:60, 10:80] = 1
+    depth = np.full((1, H, W), Z, np.float32)
+    depth[0, 28:40, 40:52] = Z - 0.03  # a 12 x 12 px patch of stereo outliers 30 mm in front of the surface
+    cfg = PointcloudsMaskedDepthConfig(num_points=256)
+    out, _ = _run(cfg, obj, np.zeros_like(obj), depth)
+    p = out[0]["points_obj_m"]
+    assert int(out[0]["count"]) == 256
+    assert np.abs(p[:, 2]).max() < 1e-6  # all on the plane z = 0 (origin at the plane's depth)
+    out_off, _ = _run(cfg.replace(cluster_eps_mm=0.0), obj, np.zeros_like(obj), depth)
+    assert (out_off[0]["points_obj_m"][:, 2] < -0.02).any()  # the statistical test alone keeps it
+
+
+def test_cluster_fields_are_validated():
+    import pytest
+
+    from flowkit.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="cluster_eps_mm"):
+        PointcloudsMaskedDepthConfig(cluster_eps_mm=-1.0)
+    with pytest.raises(ConfigError, match="cluster_min_points"):
+        PointcloudsMaskedDepthConfig(cluster_min_points=0)

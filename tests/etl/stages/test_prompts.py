@@ -131,3 +131,34 @@ def test_object_mask_on_the_background_is_refused(tmp_path):
     mask[:] = True
     with pytest.raises(InputError, match=r"covers 100 % of the 96x72 image; click on the object itself"):
         p.check_object_mask(mask)
+
+
+def test_box_crossing_the_border_is_clipped_with_a_warning(tmp_path):
+    from dataclasses import replace
+
+    from flowkit.etl.prompts import PromptWarning
+    from flowkit.etl.stages.masks import rectified_prompts
+
+    path = _write(tmp_path, {**GOOD, "object": {"points": [[40, 36]], "box": [-12, 20, 62, 90]}})
+    p = load_prompts(path, episode="ep3")
+    clipped, message = p.clipped_to(96, 72)
+    assert clipped.object.box == (0.0, 20.0, 62.0, 71.0)
+    assert message is not None and str(path) in message and "episode ep3" in message
+    assert "object.box [-12, 20, 62, 90]" in message and "clipped to [0, 20, 62, 71]" in message
+    with pytest.warns(PromptWarning, match=r"object.box \[-12, 20, 62, 90\] crosses.*clipped to \[0, 20, 62, 71\]"):
+        p.check_inside(96, 72)  # warns, does not raise
+    # the stages get the clipped box, in rectified pixels (the identity on this rig)
+    ctx = replace(make_ctx(1, episode="ep3"), prompts=p)
+    with pytest.warns(PromptWarning):
+        r = rectified_prompts(ctx, "masks")
+    np.testing.assert_allclose(r.object.box, (0.0, 20.0, 62.0, 71.0), atol=1e-6)
+    # a box inside is left alone, silently
+    assert load_prompts(_write(tmp_path, GOOD), episode="ep0").clipped_to(96, 72)[1] is None
+
+
+def test_box_wholly_outside_the_image_is_refused(tmp_path):
+    p = load_prompts(_write(tmp_path, {**GOOD, "object": {"points": [[40, 36]], "box": [100, 10, 140, 30]}}),
+                     episode="ep4")
+    with pytest.raises(InputError, match=r"prompts\.json \(episode ep4\): object.box \[100, 10, 140, 30\] lies outside "
+                                         r"the 96x72 raw left image"):
+        p.check_inside(96, 72)

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from flowkit.errors import ConfigError, StageError
+from flowkit.etl.stages.lift3d import valid_object_depth
 from flowkit.etl.stages.queries import QueriesFps, QueriesFpsConfig
 
 from .synth import H, W, make_ctx
@@ -69,3 +70,63 @@ def test_config_validation():
         QueriesFpsConfig(num_queries=0)
     with pytest.raises(ConfigError, match="space"):
         QueriesFpsConfig(space="uv")
+
+
+def _outlier_patch_scene():
+    """A 40 x 30 px object at 109 mm with a 10 x 10 px patch of stereo outliers at 286-394 mm (a patch is
+    self-consistent, so a local window test keeps it)."""
+    mask = np.zeros((H, W), bool)
+    mask[15:45, 20:60] = True
+    _, uu = np.mgrid[0:H, 0:W]
+    depth = (0.109 + 0.0002 * (uu - 40)).astype(np.float32)  # gently slanted surface, 105-113 mm
+    patch = np.zeros((H, W), bool)
+    patch[18:28, 45:55] = True
+    rng = np.random.default_rng(0)
+    depth[patch] = rng.uniform(0.286, 0.394, int(patch.sum()))
+    return mask, depth, patch
+
+
+def test_no_query_lands_on_a_patch_of_depth_outliers():
+    mask, depth, patch = _outlier_patch_scene()
+    # before: FPS in 3D goes straight for the far-away patch
+    off = QueriesFps(QueriesFpsConfig(num_queries=64, depth_outlier_mads=0)).process(make_ctx(1), _inputs(mask, depth))[0]
+    uv_off = off["queries_uv"].astype(int)
+    assert patch[uv_off[:, 1], uv_off[:, 0]].sum() >= 5
+    arrays, out = QueriesFps(QueriesFpsConfig(num_queries=64)).process(make_ctx(1, episode="epO"), _inputs(mask, depth))
+    uv = arrays["queries_uv"].astype(int)
+    assert uv.shape == (64, 2)
+    assert not patch[uv[:, 1], uv[:, 0]].any()
+    assert arrays["queries_rect_m"][:, 2].max() < 0.115
+    assert out.meta["depth_outliers"] == 100
+    assert any("epO" in w and "100 frame-0 object pixels" in w and "depth_outlier_mads" in w for w in out.warnings)
+
+
+def test_queries_and_lift3d_share_one_rule_of_valid_depth():
+    """The object frame's origin leaves out the same outlier pixels the queries do (one function)."""
+    from flowkit.etl.stages.lift3d import initial_object_origin, valid_object_depth
+    from flowkit.geometry.frames import backproject
+
+    mask, depth, patch = _outlier_patch_scene()
+    rule = valid_object_depth(depth, mask)
+    np.testing.assert_array_equal(rule.valid, mask & ~patch)
+    ctx = make_ctx(1)
+    origin = initial_object_origin(ctx, mask, None, depth)
+    vs, us = np.nonzero(mask & ~patch)
+    want = backproject(np.stack([us, vs], 1).astype(np.float64), depth[vs, us].astype(np.float64), ctx.rect.K_rect).mean(0)
+    np.testing.assert_allclose(origin, want, atol=1e-9)  # T_world_rect is the identity here
+    assert 0.105 < origin[2] < 0.113
+
+
+def test_outlier_band_keeps_a_steep_but_clean_surface():
+    mask = np.zeros((H, W), bool)
+    mask[5:65, 5:90] = True
+    _, uu = np.mgrid[0:H, 0:W]
+    depth = (0.04 + 0.04 * (uu - 5) / 85).astype(np.float32)  # 40-80 mm across the object
+    assert valid_object_depth(depth, mask).num_outliers == 0
+
+
+def test_outlier_fields_are_validated():
+    with pytest.raises(ConfigError, match="depth_outlier_mads"):
+        QueriesFpsConfig(depth_outlier_mads=-1)
+    with pytest.raises(ConfigError, match="depth_outlier_min_mm"):
+        QueriesFpsConfig(depth_outlier_min_mm=0)

@@ -172,3 +172,32 @@ def test_tip_extent_moves_the_tips_back_along_the_bar():
     np.testing.assert_allclose(np.linalg.norm(p[:2].mean(axis=0) - p[2]), L_pix - e, rtol=1e-5)
     with pytest.raises(ConfigError, match="tip_extent_mm"):
         ToolsStereoConfig(tip_extent_mm=-1.0)
+
+
+def test_mask_coverage_in_meta_and_a_warning_when_low():
+    from flowkit.etl.stages.tools import tool_mask_coverage
+
+    prompts = Prompts(
+        object=ObjectPrompt(points=((10.0, 10.0),)),
+        tools=(ToolPrompt(name="psm1", jaw_tips=((40, 30), (48, 30)), jaw_base=(44, 20)),
+               ToolPrompt(name="psm2", jaw_tips=((70, 30), (72, 30)), jaw_base=(71, 20))),
+    )
+    T = 4
+    kp = np.zeros((T, 2, 3, 2))
+    kp[:, 0] = [[40, 30], [48, 30], [44, 20]]
+    kp[:, 1] = [[70, 30], [72, 30], [71, 20]]
+    kp[3, 1] = np.nan  # psm2 lost in the last frame
+    vis = np.isfinite(kp).all(axis=-1)
+    tool_mask = np.zeros((T, H, W), np.uint8)
+    tool_mask[:, 18:32, 40:49] |= 1  # psm1's mask on its jaw in every frame
+    tool_mask[0, 18:32, 69:74] |= 2  # psm2's mask only at frame 0 ...
+    tool_mask[1:3, 50:60, 10:20] |= 2  # ... then on something far from its jaw (a vessel loop)
+    np.testing.assert_array_equal(tool_mask_coverage(tool_mask, kp, radius_px=6),
+                                  [[1, 1], [1, 0], [1, 0], [1, 0]])
+    inputs = {**_inputs(kp, vis), "masks": {"tool_mask": tool_mask}}
+    _, out = ToolsStereo(ToolsStereoConfig()).process(make_ctx(T, prompts=prompts, episode="epC"), inputs)
+    assert out.meta["mask_coverage"] == [1.0, 0.25]
+    low = [w for w in out.warnings if "mask near its tracked jaw keypoints" in w]
+    assert len(low) == 1 and "epC" in low[0] and "'psm2'" in low[0] and "25 %" in low[0]
+    with pytest.raises(ConfigError, match="min_mask_coverage"):
+        ToolsStereoConfig(min_mask_coverage=1.5)
