@@ -2,8 +2,10 @@
 
 The runner owns I/O: it reads the dataset, writes ``runs/NAME/{config.yaml, metrics.csv, checkpoints/}``
 and shows progress. Every random choice of a step (batch order, augmentation, noise, tau) is drawn from
-generators seeded by (seed, step, rank), so a run resumed from a checkpoint continues exactly the run that
-was killed: same step count, same learning rate, same data order, bit-identical weights on the CPU.
+generators seeded by (seed, step) and, per sample, its position in the step's global batch, so a run resumed
+from a checkpoint continues exactly the run that was killed (same step count, same learning rate, same data
+order, bit-identical weights on the CPU), and a run on W processes with ``batch_size`` b draws what one process
+with ``batch_size`` W * b draws (see :mod:`flowkit.train.distributed`).
 """
 
 from __future__ import annotations
@@ -37,7 +39,7 @@ from flowkit.train.checkpoint import (
 )
 from flowkit.train.config import TrainConfig
 from flowkit.train.data import Batch, FrameTable, Split, load_frame_table, split_episodes
-from flowkit.train.distributed import DistInfo, barrier, cleanup, init_distributed
+from flowkit.train.distributed import DistInfo, all_reduce_sum, barrier, cleanup, init_distributed
 from flowkit.train.loss import flow_matching_path, loss_weights, weighted_mse
 from flowkit.train.metrics import BASELINE_NAMES, METRIC_NAMES, SPLIT_METRIC_NAMES, validation_metrics
 
@@ -70,9 +72,16 @@ class TrainResult:
     """``checkpoints/best/best.json`` (step, metric, value) when the run keeps a best checkpoint."""
 
 
-def step_seed(seed: int, step: int, rank: int = 0, stream: int = 0) -> int:
-    """A 63-bit seed for (run seed, step, rank, stream): the only source of per-step randomness."""
-    return int(np.random.SeedSequence([seed, step, rank, stream]).generate_state(2, dtype=np.uint64)[0] >> 1)
+def step_seed(seed: int, step: int, index: int = 0, stream: int = 0) -> int:
+    """A 63-bit seed for (run seed, step, index, stream): the only source of per-step randomness."""
+    return int(np.random.SeedSequence([seed, step, index, stream]).generate_state(2, dtype=np.uint64)[0] >> 1)
+
+
+def sample_generators(seed: int, step: int, n: int, dist: DistInfo) -> list[torch.Generator]:
+    """One CPU generator for each of this rank's ``n`` samples of ``step``, seeded by the sample's position
+    ``rank + world_size * j`` in the step's global batch (the order :class:`BatchOrder` / ``DistributedSampler``
+    deal the samples in), so the draws do not depend on how many processes share the batch."""
+    return [torch.Generator().manual_seed(step_seed(seed, step, dist.rank + dist.world_size * j)) for j in range(n)]
 
 
 def lr_factor(step: int, *, total: int, warmup: int, min_ratio: float) -> float:
@@ -87,7 +96,9 @@ def lr_factor(step: int, *, total: int, warmup: int, min_ratio: float) -> float:
 class BatchOrder:
     """Step-addressable data order: epoch ``e`` is ``DistributedSampler(seed).set_epoch(e)``'s permutation,
     consumed ``batch_size`` at a time and carried over epoch boundaries (so any step's batch is known
-    without replaying the run)."""
+    without replaying the run). The sampler gives rank r every W-th entry of one permutation, so with W
+    ranks the step's global batch is one process's batch of W * ``batch_size`` when the number of training
+    frames is a multiple of W (otherwise ``drop_last`` leaves out the remainder of each epoch)."""
 
     def __init__(self, n: int, batch_size: int, seed: int, dist: DistInfo):
         self.sampler = DistributedSampler(
@@ -151,12 +162,39 @@ def augment_batch(batch: Batch, cfg: TrainConfig, generator: torch.Generator) ->
     return batch
 
 
+def _sample(batch: Batch, i: int) -> Batch:
+    return Batch(**{k: None if v is None else v[i : i + 1] for k, v in batch.__dict__.items()})
+
+
+def augment_samples(batch: Batch, cfg: TrainConfig, generators: list[torch.Generator]) -> Batch:
+    """:func:`augment_batch` of each sample alone, sample i drawing from ``generators[i]``: a sample's
+    augmentation depends on its generator only, not on the rest of its batch (see :func:`sample_generators`)."""
+    if cfg.augment.rotation == "none" and not cfg.augment.mask_patches:
+        return batch
+    parts = [augment_batch(_sample(batch, i), cfg, g) for i, g in enumerate(generators)]
+    return Batch(**{k: None if getattr(parts[0], k) is None else torch.cat([getattr(q, k) for q in parts])
+                    for k in batch.__dict__})
+
+
 def training_loss(model: torch.nn.Module, core: ContactFlowGenerator, batch: Batch, cfg: TrainConfig,
-                  generator: torch.Generator) -> torch.Tensor:
-    """One Monte-Carlo estimate of Eq. 8 on ``batch`` (noise and tau drawn from ``generator`` on the CPU)."""
+                  generator: torch.Generator | list[torch.Generator], *, dist: DistInfo | None = None) -> torch.Tensor:
+    """One Monte-Carlo estimate of Eq. 8 on ``batch`` (noise and tau drawn on the CPU).
+
+    ``generator``: one generator for the batch, or one per sample (sample i's noise then tau come from
+    ``generator[i]``). With ``dist`` enabled (DDP) the weighted sum is divided by the weight of the whole
+    global batch over the world size: DDP averages the ranks' gradients, so their mean is then the gradient
+    of Eq. 8 on the global batch, where each rank's own ``weighted_mse`` would weigh ranks, not samples, equally.
+    """
     b = batch.target.shape[0]
-    noise = torch.randn(batch.target.shape, generator=generator).to(batch.target.device)
-    tau = torch.rand(b, generator=generator).to(batch.target.device)
+    if isinstance(generator, torch.Generator):
+        noise = torch.randn(batch.target.shape, generator=generator)
+        tau = torch.rand(b, generator=generator)
+    else:
+        if len(generator) != b:
+            raise ValueError(f"training_loss: {len(generator)} generators for a batch of {b}; pass one per sample")
+        draws = [(torch.randn((1, *batch.target.shape[1:]), generator=g), torch.rand(1, generator=g)) for g in generator]
+        noise, tau = torch.cat([d[0] for d in draws]), torch.cat([d[1] for d in draws])
+    noise, tau = noise.to(batch.target.device), tau.to(batch.target.device)
     y = core.standardize(batch.target)
     y_tau, u = flow_matching_path(y, noise, tau)  # Eq. 7
     v = model(batch.cloud_prev, batch.cloud_now, batch.queries, y_tau, tau, **batch.model_inputs())
@@ -166,7 +204,10 @@ def training_loss(model: torch.nn.Module, core: ContactFlowGenerator, batch: Bat
         magnitude_scale_m=lc.magnitude_scale_m, magnitude_cap=lc.magnitude_cap, contact_weight=lc.contact_weight,
         sample_valid=batch.sample_valid, contact_valid=batch.contact_weight_mask,
     )
-    return weighted_mse(v, u, w)  # Eq. 8
+    if dist is None or not dist.enabled:
+        return weighted_mse(v, u, w)  # Eq. 8
+    total = all_reduce_sum(dist, w.sum())
+    return (w * (v - u).square()).sum() * dist.world_size / total.clamp_min(1e-8)  # Eq. 8 over the global batch
 
 
 def _val_rows(split: Split, max_samples: int) -> np.ndarray:
@@ -287,6 +328,7 @@ def _prepare_run_dir(cfg: TrainConfig, dist: DistInfo) -> Path | None:
                 f"{run_dir}: run folder exists; set resume: true to continue it, overwrite: true to replace it, "
                 "or choose another name"
             )
+        barrier(dist)  # every rank has looked before rank 0 deletes
         if dist.is_main:
             shutil.rmtree(run_dir)
     barrier(dist)
@@ -414,13 +456,15 @@ def _train(cfg: TrainConfig, dist: DistInfo) -> TrainResult:
         core.train()
         end = cfg.steps if cfg.stop_after_steps == 0 else min(cfg.steps, start + cfg.stop_after_steps)
         for step in range(start, end):
-            g = torch.Generator().manual_seed(step_seed(cfg.seed, step, dist.rank))
             batch = table.batch(split.train_rows[order.indices(step)], min_cloud_points=cfg.data.min_cloud_points)
-            batch = augment_batch(batch, cfg, g).to(device)
-            loss = training_loss(model, core, batch, cfg, g)
-            if not torch.isfinite(loss):
+            gens = sample_generators(cfg.seed, step, len(batch.target), dist)
+            batch = augment_samples(batch, cfg, gens).to(device)
+            loss = training_loss(model, core, batch, cfg, gens, dist=dist)
+            # the global batch's loss: every rank sees the same value, so all of them raise together
+            lv = float(all_reduce_sum(dist, loss.detach())) / dist.world_size
+            if not math.isfinite(lv):
                 raise FloatingPointError(
-                    f"training loss is {float(loss)} at step {step}; lower optim.lr or check the dataset targets"
+                    f"training loss is {lv} at step {step}; lower optim.lr or check the dataset targets"
                 )
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
@@ -430,10 +474,9 @@ def _train(cfg: TrainConfig, dist: DistInfo) -> TrainResult:
             scheduler.step()
             ema_update(ema, core, min(o.ema_decay, (1 + step) / (10 + step)))
             done = step + 1
-            lv = float(loss.detach())
             losses.append((done, lv))
             window.append(lv)
-            n_window += len(batch.target)
+            n_window += len(batch.target) * dist.world_size
             if progress is not None:
                 progress.update(task, completed=done, loss=f"{lv:.4f}")
             if dist.is_main:
@@ -455,7 +498,7 @@ def _train(cfg: TrainConfig, dist: DistInfo) -> TrainResult:
             progress.stop()
         if rr_log is not None:
             rr_log.close()
-    if last_ckpt is None:  # resumed a finished run: nothing new to write
+    if last_ckpt is None or not dist.is_main:  # resumed a finished run, or rank 0 wrote it (barrier above)
         last_ckpt = latest_checkpoint(run_dir)
     assert last_ckpt is not None
     return TrainResult(
