@@ -32,6 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
+
 from flowkit.etl.stages.contact import ContactFilteredConfig
 from flowkit.sim.grading import (
     ContactGrade,
@@ -52,10 +53,12 @@ STEPS = ("extracted", "+gt closure", "+gt p^jaw", "+true visibility", "+true que
 
 def analyze_episode(rec: Path, cache: Path, params: dict) -> dict:
     """All counts of one episode (see the module docstring)."""
+    from flowkit.etl.cache import load_array
+
     c = cache / "episodes" / rec.name
 
     def ld(stage: str, name: str) -> np.ndarray:
-        return np.load(c / stage / f"{name}.npy")
+        return np.asarray(load_array(c / stage / name))
 
     q = ld("splines", "queries_smooth_m").astype(np.float64)
     cov = ld("splines", "coverage").astype(bool)

@@ -50,6 +50,7 @@ from pathlib import Path
 
 import numpy as np
 
+
 NEEDLE_TASKS = ("needle_pickup", "needle_handover")  # rigid objects: the bar rule and the arc distance
 
 
@@ -70,11 +71,12 @@ def evaluate_episode(rec_dir: Path, cache_dir: Path, task: str = "", contact_cfg
         grasp_point_errors_m,
         true_input_contact,
     )
+    from flowkit.etl.cache import load_array
     from flowkit.sim.truth_dataset import recording_tool_arms
 
     ep = rec_dir.name
     c = cache_dir / "episodes" / ep
-    ld = lambda s, a: np.load(c / s / f"{a}.npy")
+    ld = lambda s, a: np.asarray(load_array(c / s / a))
     q = ld("splines", "queries_smooth_m").astype(np.float64)  # (T, K, 3) object frame
     cov = ld("splines", "coverage").astype(bool)
     origin = ld("lift3d", "origin_world_m")

@@ -197,10 +197,12 @@ def depth_error(task: str, robot: str, seed: int, out: Path, max_frames: int | N
     subprocess.run(cmd, check=True)
     wall = time.perf_counter() - t0
     cache = Path(f"{ext}.flowkit-cache")
-    depth_files = sorted(cache.glob(f"**/{ep.name}/depth/depth_m.npy")) or sorted(cache.glob("**/depth_m.npy"))
+    from flowkit.etl.cache import load_array
+
+    depth_files = sorted(cache.glob(f"**/{ep.name}/depth/depth_m.*")) or sorted(cache.glob("**/depth_m.*"))
     if not depth_files:
-        raise FileNotFoundError(f"no depth_m.npy under {cache}")
-    sgbm = np.load(depth_files[0]).astype(np.float64)  # (T, H, W) metres, left rectified
+        raise FileNotFoundError(f"no depth_m.fkz / depth_m.npy under {cache}")
+    sgbm = np.asarray(load_array(depth_files[0])).astype(np.float64)  # (T, H, W) metres, left rectified
     gt = np.load(ep / "gt" / "masks.npz")
     rendered = gt["depth_left_m"].astype(np.float64)  # (T, H, W) metres, left raw (= rectified here)
     masks_obj, masks_tools = gt["masks_object"].astype(bool), gt["masks_tools"] > 0

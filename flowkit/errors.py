@@ -48,3 +48,7 @@ class PluginUnavailableError(FlowkitError):
 
 class LockError(FlowkitError):
     """Another flowkit process holds the lock on this output."""
+
+
+class CacheError(FlowkitError):
+    """A stage-cache file that cannot be read (not a flowkit file, truncated)."""

@@ -7,7 +7,10 @@ Layout (documented in docs/cache.md and schemas/cache_manifest.schema.json)::
       run.json                       # the resolved pipeline of the last run
       episodes/<episode>/<stage>/    # one entry per stage and episode
           manifest.json              # written last: key, config, inputs' keys, array files and sha256
-          <array>.npy                # one file per output array
+          <array>.npy                # one file per output array, or
+          <array>.fkz                # image-sized per-frame arrays: zstd-compressed chunks of frames
+
+Read an array with :func:`load_array` (either file kind; ``.fkz`` loads as a lazy :class:`ChunkedArray`).
 
 An entry is valid only when its manifest exists, names the expected key and every array file has the
 recorded size and sha256. Entries are written into a hidden temporary folder beside the final one and
@@ -30,10 +33,20 @@ from typing import Any
 
 import numpy as np
 
-from flowkit.errors import LockError
+from flowkit.errors import CacheError, LockError
 
 MANIFEST = "manifest.json"
 MANIFEST_FORMAT = "flowkit.stage_manifest"
+
+COMPRESS_MIN_FRAME_ELEMENTS = 4096
+"""Per-frame arrays with at least this many elements per frame (images: disparity, depth, masks, rectified
+frames) are stored zstd-compressed in chunks of frames (``.fkz``); smaller ones stay ``.npy``. At 640x480
+this brings the default pipeline's cache from 3.4 MB to ~0.03 MB per frame (docs/benchmarks.md)."""
+CHUNK_FRAMES = 8
+"""Frames per compressed chunk: the unit a reader decompresses."""
+ZSTD_LEVEL = 3
+"""zstd level of the chunks (3: zstd's default; level 1 was barely faster here, 9 three times slower)."""
+_FKZ_MAGIC, _FKZ_INDEX = b"FKZ\x01", b"FKZI"
 
 
 def stable_json(value: Any) -> str:
@@ -103,8 +116,10 @@ class CacheEntry:
         return self.manifest["key"]
 
     def load(self, name: str, *, mmap: bool = True) -> np.ndarray:
-        """One output array, memory-mapped read-only by default."""
-        return np.load(self.path / f"{name}.npy", mmap_mode="r" if mmap else None, allow_pickle=False)
+        """One output array: memory-mapped read-only (``.npy``) or a lazy :class:`ChunkedArray` (``.fkz``)
+        by default; an in-memory array with ``mmap=False``."""
+        info = self.manifest.get("arrays", {}).get(name, {})
+        return load_array(self.path / info.get("file", f"{name}.npy"), lazy=mmap)
 
     def load_all(self, *, mmap: bool = True) -> dict[str, np.ndarray]:
         """Every output array of the entry."""
@@ -170,6 +185,181 @@ class FrameFile:
         self._f.close()
 
 
+class ChunkedFrameFile:
+    """A ``.fkz`` file of ``(num_frames, *frame_shape)``: frames written in order, zstd-compressed in chunks.
+
+    The same interface as :class:`FrameFile`. Layout: ``FKZ\\x01``, a little-endian u32 header length and the
+    JSON header (dtype, shape, chunk_frames, codec, level), then one zstd frame per chunk of
+    :data:`CHUNK_FRAMES` frames (C order), then the index: ``n_chunks + 1`` u64 byte offsets, u64 ``n_chunks``
+    and ``FKZI``. The bytes depend only on the frames (same zstd level and version), so a resumed run writes
+    the same file.
+    """
+
+    def __init__(self, path: Path, num_frames: int, frame_shape: tuple[int, ...], dtype: np.dtype):
+        import zstandard
+
+        self.path = path
+        self.shape = (int(num_frames), *frame_shape)
+        self.dtype = np.dtype(dtype)
+        self.frame_shape = frame_shape
+        self._next = 0
+        self._hash = hashlib.sha256()
+        self._z = zstandard.ZstdCompressor(level=ZSTD_LEVEL)
+        self._chunk = np.empty((min(CHUNK_FRAMES, max(1, self.shape[0])), *frame_shape), self.dtype)
+        self._in_chunk = 0
+        self._offsets: list[int] = []
+        self._pos = 0
+        self._f = open(path, "wb")  # noqa: SIM115 - written frame by frame until close(), like FrameFile
+        header = json.dumps({"dtype": np.lib.format.dtype_to_descr(self.dtype), "shape": list(self.shape),
+                             "chunk_frames": CHUNK_FRAMES, "codec": "zstd", "level": ZSTD_LEVEL},
+                            sort_keys=True).encode()
+        self._write(_FKZ_MAGIC + len(header).to_bytes(4, "little") + header)
+
+    def _write(self, data: bytes | memoryview) -> None:
+        self._f.write(data)
+        self._hash.update(data)
+        self._pos += len(data)
+
+    def _flush_chunk(self) -> None:
+        if self._in_chunk:
+            self._offsets.append(self._pos)
+            self._write(self._z.compress(memoryview(np.ascontiguousarray(self._chunk[: self._in_chunk])).cast("B")))
+            self._in_chunk = 0
+
+    def __setitem__(self, t: int, frame: Any) -> None:
+        if t != self._next:
+            raise IndexError(f"{self.path.name}: frame {t} written after frame {self._next - 1}; frames go in order")
+        if t >= self.shape[0]:
+            raise IndexError(f"{self.path.name}: frame {t} is beyond the {self.shape[0]} frames declared")
+        self._chunk[self._in_chunk] = frame  # numpy's assignment rules, as for a memory-mapped array
+        self._in_chunk += 1
+        self._next += 1
+        if self._in_chunk == len(self._chunk):
+            self._flush_chunk()
+
+    def close(self) -> str:
+        """Write the last chunk and the index, close; returns the file's sha256 hex digest."""
+        if self._next != self.shape[0]:
+            raise ValueError(f"{self.path.name}: {self._next} of {self.shape[0]} frames written")
+        self._flush_chunk()
+        offsets = [*self._offsets, self._pos]
+        self._write(np.asarray(offsets, "<u8").tobytes() + len(self._offsets).to_bytes(8, "little") + _FKZ_INDEX)
+        self._f.close()
+        return self._hash.hexdigest()
+
+    def discard(self) -> None:
+        self._f.close()
+
+
+class ChunkedArray:
+    """A read-only, lazily decompressed ``(T, ...)`` array stored as ``.fkz`` (:class:`ChunkedFrameFile`).
+
+    Indexing on the first axis decompresses only the chunks it touches (the last one is kept), so stages
+    that read frame by frame pay one decompression per chunk; ``np.asarray(a)`` decompresses everything.
+    Supports ``a[t]``, ``a[t, ...]``, slices, integer arrays and boolean masks on the first axis, ``len``,
+    ``shape``, ``dtype``, ``ndim``. Frames are read-only views, like a read-only memory map.
+    """
+
+    def __init__(self, path: Path):
+        self.path = Path(path)
+        with open(self.path, "rb") as f:
+            head = f.read(8)
+            if len(head) < 8 or head[:4] != _FKZ_MAGIC:
+                raise CacheError(f"{self.path}: not a flowkit chunked array (bad magic); delete the cache entry")
+            try:
+                header = json.loads(f.read(int.from_bytes(head[4:8], "little")))
+            except (ValueError, UnicodeDecodeError):
+                raise CacheError(f"{self.path}: unreadable chunked-array header; delete the cache entry") from None
+            f.seek(-12, os.SEEK_END)
+            tail = f.read(12)
+            if tail[8:] != _FKZ_INDEX:
+                raise CacheError(f"{self.path}: truncated chunked array (no index); delete the cache entry")
+            n = int.from_bytes(tail[:8], "little")
+            f.seek(-12 - 8 * (n + 1), os.SEEK_END)
+            self._offsets = np.frombuffer(f.read(8 * (n + 1)), "<u8").astype(np.int64)
+        self.dtype = np.dtype(np.lib.format.descr_to_dtype(header["dtype"]))
+        self.shape = tuple(int(v) for v in header["shape"])
+        self._chunk_frames = int(header["chunk_frames"])
+        self._cached: tuple[int, np.ndarray] | None = None
+
+    ndim = property(lambda self: len(self.shape))
+    size = property(lambda self: int(np.prod(self.shape)))
+    nbytes = property(lambda self: self.size * self.dtype.itemsize)
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def __repr__(self) -> str:
+        return f"ChunkedArray({self.path.name}, shape={self.shape}, dtype={self.dtype})"
+
+    def _chunk(self, c: int) -> np.ndarray:
+        if self._cached is not None and self._cached[0] == c:
+            return self._cached[1]
+        import zstandard
+
+        with open(self.path, "rb") as f:
+            f.seek(int(self._offsets[c]))
+            raw = f.read(int(self._offsets[c + 1] - self._offsets[c]))
+        frames = min(self._chunk_frames, self.shape[0] - c * self._chunk_frames)
+        data = zstandard.ZstdDecompressor().decompress(raw, max_output_size=frames * self.nbytes // max(self.shape[0], 1))
+        arr = np.frombuffer(data, self.dtype).reshape(frames, *self.shape[1:])
+        self._cached = (c, arr)
+        return arr
+
+    def _frame(self, t: int) -> np.ndarray:
+        return self._chunk(t // self._chunk_frames)[t % self._chunk_frames]
+
+    def _frames(self, ts: np.ndarray) -> np.ndarray:
+        out = np.empty((len(ts), *self.shape[1:]), self.dtype)
+        for i, t in enumerate(ts):
+            out[i] = self._frame(int(t))
+        out.flags.writeable = False
+        return out
+
+    def __getitem__(self, key: Any) -> Any:
+        key = key if isinstance(key, tuple) else (key,)
+        if not key or key[0] is Ellipsis:
+            return np.asarray(self)[key]
+        first, rest = key[0], key[1:]
+        n = self.shape[0]
+        if isinstance(first, (int, np.integer)):
+            t = int(first) + (n if int(first) < 0 else 0)
+            if not 0 <= t < n:
+                raise IndexError(f"index {int(first)} is out of bounds for axis 0 with size {n}")
+            frame = self._frame(t)
+            return frame[rest] if rest else frame
+        if isinstance(first, slice):
+            return self._frames(np.arange(n)[first])[(slice(None), *rest)]
+        idx = np.asarray(first)
+        if idx.dtype == bool:
+            return self._frames(np.flatnonzero(idx))[(slice(None), *rest)]
+        idx = np.where(idx < 0, idx + n, idx)
+        if idx.size and (idx.min() < 0 or idx.max() >= n):
+            raise IndexError(f"index out of bounds for axis 0 with size {n}")
+        uniq, inv = np.unique(idx, return_inverse=True)
+        return self._frames(uniq)[(inv.reshape(idx.shape), *rest)]
+
+    def __array__(self, dtype: Any = None, copy: Any = None) -> np.ndarray:
+        out = self._frames(np.arange(self.shape[0])) if self.shape[0] else np.empty(self.shape, self.dtype)
+        return out if dtype is None else out.astype(dtype)
+
+
+def load_array(path: Path | str, *, lazy: bool = True) -> np.ndarray | ChunkedArray:
+    """A cached array by file (``x.npy`` or ``x.fkz``) or by stem (``.../disparity/disparity_px``).
+
+    ``.npy`` is memory-mapped read-only when ``lazy``; ``.fkz`` is a :class:`ChunkedArray` when ``lazy``,
+    else both are loaded into memory.
+    """
+    path = Path(path)
+    if path.suffix not in (".npy", ".fkz"):
+        fkz, npy = path.with_name(path.name + ".fkz"), path.with_name(path.name + ".npy")
+        path = fkz if fkz.exists() else npy
+    if path.suffix == ".fkz":
+        arr = ChunkedArray(path)
+        return arr if lazy else np.asarray(arr)
+    return np.load(path, mmap_mode="r" if lazy else None, allow_pickle=False)
+
+
 class EntryWriter:
     """Writes one stage entry into a temporary folder and commits it atomically.
 
@@ -182,16 +372,22 @@ class EntryWriter:
         self.final = final
         self.tmp = final.parent / f".{final.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}"
         self.tmp.mkdir(parents=True, exist_ok=False)
-        self._arrays: dict[str, np.ndarray | FrameFile] = {}
+        self._arrays: dict[str, np.ndarray | FrameFile | ChunkedFrameFile] = {}
 
-    def open_frames(self, name: str, num_frames: int, frame_shape: tuple[int, ...], dtype: np.dtype) -> FrameFile:
-        """A ``(num_frames, *frame_shape)`` array stored as ``name.npy``, written frame by frame in order.
+    def open_frames(self, name: str, num_frames: int, frame_shape: tuple[int, ...],
+                    dtype: np.dtype) -> FrameFile | ChunkedFrameFile:
+        """A ``(num_frames, *frame_shape)`` array written frame by frame in order: ``name.fkz`` (compressed
+        chunks) for image-sized frames (:data:`COMPRESS_MIN_FRAME_ELEMENTS`), ``name.npy`` otherwise.
 
         ``writer.open_frames(...)[t] = frame`` for ``t = 0, 1, ...``; see :class:`FrameFile`.
         """
         if name in self._arrays:
             raise ValueError(f"array {name!r} written twice")
-        arr = FrameFile(self.tmp / f"{name}.npy", num_frames, tuple(frame_shape), np.dtype(dtype))
+        frame_shape = tuple(int(v) for v in frame_shape)
+        if int(np.prod(frame_shape)) >= COMPRESS_MIN_FRAME_ELEMENTS:
+            arr = ChunkedFrameFile(self.tmp / f"{name}.fkz", num_frames, frame_shape, np.dtype(dtype))
+        else:
+            arr = FrameFile(self.tmp / f"{name}.npy", num_frames, frame_shape, np.dtype(dtype))
         self._arrays[name] = arr
         return arr
 
@@ -210,8 +406,9 @@ class EntryWriter:
         """Flush arrays, write the manifest last, and rename the folder into place."""
         files = {}
         for name, arr in self._arrays.items():
-            path = self.tmp / f"{name}.npy"
-            digest = arr.close() if isinstance(arr, FrameFile) else None
+            streamed = isinstance(arr, (FrameFile, ChunkedFrameFile))
+            path = arr.path if streamed else self.tmp / f"{name}.npy"
+            digest = arr.close() if streamed else None
             _fsync_file(path)
             files[name] = {
                 "file": path.name,
@@ -239,7 +436,7 @@ class EntryWriter:
     def abort(self) -> None:
         """Remove the temporary folder."""
         for arr in self._arrays.values():
-            if isinstance(arr, FrameFile):
+            if isinstance(arr, (FrameFile, ChunkedFrameFile)):
                 arr.discard()
         self._arrays.clear()
         shutil.rmtree(self.tmp, ignore_errors=True)
@@ -284,6 +481,11 @@ class StageCache:
             if verify == "full" and file_sha256(p) != info["sha256"]:
                 return None, f"cache entry {d}: {info['file']} is corrupt (sha256 mismatch); recomputing"
         return CacheEntry(d, manifest), None
+
+    def episode_bytes(self, episode: str) -> int:
+        """Bytes the cache holds for ``episode`` (every stage entry's files)."""
+        d = self.root / "episodes" / episode
+        return sum(p.stat().st_size for p in d.rglob("*") if p.is_file()) if d.exists() else 0
 
     def clean_stale(self, episode: str) -> None:
         """Remove temporary and superseded folders left by killed runs (call with the lock held)."""

@@ -9,6 +9,7 @@ import pytest
 
 from flowkit.calib.ros import CameraInfoFields
 from flowkit.errors import InputError
+from flowkit.etl.cache import load_array
 from flowkit.etl.runner import ExtractOptions, extract
 from flowkit.io.mcap import write_stereo_mcap
 from flowkit.io.writers import write_sbs_video, write_video_pair
@@ -27,7 +28,7 @@ def _infos(spec: SyntheticStereoSpec):
 
 
 def _median_disparity_error(report, episode):
-    d = np.load(report.cache_dir / f"episodes/{episode}/disparity/disparity_px.npy")
+    d = np.asarray(load_array(report.cache_dir / f"episodes/{episode}/disparity/disparity_px"))
     return float(np.nanmedian(np.abs(d[0][:, 70:] - disparity_field(SPEC)[:, 70:])))
 
 

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from flowkit.errors import ConfigError, InputError, StageError
+from flowkit.etl.cache import load_array
 from flowkit.etl.online import OnlinePerception, _PushFeed
 from flowkit.etl.runner import ExtractOptions, extract
 
@@ -48,7 +49,7 @@ def recording(tmp_path_factory):
 
 
 def _cached(cache: Path, stage: str, name: str) -> np.ndarray:
-    return np.load(cache / stage / f"{name}.npy")
+    return np.asarray(load_array(cache / stage / name))
 
 
 @pytest.fixture(scope="module")

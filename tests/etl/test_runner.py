@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from flowkit.errors import ConfigError, InputError, LockError
-from flowkit.etl.cache import RunLock
+from flowkit.etl.cache import RunLock, load_array
 from flowkit.etl.runner import ExtractOptions, default_cache_dir, extract
 from flowkit.testing.synthetic import SyntheticStereoSpec, disparity_field, write_frame_dir_episode
 
@@ -30,10 +30,12 @@ def test_second_run_is_fully_cached(episodes, tmp_path):
     opts = ExtractOptions(pipeline="stereo", input=episodes, out=tmp_path / "ds")
     r1 = extract(opts)
     assert r1.ok, [e.error for e in r1.episodes]
-    assert _statuses(r1, "ep_a") == {"rectify": "computed", "disparity": "computed", "depth": "computed"}
+    assert _statuses(r1, "ep_a") == {"rectify": "computed", "disparity": "computed", "depth": "computed",
+                                     "stereo_check": "computed"}
     before = tree_bytes(opts.cache_dir)
     r2 = extract(opts)
-    assert _statuses(r2, "ep_a") == {"rectify": "cached", "disparity": "cached", "depth": "cached"}
+    assert _statuses(r2, "ep_a") == {"rectify": "cached", "disparity": "cached", "depth": "cached",
+                                     "stereo_check": "cached"}
     assert tree_bytes(opts.cache_dir) == before
     assert opts.cache_dir == default_cache_dir(tmp_path / "ds")
     assert not (tmp_path / "ds").exists() or not any((tmp_path / "ds").rglob("*.npy"))
@@ -43,17 +45,20 @@ def test_config_change_recomputes_that_stage_and_later_only(episodes, tmp_path):
     opts = ExtractOptions(pipeline="stereo", input=episodes, out=tmp_path / "ds")
     extract(opts)
     r = extract(ExtractOptions(pipeline="stereo", input=episodes, out=tmp_path / "ds", overrides=("disparity.block_size=7",)))
-    assert _statuses(r, "ep_a") == {"rectify": "cached", "disparity": "computed", "depth": "computed"}
+    assert _statuses(r, "ep_a") == {"rectify": "cached", "disparity": "computed", "depth": "computed",
+                                    "stereo_check": "computed"}
     r = extract(ExtractOptions(pipeline="stereo", input=episodes, out=tmp_path / "ds",
                                overrides=("disparity.block_size=7", "depth.max_depth_m=1.5")))
-    assert _statuses(r, "ep_a") == {"rectify": "cached", "disparity": "cached", "depth": "computed"}
+    assert _statuses(r, "ep_a") == {"rectify": "cached", "disparity": "cached", "depth": "computed",
+                                    "stereo_check": "computed"}
 
 
 def test_until_and_from(episodes, tmp_path):
     r = extract(ExtractOptions(pipeline="stereo", input=episodes, out=tmp_path / "ds", until="disparity"))
     assert _statuses(r, "ep_a") == {"rectify": "computed", "disparity": "computed"}
     r = extract(ExtractOptions(pipeline="stereo", input=episodes, out=tmp_path / "ds", from_stage="disparity"))
-    assert _statuses(r, "ep_a") == {"rectify": "cached", "disparity": "computed", "depth": "computed"}
+    assert _statuses(r, "ep_a") == {"rectify": "cached", "disparity": "computed", "depth": "computed",
+                                    "stereo_check": "computed"}
     r = extract(ExtractOptions(pipeline="stereo", input=episodes, out=tmp_path / "ds", force=True))
     assert set(_statuses(r, "ep_a").values()) == {"computed"}
     with pytest.raises(ConfigError, match="not in pipeline"):
@@ -64,13 +69,16 @@ def test_disparity_and_depth_known_answer(tmp_path):
     write_frame_dir_episode(tmp_path / "in" / "ep", SMALL)
     r = extract(ExtractOptions(pipeline="stereo", input=tmp_path / "in", out=tmp_path / "ds"))
     assert r.ok
-    d = np.load(r.cache_dir / "episodes/ep/disparity/disparity_px.npy")
-    z = np.load(r.cache_dir / "episodes/ep/depth/depth_m.npy")
+    d = np.asarray(load_array(r.cache_dir / "episodes/ep/disparity/disparity_px"))
+    z = np.asarray(load_array(r.cache_dir / "episodes/ep/depth/depth_m"))
     gt = disparity_field(SMALL)
     err = np.abs(d[0] - gt)
-    # SGBM cannot match the leftmost num_disparities (64) columns; the rest must be dense.
-    assert np.isfinite(d[0][:, 70:]).mean() > 0.8
-    assert not np.isfinite(d[0][:, :60]).any()
+    # The search range comes from the calibration (fx 110 px, B 5 mm) over 30-200 mm: disparities 1..32, so
+    # SGBM cannot match the leftmost min + num = 33 columns; the rest must be dense.
+    meta = json.loads((r.cache_dir / "episodes/ep/disparity/manifest.json").read_text())["meta"]
+    assert (meta["min_disparity_px"], meta["num_disparities"]) == (1, 32)
+    assert np.isfinite(d[0][:, 40:]).mean() > 0.8
+    assert not np.isfinite(d[0][:, :32]).any()
     assert np.nanmedian(err) < 0.3
     zgt = SMALL.fx_px * SMALL.baseline_m / gt
     assert np.nanmedian(np.abs(z[0] - zgt) / zgt) < 0.03
@@ -81,7 +89,7 @@ def test_corrupt_entry_is_recomputed_with_a_warning(episodes, tmp_path):
     opts = ExtractOptions(pipeline="stereo", input=episodes, out=tmp_path / "ds")
     extract(opts)
     clean = tree_bytes(opts.cache_dir)
-    f = opts.cache_dir / "episodes/ep_a/disparity/disparity_px.npy"
+    f = opts.cache_dir / "episodes/ep_a/disparity/disparity_px.fkz"  # compressed chunks
     data = bytearray(f.read_bytes())
     data[-5] ^= 0xFF
     f.write_bytes(bytes(data))

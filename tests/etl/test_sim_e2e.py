@@ -15,6 +15,7 @@ from scipy.spatial import cKDTree
 
 from flowkit.dataset import keys
 from flowkit.dataset.reader import load_dataset
+from flowkit.etl.cache import load_array
 from flowkit.etl.pipeline import load_pipeline
 from flowkit.etl.runner import ExtractOptions, extract
 
@@ -37,7 +38,7 @@ MAX_PERCEPTION_ERR, MIN_PERCEPTION_F1, MAX_GRASP_ERR_M = 0.2, 0.2, 0.008  # meas
 
 
 def _stage(report, episode: str, stage: str, name: str) -> np.ndarray:
-    return np.load(Path(report.cache_dir) / "episodes" / episode / stage / f"{name}.npy")
+    return np.asarray(load_array(Path(report.cache_dir) / "episodes" / episode / stage / name))
 
 
 def test_every_episode_extracts_and_the_dataset_is_written_beside_it(run):
