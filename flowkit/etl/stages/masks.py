@@ -45,11 +45,33 @@ _DIS_PRESETS = {
 }
 
 
+def rectified_prompts_and_warnings(ctx: Any, stage: str) -> tuple[Prompts, list[str]]:
+    """:func:`rectified_prompts` and the messages of the :class:`~flowkit.etl.prompts.PromptWarning` it raised
+    (a box clipped at the image border), for the stage's warnings: they reach the manifest and the user
+    instead of only Python's warning filter."""
+    import warnings
+
+    from flowkit.etl.prompts import PromptWarning
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", PromptWarning)
+        prompts = rectified_prompts(ctx, stage)
+    messages = []
+    for w in caught:
+        if issubclass(w.category, PromptWarning):
+            if str(w.message) not in messages:
+                messages.append(str(w.message))
+        else:  # not ours: hand it on
+            warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
+    return prompts, messages
+
+
 def rectified_prompts(ctx: Any, stage: str) -> Prompts:
     """``ctx.prompts`` checked against the image and mapped into rectified left-image pixels.
 
     Raises :class:`InputError` naming the episode when the episode has no prompts or a prompt lies
-    outside the raw or rectified image.
+    outside the raw or rectified image (a box that crosses the border is clipped with a
+    :class:`~flowkit.etl.prompts.PromptWarning`).
     """
     prompts = ctx.prompts
     if prompts is None:
@@ -290,8 +312,8 @@ class MasksClassical(FrameStage):
 
     def process_frames(self, ctx: Any, inputs: Mapping[str, Arrays], frames: Iterator[Arrays]) -> Iterator[Arrays]:
         """Yield ``object_mask`` (H, W) uint8, ``tool_mask`` (H, W) uint8 bits, ``roi`` (4,) int32 per frame."""
-        prompts = rectified_prompts(ctx, self.name)  # raise before the first frame is read
-        self._warnings: list[str] = []
+        prompts, prompt_warnings = rectified_prompts_and_warnings(ctx, self.name)  # raise before frame 0 is read
+        self._warnings: list[str] = list(prompt_warnings)
         self._empty_from: int | None = None
         return self._run(ctx, prompts, frames)
 

@@ -179,3 +179,14 @@ def test_clicks_on_the_background_are_refused():
     with pytest.raises(InputError, match=r"episode epB\): object.points \[\[8.0, 64.0\]\] look like clicks on the "
                                          r"background: the object mask they give at frame 0 covers 81 % of the 96x72 image"):
         _run(MasksClassical(), make_ctx(1, prompts=p, episode="epB"), frames)
+
+
+def test_a_box_clipped_at_the_border_is_a_stage_warning():
+    """Issue 13 §4: the clipped prompt box is reported in the stage's warnings (manifest, flowkit extract),
+    not only through Python's warning filter; the stage runs on the clipped box."""
+    frames, truth = _frames(2)
+    p = default_prompts()
+    p = dataclasses.replace(p, object=dataclasses.replace(p.object, box=(-10.0, 20.0, 62.0, 52.0)))
+    out, info = _run(MasksClassical(), make_ctx(2, prompts=p), frames)
+    assert any("crosses" in w and "clipped to [0, 20, 62, 52]" in w for w in info.warnings), info.warnings
+    assert iou(out[0]["object_mask"] > 0, truth[0][0]) > 0.8
