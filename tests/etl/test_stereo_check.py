@@ -96,3 +96,38 @@ def test_stereo_pipeline_reports_the_check_and_warns_about_rows_and_swapped_eyes
     again = extract(ExtractOptions(pipeline="stereo", input=tmp_path / "in", out=tmp_path / "ds", workers=1))
     assert {s.stage: s.status for s in again.episodes[0].stages}["stereo_check"] == "cached"
     assert {e.episode: {s.stage: s.meta for s in e.stages}["stereo_check"] for e in again.episodes} == meta
+
+
+def test_a_close_range_simulated_rig_gets_a_search_range_that_covers_it(tmp_path):
+    """Issue 13 §6: a simulated rig whose tools and needle have disparities beyond 64 px (320x240, 20 mm
+    baseline: 52-79 px, median 69) gets a range from its calibration that covers them; the old fixed 64
+    saturates and now warns."""
+    import json
+
+    from flowkit.etl.cache import load_array
+    from flowkit.sim.record import RecordConfig, record
+
+    record(RecordConfig(task="needle_pickup", episodes=1, seed=3, out=tmp_path / "videos", resolution=(320, 240),
+                        baseline_m=0.02, max_frames=4))
+    ep = tmp_path / "videos" / "needle_pickup_dvrk_00003"
+    gt = np.load(ep / "gt" / "masks.npz")
+    z_true = gt["depth_left_m"].astype(np.float32)
+    scene = (gt["masks_object"] > 0) | (gt["masks_tools"] > 0)
+    fx = json.loads((ep / "calibration.json").read_text())["left"]["K"][0][0]
+    assert np.median(fx * 0.02 / z_true[scene]) > 64  # the premise: beyond the old default
+
+    def run(name, *overrides):
+        r = extract(ExtractOptions(pipeline="stereo", input=ep, out=tmp_path / name, overrides=overrides, workers=1))
+        (e,) = r.episodes
+        assert e.ok, e.error
+        z = np.asarray(load_array(r.cache_dir / "episodes" / e.episode / "depth" / "depth_m"))
+        ok = scene & np.isfinite(z)
+        return float(np.median(np.abs(z[ok] - z_true[ok]))) * 1000, ok.sum() / scene.sum(), " ".join(e.warnings)
+
+    err_mm, valid, warnings = run("derived")
+    err64_mm, _, warnings64 = run("fixed64", "disparity.num_disparities=64")
+    assert "nearer than the disparity search" not in warnings
+    assert "nearer than the disparity search covers (largest disparity 63 px" in warnings64
+    # measured: 2.3 mm median depth error on the object and tools with the derived range, 5.65 mm at 64
+    assert err_mm < 3.0 and valid > 0.3, (err_mm, valid)
+    assert err64_mm > 1.8 * err_mm, (err64_mm, err_mm)
