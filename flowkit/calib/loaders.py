@@ -250,7 +250,12 @@ def _ros_sibling(left: Path) -> Path:
 
 
 def load_flowkit_json(path: Path | str) -> StereoCalibration:
-    """Read flowkit's calibration JSON (written by ``StereoCalibration.save``)."""
+    """Read flowkit's calibration JSON (written by ``StereoCalibration.save``).
+
+    Malformed JSON is a ``CalibrationError`` with its line and column; the structure is then checked
+    against ``schemas/calibration.schema.json`` by :meth:`StereoCalibration.from_dict` (the field as a JSON
+    path, the schema's description of it as the fix), the numbers by ``StereoCalibration`` itself.
+    """
     path = _require_file(Path(path), "calibration file")
     text = _read_text(path)
     try:

@@ -24,21 +24,28 @@ from typing import Any
 import numpy as np
 
 from flowkit.errors import CalibrationError
+from flowkit.schemas import load_schema, schema_problem
 
 #: ``"format"`` value of flowkit's own calibration JSON (``schemas/calibration.schema.json``).
 CALIBRATION_FORMAT = "flowkit.stereo_calibration"
 #: Version of that JSON format this module writes and reads.
 CALIBRATION_VERSION = 1
-#: Distortion vector lengths OpenCV accepts: (k1,k2,p1,p2[,k3[,k4,k5,k6[,s1..s4[,tx,ty]]]]).
-VALID_DISTORTION_LENGTHS = (0, 4, 5, 8, 12, 14)
+_SCHEMA = load_schema("calibration")
+#: Distortion vector lengths OpenCV accepts: (k1,k2,p1,p2[,k3[,k4,k5,k6[,s1..s4[,tx,ty]]]]); read from
+#: ``schemas/calibration.schema.json`` (``$defs.camera.properties.D.anyOf``), the one place they are written.
+VALID_DISTORTION_LENGTHS = tuple(sorted({
+    n for alt in _SCHEMA["$defs"]["camera"]["properties"]["D"]["anyOf"]
+    for n in range(alt.get("minItems", 0), alt["maxItems"] + 1)
+}))
 #: Largest plausible stereo baseline; surgical endoscopes are ~4-6 mm, bench rigs a few cm.
 MAX_BASELINE_M = 0.5
 #: Smallest plausible stereo baseline (the smallest stereo endoscopes are ~3 mm): a 5 um baseline is a
 #: unit error, and gives depth noise of metres.
 MIN_BASELINE_M = 5e-4
-#: Smallest and largest plausible image side, pixels (a 1x1 "image" passes every shape check).
-MIN_IMAGE_PX = 16
-MAX_IMAGE_PX = 32768
+#: Smallest and largest plausible image side, pixels (a 1x1 "image" passes every shape check); read from the
+#: schema's ``image_size`` so that every format is held to the range the JSON schema states.
+MIN_IMAGE_PX = int(_SCHEMA["properties"]["image_size"]["items"]["minimum"])
+MAX_IMAGE_PX = int(_SCHEMA["properties"]["image_size"]["items"]["maximum"])
 #: Focal lengths, in units of the image width, between a 169 deg and a 0.6 deg field of view.
 MIN_FOCAL_PER_WIDTH = 0.05
 MAX_FOCAL_PER_WIDTH = 100.0
@@ -403,50 +410,41 @@ class StereoCalibration:
 
     @classmethod
     def from_dict(cls, d: dict, *, source: str = "<memory>") -> StereoCalibration:
-        """Build from flowkit's JSON form; ``source`` names the file in error messages."""
-        if not isinstance(d, dict):
-            raise calibration_error(
-                source, "<root>", f"expected a JSON object, got {type(d).__name__}", _FLOWKIT_FIX
-            )
-        fmt = d.get("format")
-        if fmt != CALIBRATION_FORMAT:
-            raise calibration_error(
-                source, "format", f"format is {fmt!r}, not {CALIBRATION_FORMAT!r}", _FLOWKIT_FIX
-            )
-        version = d.get("version")
-        if version != CALIBRATION_VERSION:
-            raise calibration_error(
-                source,
-                "version",
-                f"version {version!r} is not supported (this flowkit reads version {CALIBRATION_VERSION})",
-                "upgrade flowkit or re-export the calibration",
-            )
+        """Build from flowkit's JSON form; ``source`` names the file in error messages.
 
-        refuse_unknown_keys(d, _FLOWKIT_KEYS, source=source, where="", fix=_FLOWKIT_FIX)
-        for eye in ("left", "right"):
-            if isinstance(d.get(eye), dict):
-                refuse_unknown_keys(d[eye], ("K", "D"), source=source, where=f"{eye}.", fix=_FLOWKIT_FIX)
-
-        def get(*keys: str) -> Any:
-            node: Any = d
-            for i, key in enumerate(keys):
-                if not isinstance(node, dict) or key not in node:
-                    dotted = ".".join(keys[: i + 1])
-                    raise calibration_error(source, dotted, f"missing key {dotted!r}", _FLOWKIT_FIX)
-                node = node[key]
-            return node
+        The structure (required keys, unknown keys, types, shapes, the image size's range, distortion lengths,
+        format and version) is checked against ``schemas/calibration.schema.json``: a ``CalibrationError``
+        names the field as a JSON path (``left.K[2]``) and gives the schema's description of it as the fix.
+        The numeric checks no schema can state (a rotation, possible intrinsics, the baseline) follow in
+        ``__post_init__``, as for every other format.
+        """
+        bad = schema_problem(d, "calibration")
+        if bad is not None:
+            if bad.keyword in ("additionalProperties", "unevaluatedProperties"):
+                fix = f"rename or remove it; {_FLOWKIT_FIX}"
+            elif bad.field == "version":
+                fix = "upgrade flowkit or re-export the calibration"
+            else:
+                fix = f"give {bad.expected}; {_FLOWKIT_FIX}" if bad.expected else _FLOWKIT_FIX
+            name = bad.field.rsplit(".", 1)[-1]
+            problem = f"missing key {bad.field!r}" if bad.problem == "missing" else (
+                bad.problem if bad.problem.startswith("unknown key")
+                else f"{name} {bad.problem}" if bad.problem.startswith("is ") else f"{name}: {bad.problem}")
+            if bad.others:
+                problem += f" ({bad.others} more problem{'s' if bad.others > 1 else ''} in the file)"
+            raise calibration_error(source, bad.field, problem, fix)
 
         kwargs: dict[str, Any] = {}
         if "T_world_cam" in d and d["T_world_cam"] is not None:
             kwargs["T_world_cam"] = d["T_world_cam"]
         return cls(
-            K1=get("left", "K"),
-            D1=get("left", "D"),
-            K2=get("right", "K"),
-            D2=get("right", "D"),
-            image_size=get("image_size"),
-            R=get("R"),
-            T=get("T_m"),
+            K1=d["left"]["K"],
+            D1=d["left"]["D"],
+            K2=d["right"]["K"],
+            D2=d["right"]["D"],
+            image_size=d["image_size"],
+            R=d["R"],
+            T=d["T_m"],
             source=source,
             **kwargs,
         )
@@ -478,9 +476,6 @@ _FLOWKIT_FIX = (
     "write it with StereoCalibration.save() or follow schemas/calibration.schema.json "
     '({"format": "flowkit.stereo_calibration", "version": 1, "image_size", "left", "right", "R", "T_m"})'
 )
-
-
-_FLOWKIT_KEYS = ("format", "version", "image_size", "left", "right", "R", "T_m", "T_world_cam")
 
 
 def refuse_unknown_keys(node: dict, valid: tuple[str, ...] | list[str], *, source: str, where: str, fix: str,

@@ -1,6 +1,7 @@
 """Frame-0 annotator prompts: where the object and each tool's jaw are, in RAW left-image pixels.
 
-``prompts.json`` (``schemas`` of the form below; one per episode, next to the recording)::
+``prompts.json`` (``schemas/prompts.schema.json``, which :func:`load_prompts` validates against; one per
+episode, next to the recording)::
 
     {"format": "flowkit.prompts", "version": 1, "frame": 0,
      "object": {"points": [[u, v], ...], "box": [u0, v0, u1, v1], "negative_points": [[u, v], ...]},
@@ -15,7 +16,6 @@ left image the stages work in. Only ``frame: 0`` is supported: every stage start
 
 from __future__ import annotations
 
-import difflib
 import json
 import warnings
 from dataclasses import dataclass, replace
@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 
 from flowkit.errors import InputError
+from flowkit.schemas import schema_problem
 
 PROMPTS_FORMAT = "flowkit.prompts"
 PROMPTS_VERSION = 1
@@ -40,12 +41,6 @@ class PromptWarning(UserWarning):
 MAX_OBJECT_FRACTION = 0.5
 """Largest share of the image the frame-0 object mask may cover: a manipulated object (needle, tissue
 flap, gauze) fills far less of an endoscope's view; more means the clicks were on the background."""
-
-#: Keys ``prompts.json`` may hold at each level (any other key is refused, naming the nearest valid one;
-#: keys starting with ``_`` are comments).
-_ROOT_KEYS = ("format", "version", "frame", "object", "tools")
-_OBJECT_KEYS = ("points", "box", "negative_points")
-_TOOL_KEYS = ("name", "jaw_tips", "jaw_base")
 
 _EXAMPLE = (
     '{"format": "flowkit.prompts", "version": 1, "frame": 0, "object": {"points": [[u, v]]}, '
@@ -246,101 +241,56 @@ class Prompts:
 
     @classmethod
     def from_dict(cls, d: Any, *, source: str = "<memory>", episode: str = "<unknown>") -> Prompts:
-        """Parse the ``prompts.json`` form; :class:`InputError` names the file, episode, field and fix."""
+        """Parse the ``prompts.json`` form; :class:`InputError` names the file, episode, field and fix.
+
+        The structure (required fields, types, ranges, list lengths, unknown keys) is checked against
+        ``schemas/prompts.schema.json``, whose field descriptions are the fixes; checked here are only what a
+        schema cannot say: finite numbers, an ordered box, unique tool names.
+        """
 
         def fail(field_name: str, problem: str, fix: str = f"write it as {_EXAMPLE}") -> InputError:
             return InputError(f"{source} (episode {episode}): {field_name}: {problem}; {fix}")
 
-        if not isinstance(d, dict):
-            raise fail("<root>", f"expected a JSON object, got {type(d).__name__}")
-
-        def known_keys(node: dict, allowed: tuple[str, ...], where: str) -> None:
-            for key in node:
-                if key in allowed or (isinstance(key, str) and key.startswith("_")):
-                    continue
-                near = difflib.get_close_matches(str(key), allowed, n=1, cutoff=0.6)
-                hint = f"did you mean {near[0]!r}?" if near else f"valid keys: {', '.join(allowed)}"
-                raise fail(f"{where}{key}", f"unknown key {key!r} ({hint})",
-                           'rename or remove it (keys starting with "_" are comments)')
-
-        known_keys(d, _ROOT_KEYS, "")
-        if d.get("format", PROMPTS_FORMAT) != PROMPTS_FORMAT:
-            raise fail("format", f"is {d.get('format')!r}, not {PROMPTS_FORMAT!r}")
-        if d.get("version", PROMPTS_VERSION) != PROMPTS_VERSION:
-            raise fail(
-                "version",
-                f"version {d.get('version')!r} is not supported",
-                f"this flowkit reads version {PROMPTS_VERSION}",
-            )
-        frame = d.get("frame", 0)
-        if isinstance(frame, bool) or frame != 0:
-            raise fail("frame", f"is {frame!r}", "prompts must be given on frame 0 (the first frame)")
+        bad = schema_problem(d, "prompts")
+        if bad is not None:
+            if bad.keyword in ("additionalProperties", "unevaluatedProperties"):
+                fix = 'rename or remove it (keys starting with "_" are comments)'
+            elif bad.problem == "missing":
+                fix = f'add "{bad.field.rsplit(".", 1)[-1]}": {bad.expected}'
+            else:
+                fix = f"give {bad.expected}" if bad.expected else f"write it as {_EXAMPLE}"
+            more = f" ({bad.others} more problem{'s' if bad.others > 1 else ''} in the file)" if bad.others else ""
+            raise fail(bad.field, bad.problem + more, fix + " (schemas/prompts.schema.json)")
 
         def uv(value: Any, field_name: str) -> UV:
-            try:
-                arr = np.asarray(value, dtype=np.float64)
-            except (TypeError, ValueError, OverflowError):
-                raise fail(field_name, f"{value!r} is not a [u, v] pair of numbers") from None
-            if arr.shape != (2,) or not np.all(np.isfinite(arr)):
+            arr = np.asarray(value, dtype=np.float64)  # the schema made it two numbers within +-32768
+            if not np.all(np.isfinite(arr)):
                 raise fail(field_name, f"{value!r} is not a [u, v] pair of finite numbers")
             return (float(arr[0]), float(arr[1]))
 
-        def uv_list(value: Any, field_name: str) -> tuple[UV, ...]:
-            if not isinstance(value, list):
-                raise fail(field_name, f"expected a list of [u, v] pairs, got {value!r}")
+        def uv_list(value: list, field_name: str) -> tuple[UV, ...]:
             return tuple(uv(p, f"{field_name}[{i}]") for i, p in enumerate(value))
 
-        obj = d.get("object")
-        if not isinstance(obj, dict):
-            raise fail(
-                "object",
-                "missing" if obj is None else f"expected an object, got {obj!r}",
-                'add "object": {"points": [[u, v], ...]} with at least one click on the object',
-            )
-        known_keys(obj, _OBJECT_KEYS, "object.")
-        points = uv_list(obj.get("points", []), "object.points")
-        if not points:
-            raise fail(
-                "object.points",
-                "no positive point on the object",
-                'add "points": [[u, v], ...] with at least one click on the object at frame 0',
-            )
+        obj = d["object"]
+        points = uv_list(obj["points"], "object.points")
         box = None
         if obj.get("box") is not None:
-            b = obj["box"]
-            try:
-                barr = np.asarray(b, dtype=np.float64)
-            except (TypeError, ValueError, OverflowError):
-                barr = np.zeros(0)
-            if barr.shape != (4,) or not np.all(np.isfinite(barr)) or barr[0] >= barr[2] or barr[1] >= barr[3]:
-                raise fail("object.box", f"{b!r} is not [u0, v0, u1, v1] with u0 < u1 and v0 < v1")
+            barr = np.asarray(obj["box"], dtype=np.float64)
+            if not np.all(np.isfinite(barr)) or barr[0] >= barr[2] or barr[1] >= barr[3]:
+                raise fail("object.box", f"{obj['box']!r} is not [u0, v0, u1, v1] with u0 < u1 and v0 < v1")
             box = tuple(float(x) for x in barr)
-        negatives = uv_list(obj.get("negative_points", []) or [], "object.negative_points")
+        negatives = uv_list(obj.get("negative_points", []), "object.negative_points")
 
-        tools_raw = d.get("tools", []) or []
-        if not isinstance(tools_raw, list):
-            raise fail("tools", f"expected a list, got {tools_raw!r}")
         tools = []
         names: set[str] = set()
-        for i, t in enumerate(tools_raw):
+        for i, t in enumerate(d.get("tools", [])):
             where = f"tools[{i}]"
-            if not isinstance(t, dict):
-                raise fail(where, f"expected an object, got {t!r}")
-            known_keys(t, _TOOL_KEYS, f"{where}.")
-            name = t.get("name", f"tool{i}")
-            if not isinstance(name, str) or not name:
-                raise fail(f"{where}.name", f"{name!r} is not a non-empty string")
-            if name in names:
-                raise fail(f"{where}.name", f"tool name {name!r} is used twice", "give each tool its own name")
-            names.add(name)
-            tips = uv_list(t.get("jaw_tips", []), f"{where}.jaw_tips")
-            if len(tips) != 2:
-                raise fail(f"{where}.jaw_tips", f"has {len(tips)} points", "give the two jaw-branch tips")
-            if "jaw_base" not in t:
-                raise fail(f"{where}.jaw_base", "missing", "give the jaw base (where the branches meet)")
-            tools.append(ToolPrompt(name=name, jaw_tips=(tips[0], tips[1]), jaw_base=uv(t["jaw_base"], f"{where}.jaw_base")))
-        if len(tools) > 8:
-            raise fail("tools", f"{len(tools)} tools given", "at most 8 tools are supported (tool_mask is uint8 bits)")
+            if t["name"] in names:
+                raise fail(f"{where}.name", f"tool name {t['name']!r} is used twice", "give each tool its own name")
+            names.add(t["name"])
+            tips = uv_list(t["jaw_tips"], f"{where}.jaw_tips")
+            tools.append(ToolPrompt(name=t["name"], jaw_tips=(tips[0], tips[1]),
+                                    jaw_base=uv(t["jaw_base"], f"{where}.jaw_base")))
         return cls(
             object=ObjectPrompt(points=points, box=box, negative_points=negatives),
             tools=tuple(tools),

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from flowkit.dataset import keys
+from flowkit.geometry.fps import farthest_point_sampling
 from flowkit.model.config import Config, _check
 
 
@@ -82,15 +83,6 @@ def _surface(rng: np.random.Generator, n: int, axes: np.ndarray) -> np.ndarray:
     return v * axes
 
 
-def _fps(points: np.ndarray, m: int) -> np.ndarray:
-    idx = [0]
-    d = np.linalg.norm(points - points[0], axis=1)
-    for _ in range(m - 1):
-        idx.append(int(d.argmax()))
-        d = np.minimum(d, np.linalg.norm(points - points[idx[-1]], axis=1))
-    return np.asarray(idx)
-
-
 def _rot_z(a: float) -> np.ndarray:
     c, s = np.cos(a), np.sin(a)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
@@ -102,7 +94,7 @@ def synthetic_episode(cfg: SyntheticConfig, episode: int) -> list[dict[str, np.n
     T, n, k, H = cfg.frames, cfg.num_points, cfg.num_queries, cfg.horizon
     axes = np.array([0.02, 0.008, 0.004]) * rng.uniform(0.8, 1.2, size=3)
     q0 = _surface(rng, 4 * n, axes)
-    q0 = q0[_fps(q0, k)]
+    q0 = q0[farthest_point_sampling(q0, k, start_index=0)]
     grasp = np.array([axes[0], 0.0, 0.0])  # the +x tip, in the object's rest frame
     t_grasp = max(1, T // 4)
     t_release = max(t_grasp + 1, T - max(2, T // 6))

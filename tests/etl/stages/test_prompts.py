@@ -52,12 +52,12 @@ def test_missing_object_prompt(tmp_path):
     bad = {k: v for k, v in GOOD.items() if k != "object"}
     with pytest.raises(InputError, match=r"episode ep0.*object: missing.*add \"object\""):
         load_prompts(_write(tmp_path, bad), episode="ep0")
-    with pytest.raises(InputError, match="object.points: no positive point"):
+    with pytest.raises(InputError, match=r"object.points: \[\] has 0 items but needs at least 1; give positive clicks"):
         load_prompts(_write(tmp_path, {**GOOD, "object": {"points": []}}), episode="ep0")
 
 
 def test_malformed_fields(tmp_path):
-    with pytest.raises(InputError, match=r"tools\[0\].jaw_tips: has 1 points"):
+    with pytest.raises(InputError, match=r"tools\[0\].jaw_tips: \[\[1, 2\]\] has 1 item but needs at least 2; give the tips"):
         load_prompts(_write(tmp_path, {**GOOD, "tools": [{"name": "a", "jaw_tips": [[1, 2]], "jaw_base": [1, 1]}]}), episode="e")
     with pytest.raises(InputError, match="object.box"):
         load_prompts(_write(tmp_path, {**GOOD, "object": {"points": [[1, 1]], "box": [5, 5, 1, 1]}}), episode="e")
