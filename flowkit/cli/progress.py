@@ -148,3 +148,51 @@ def stereo_check_table(report) -> Table | None:
     for episode, cells in rows:
         table.add_row(Text(episode), *cells)
     return table
+
+
+class RichRecordProgress:
+    """``flowkit sim record``'s bars: one for the episodes, one per episode with the frames simulated so far
+    (of ``max_frames`` when capped; the expert's script decides otherwise) and its stage. Call it with each
+    :class:`flowkit.sim.record.RecordProgress` between :meth:`start` and :meth:`stop` (:func:`rich_record_progress`)."""
+
+    def __init__(self, console: Console):
+        self.progress = Progress(
+            TextColumn("[bold]{task.fields[episode]}"), TextColumn("{task.fields[stage]:<10}"),
+            BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[unit]}"), TimeElapsedColumn(),
+            console=console, transient=False)
+        self.overall: int | None = None
+        self.tasks: dict[str, int] = {}
+
+    def start(self) -> None:
+        self.progress.start()
+
+    def stop(self) -> None:
+        self.progress.stop()
+
+    def __call__(self, event) -> None:
+        if self.overall is None:
+            self.overall = self.progress.add_task("episodes", total=event.episodes_total, episode="episodes",
+                                                  stage="", unit="")
+        if event.episode not in self.tasks:
+            self.tasks[event.episode] = self.progress.add_task(event.episode, total=event.max_frames,
+                                                               episode=event.episode, stage=event.stage, unit="frames")
+        total = event.frames if event.stage == "done" else event.max_frames
+        self.progress.update(self.tasks[event.episode], completed=event.frames, total=total, stage=event.stage)
+        self.progress.update(self.overall, completed=event.episodes_done)
+
+
+def rich_record_progress(console: Console):
+    """A context manager giving the :class:`RichRecordProgress` that ``flowkit sim record`` passes to
+    :func:`flowkit.sim.record.record` as ``progress``; the bars stop (and stay printed) on exit, also on error."""
+    from contextlib import contextmanager
+
+    @contextmanager
+    def bars():
+        display = RichRecordProgress(console)
+        display.start()
+        try:
+            yield display
+        finally:
+            display.stop()
+
+    return bars()

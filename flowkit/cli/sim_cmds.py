@@ -35,17 +35,26 @@ def register(app: typer.Typer, friendly) -> None:
         workers: int = typer.Option(1, help="Episodes recorded in parallel processes."),
         viewpoint: str = typer.Option("default", help="Endoscope viewpoint: default, similar or extreme."),
         expert_mode: str = typer.Option("success", help="Scripted expert behaviour (success or a failure mode)."),
+        camera_motion: str = typer.Option(
+            "off", help="A smoothly moving endoscope: MM,DEG[,PERIOD_S] (e.g. 4,3: a sinusoidal 4 mm / 3 deg pan "
+            "and translation, period 8 s); true poses in gt/camera_pose_world.npy. off: a still endoscope."),
+        max_frames: int | None = typer.Option(None, help="Stop each episode after this many frames (a quick "
+                                                 "preview); default: the whole expert script."),
     ) -> None:
-        """Record scripted-expert stereo demonstrations with ground truth in gt/."""
+        """Record scripted-expert stereo demonstrations with ground truth in gt/, with a progress bar per episode."""
         from flowkit.cli.console import cli_console
         from rich.table import Table
 
+        from flowkit.cli.progress import rich_record_progress
+        from flowkit.sim.camera import CameraMotion
         from flowkit.sim.record import RecordConfig, record
 
         cfg = RecordConfig(task=task, robot=robot, episodes=episodes, out=out, seed=seed,
                            resolution=_resolution(resolution), format=format, workers=workers,
-                           viewpoint=viewpoint, expert_mode=expert_mode)
-        results = record(cfg)
+                           viewpoint=viewpoint, expert_mode=expert_mode,
+                           camera_motion=CameraMotion.parse(camera_motion), max_frames=max_frames)
+        with rich_record_progress(cli_console()) as bars:
+            results = record(cfg, progress=bars)
         table = Table(title=f"flowkit sim record: {task} on {robot}")
         for col in ("episode", "frames", "success", "reason", "seconds"):
             table.add_column(col)

@@ -318,3 +318,63 @@ class StereoRig:
             )
             out[f"seg_{side}"] = np.asarray(seg, dtype=np.int32).reshape(cfg.height, cfg.width)
         return StereoView(**out)
+
+
+@dataclass(frozen=True, kw_only=True)
+class CameraMotion:
+    """A smoothly moving endoscope (off by default): a slow sinusoidal pan, tilt and translation about the
+    frame-0 pose, as a hand-held or re-positioned endoscope drifts during a demonstration.
+
+    At time ``t`` (seconds from the first recorded frame) with phase ``s = sin(2 pi t / period_s)`` and
+    ``c = 1 - cos(2 pi t / period_s)``, the left camera moves in its own frame-0 axes by
+    ``translation_mm * (s, 0.5 c, 0.3 s)`` (right, down, forward) and turns by ``rotation_deg * s`` about its
+    y axis (pan) and ``0.5 * rotation_deg * c`` about its x axis (tilt). Every term is 0 at ``t = 0``, so
+    frame 0 is the viewpoint's pose and ``calibration.json``'s ``T_world_cam`` stays the frame-0 camera.
+    """
+
+    translation_mm: float = 4.0
+    """Amplitude of the translation, millimetres."""
+    rotation_deg: float = 3.0
+    """Amplitude of the pan (the tilt is half of it), degrees."""
+    period_s: float = 8.0
+    """Period of the motion, seconds (a demonstration lasts 5-20 s)."""
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.translation_mm <= 50.0:
+            raise ConfigError(f"CameraMotion.translation_mm = {self.translation_mm!r}; give millimetres in [0, 50]")
+        if not 0.0 <= self.rotation_deg <= 30.0:
+            raise ConfigError(f"CameraMotion.rotation_deg = {self.rotation_deg!r}; give degrees in [0, 30]")
+        if not self.period_s > 0.0:
+            raise ConfigError(f"CameraMotion.period_s = {self.period_s!r}; give seconds > 0")
+
+    def T_cam0_camt(self, t_s: float) -> np.ndarray:
+        """(4, 4) float64 pose of the left camera at time ``t_s`` in the frame-0 left camera (OpenCV axes)."""
+        w = 2.0 * math.pi * float(t_s) / self.period_s
+        s, c = math.sin(w), 1.0 - math.cos(w)
+        pan, tilt = math.radians(self.rotation_deg) * s, math.radians(0.5 * self.rotation_deg) * c
+        cy, sy, cx, sx = math.cos(pan), math.sin(pan), math.cos(tilt), math.sin(tilt)
+        R_pan = np.array([[cy, 0.0, sy], [0.0, 1.0, 0.0], [-sy, 0.0, cy]])
+        R_tilt = np.array([[1.0, 0.0, 0.0], [0.0, cx, -sx], [0.0, sx, cx]])
+        T = np.eye(4)
+        T[:3, :3] = R_pan @ R_tilt
+        T[:3, 3] = 1e-3 * self.translation_mm * np.array([s, 0.5 * c, 0.3 * s])
+        return T
+
+    def T_world_cam(self, T_world_cam0: np.ndarray, t_s: float) -> np.ndarray:
+        """(4, 4) pose of the left camera in the world at ``t_s``, given its frame-0 pose ``T_world_cam0``."""
+        return np.asarray(T_world_cam0, dtype=np.float64) @ self.T_cam0_camt(t_s)
+
+    @staticmethod
+    def parse(text: str) -> CameraMotion | None:
+        """``"MM,DEG"`` or ``"MM,DEG,PERIOD_S"`` (``flowkit sim record --camera-motion``) -> a motion; ``""``,
+        ``"0"`` or ``"off"`` -> None (a still endoscope)."""
+        t = text.strip().lower()
+        if t in ("", "0", "off", "none"):
+            return None
+        try:
+            vals = [float(v) for v in t.split(",")]
+        except ValueError:
+            vals = []
+        if len(vals) not in (2, 3):
+            raise ConfigError(f"--camera-motion must look like MM,DEG or MM,DEG,PERIOD_S (e.g. 4,3 or 4,3,8), got {text!r}")
+        return CameraMotion(**dict(zip(("translation_mm", "rotation_deg", "period_s"), vals)))

@@ -3,13 +3,20 @@ stereo frames and collect ground truth. No file I/O here (see :mod:`flowkit.sim.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import pybullet as p
 
 from flowkit.errors import ConfigError
-from flowkit.sim.camera import VIEWPOINTS, Lighting, StereoCameraConfig, StereoRig, viewpoint_pose
+from flowkit.sim.camera import (
+    VIEWPOINTS,
+    CameraMotion,
+    Lighting,
+    StereoCameraConfig,
+    StereoRig,
+    viewpoint_pose,
+)
 from flowkit.sim.grasp import GraspConfig, Grasper
 from flowkit.sim.tasks.base import EXPERT_MODES, EpisodeContext, Outcome, get_task, interp_pose
 from flowkit.sim.world import PhysicsConfig, SimulationUnstableError, SimWorld
@@ -33,6 +40,10 @@ class EpisodeConfig:
     """Named viewpoint (``flowkit.sim.camera.VIEWPOINTS``)."""
     randomize_camera: bool = True
     """Jitter the viewpoint per seed."""
+    camera_motion: CameraMotion | None = None
+    """A smoothly moving endoscope (:class:`flowkit.sim.camera.CameraMotion`) about the viewpoint's pose, which
+    stays frame 0's; None (default): a still endoscope. Images, depth, masks and visibility follow the moving
+    camera; the expert's success check keeps rendering from the frame-0 pose."""
     fps: float = 15.0
     """Recorded frames per simulated second."""
     settle_s: float = 0.6
@@ -98,6 +109,9 @@ class EpisodeData:
     grasp_points_world_m: dict[str, list[float] | None]
     max_node_speed_m_s: float
     active_arms: tuple[str, ...]
+    camera_pose_world: np.ndarray | None = None
+    """(T, 4, 4) float64 ``T_world_cam`` of the left camera per frame when ``config.camera_motion`` is set
+    (``rig.T_world_cam`` is frame 0's); None for a still endoscope."""
 
     @property
     def num_frames(self) -> int:
@@ -235,6 +249,8 @@ class _Recorder:
 
     def __init__(self, cfg, rig, lighting, world, scene, arms, graspers, tool_ids):
         self.cfg, self.rig, self.lighting, self.world, self.scene = cfg, rig, lighting, world, scene
+        self.rig0 = rig  # the frame-0 rig; ``self.rig`` follows cfg.camera_motion frame by frame
+        self.camera_poses: list[np.ndarray] = []
         self.arms, self.graspers, self.tool_ids = arms, graspers, tool_ids
         self.names = tuple(arms)
         self.buf: dict[str, list] = {k: [] for k in (
@@ -250,6 +266,10 @@ class _Recorder:
         pts = self.world.object_points_world(obj)
         self.last_points = pts
         b["tracks"].append(pts.astype(np.float32))
+        if self.cfg.camera_motion is not None:
+            T = self.cfg.camera_motion.T_world_cam(self.rig0.T_world_cam, self.count / self.cfg.fps)
+            self.rig = replace(self.rig0, T_world_cam=T)
+            self.camera_poses.append(T)
         if self.cfg.render_frames:
             self._images(pts)
         self._robot_state(pts, phase)
@@ -321,7 +341,7 @@ class _Recorder:
             return np.stack(b[key]) if b[key] else None
 
         return EpisodeData(
-            config=self.cfg, task_description=task.description, rig=self.rig, arm_names=arm_names,
+            config=self.cfg, task_description=task.description, rig=self.rig0, arm_names=arm_names,
             rgb_left=stacked("rgb_left"), rgb_right=stacked("rgb_right"),
             depth_left_m=stacked("depth_left"), depth_right_m=stacked("depth_right"),
             masks_object=stacked("mask_obj"), masks_tools=stacked("mask_tools"),
@@ -333,4 +353,5 @@ class _Recorder:
             ee_pose_world=np.stack(b["ee"]).astype(np.float32),
             jaw_angle_rad=np.array(b["jaw_angle"], np.float32), phases=list(b["phase"]), outcome=outcome,
             grasp_points_world_m=self.grasp_points, max_node_speed_m_s=float(max_speed), active_arms=active,
+            camera_pose_world=np.stack(self.camera_poses) if self.camera_poses else None,
         )

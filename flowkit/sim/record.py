@@ -7,11 +7,13 @@ schemas/gt.schema.json).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import tempfile
 import time
-from concurrent.futures import ProcessPoolExecutor
+from collections.abc import Callable
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -20,7 +22,8 @@ import cv2
 import numpy as np
 
 from flowkit.errors import ConfigError
-from flowkit.sim.camera import VIEWPOINTS, StereoCameraConfig
+from flowkit.geometry.fps import farthest_point_sampling
+from flowkit.sim.camera import VIEWPOINTS, CameraMotion, StereoCameraConfig
 from flowkit.sim.episode import EpisodeConfig, EpisodeData, run_episode
 
 PROMPTS_FORMAT = "flowkit.prompts"
@@ -63,6 +66,9 @@ class RecordConfig:
     """Cap on frames per episode (tests)."""
     save_depth: bool = True
     """Store ``depth_left_m`` (float16) in ``gt/masks.npz``."""
+    camera_motion: CameraMotion | None = None
+    """A smoothly moving endoscope (``--camera-motion MM,DEG``); its true poses go to
+    ``gt/camera_pose_world.npy``. None (default): a still endoscope, recordings as before."""
 
     def __post_init__(self) -> None:
         if self.episodes < 1:
@@ -86,6 +92,7 @@ class RecordConfig:
             camera=StereoCameraConfig(width=w, height=h, baseline_m=self.baseline_m),
             viewpoint=self.viewpoint, randomize_camera=self.randomize_camera, fps=self.fps,
             expert_mode=self.expert_mode, max_frames=self.max_frames, record_depth=True,
+            camera_motion=self.camera_motion,
         )
 
 
@@ -109,26 +116,122 @@ def episode_dirname(task: str, robot: str, seed: int) -> str:
     return f"{task}_{robot}_{seed:05d}"
 
 
-def record(cfg: RecordConfig) -> list[EpisodeResult]:
+@dataclass(frozen=True, kw_only=True)
+class RecordProgress:
+    """One report of :func:`record` to its ``progress`` callback.
+
+    ``episode``: the episode's folder name (:func:`episode_dirname`), seed ``seed``. ``stage``:
+    ``"simulating"`` (``frames`` recorded so far, reported between the expert's motion segments),
+    ``"writing"`` (videos, calibration, prompts and gt/ of ``frames`` frames) or ``"done"``.
+    ``max_frames``: the frame cap (``RecordConfig.max_frames``), None when the expert's script decides.
+    ``episodes_done`` of ``episodes_total`` episodes are finished, counting this one when ``stage`` is
+    ``"done"``. Within one episode ``frames`` never decreases; ``episodes_done`` never decreases.
+    """
+
+    episode: str
+    seed: int
+    stage: Literal["simulating", "writing", "done"]
+    frames: int
+    max_frames: int | None
+    episodes_done: int
+    episodes_total: int
+
+
+ProgressCallback = Callable[[RecordProgress], None]
+
+
+def record(cfg: RecordConfig, *, progress: ProgressCallback | None = None) -> list[EpisodeResult]:
     """Simulate and write ``cfg.episodes`` episodes (in ``cfg.workers`` processes); results in seed order.
 
     Seeds are deterministic: the episode with seed ``s`` is the same whatever the worker count.
+    ``progress`` (e.g. the CLI's rich bars, :func:`flowkit.cli.progress.rich_record_progress`) receives a
+    :class:`RecordProgress` per expert segment and per episode stage, from this process also when
+    ``cfg.workers > 1`` (the workers send theirs through a queue); the library itself prints nothing.
     """
     seeds = list(range(cfg.seed, cfg.seed + cfg.episodes))
     cfg.out.mkdir(parents=True, exist_ok=True)
+    counter = _EpisodeCounter(len(seeds), progress)
     if cfg.workers == 1 or len(seeds) == 1:
-        return [_record_one(cfg, s) for s in seeds]
+        report = counter.report if progress is not None else None
+        return [_record_one(cfg, s, report=report) for s in seeds]
     import multiprocessing as mp
 
-    with ProcessPoolExecutor(max_workers=cfg.workers, mp_context=mp.get_context("spawn")) as ex:
-        return list(ex.map(_record_one, [cfg] * len(seeds), seeds))
+    ctx = mp.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=cfg.workers, mp_context=ctx) as ex:
+        if progress is None:
+            return list(ex.map(_record_one, [cfg] * len(seeds), seeds))
+        with ctx.Manager() as manager:
+            queue = manager.Queue()
+            futures = [ex.submit(_record_one, cfg, s, report=_QueueReport(queue)) for s in seeds]
+            pending = set(futures)
+            while pending:
+                _, pending = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)
+                _drain(queue, counter)
+            _drain(queue, counter)
+            return [f.result() for f in futures]
 
 
-def _record_one(cfg: RecordConfig, seed: int) -> EpisodeResult:
+class _EpisodeCounter:
+    """Counts finished episodes and forwards ``(seed, stage, frames, max_frames)`` reports as :class:`RecordProgress`."""
+
+    def __init__(self, total: int, progress: ProgressCallback | None):
+        self.total, self.done, self.progress = total, 0, progress
+
+    def report(self, seed: int, stage: str, frames: int, max_frames: int | None, episode: str) -> None:
+        if stage == "done":
+            self.done += 1
+        if self.progress is not None:
+            self.progress(RecordProgress(episode=episode, seed=seed, stage=stage, frames=frames,
+                                         max_frames=max_frames, episodes_done=self.done, episodes_total=self.total))
+
+
+class _QueueReport:
+    """A picklable report function for worker processes: puts the report on a manager queue."""
+
+    def __init__(self, queue):
+        self.queue = queue
+
+    def __call__(self, *args) -> None:
+        self.queue.put(args)
+
+
+def _drain(queue, counter: _EpisodeCounter) -> None:
+    import queue as queue_mod
+
+    while True:
+        try:
+            counter.report(*queue.get_nowait())
+        except queue_mod.Empty:
+            return
+
+
+def _reporting_expert(task_name: str, report: Callable[[int], None]):
+    """The task's scripted expert as a ``run_episode`` driver that reports the frames recorded so far before
+    each motion segment (the same segments in the same order: the episode is unchanged)."""
+    from flowkit.sim.tasks.base import get_task
+
+    task = get_task(task_name)
+
+    def driver(ctx):
+        for seg in task.expert(ctx):
+            report(len(ctx.object_history_world_m))
+            yield seg
+        report(len(ctx.object_history_world_m))
+
+    return driver
+
+
+def _record_one(cfg: RecordConfig, seed: int, report=None) -> EpisodeResult:
     t0 = time.perf_counter()
-    data = run_episode(cfg.episode_config(seed))
-    path = write_episode(data, cfg.out / episode_dirname(cfg.task, cfg.robot, seed), fmt=cfg.format,
-                         save_depth=cfg.save_depth)
+    name = episode_dirname(cfg.task, cfg.robot, seed)
+    say = report if report is not None else (lambda *args: None)
+    say(seed, "simulating", 0, cfg.max_frames, name)
+    driver = None if report is None else _reporting_expert(
+        cfg.task, lambda frames: say(seed, "simulating", frames, cfg.max_frames, name))
+    data = run_episode(cfg.episode_config(seed), driver=driver)
+    say(seed, "writing", data.num_frames, cfg.max_frames, name)
+    path = write_episode(data, cfg.out / name, fmt=cfg.format, save_depth=cfg.save_depth)
+    say(seed, "done", data.num_frames, cfg.max_frames, name)
     return EpisodeResult(
         path=path, task=cfg.task, robot=cfg.robot, seed=seed, success=data.outcome.success,
         reason=data.outcome.reason, num_frames=data.num_frames, wall_s=time.perf_counter() - t0,
@@ -161,12 +264,7 @@ def annotate_prompts(data: EpisodeData, *, num_points: int = NUM_PROMPT_POINTS, 
     cand = np.stack([ix, iy], axis=1).astype(np.float64)
     rng = np.random.default_rng(seed)
     # Farthest-point sampling from a random start: clicks spread over the object.
-    chosen = [int(rng.integers(len(cand)))]
-    d = np.linalg.norm(cand - cand[chosen[0]], axis=1)
-    while len(chosen) < min(num_points, len(cand)):
-        k = int(np.argmax(d))
-        chosen.append(k)
-        d = np.minimum(d, np.linalg.norm(cand - cand[k], axis=1))
+    chosen = farthest_point_sampling(cand, num_points, start_index=int(rng.integers(len(cand))))
     points = [[int(cand[k, 0]), int(cand[k, 1])] for k in chosen]
     H, W = mask.shape
     tools = []
@@ -237,6 +335,7 @@ def write_episode(data: EpisodeData, folder: Path, *, fmt: str = "mp4", save_dep
         "image_size": [cfg.camera.width, cfg.camera.height], "baseline_m": cfg.camera.baseline_m,
         "arms": list(data.arm_names), "active_arms": list(data.active_arms), "files": files,
         "generator": "flowkit.sim", "expert_mode": cfg.expert_mode,
+        **({"camera_motion": dataclasses.asdict(cfg.camera_motion)} if cfg.camera_motion is not None else {}),
     })
     _write_json(folder / "prompts.json", annotate_prompts(data, seed=cfg.seed))
     _save_npy(gt / "tracks_world_m.npy", data.tracks_world_m.astype(np.float32))
@@ -247,6 +346,8 @@ def write_episode(data: EpisodeData, folder: Path, *, fmt: str = "mp4", save_dep
     _save_npy(gt / "robot_joints.npy", data.robot_joints.astype(np.float32))
     _save_npy(gt / "ee_pose_world.npy", data.ee_pose_world.astype(np.float32))
     _save_npy(gt / "jaw_angle_rad.npy", data.jaw_angle_rad.astype(np.float32))
+    if data.camera_pose_world is not None:  # a moving endoscope only: still recordings stay byte-identical
+        _save_npy(gt / "camera_pose_world.npy", data.camera_pose_world.astype(np.float64))
     arrays = {"masks_object": data.masks_object, "masks_tools": data.masks_tools}
     if save_depth and data.depth_left_m is not None:
         arrays["depth_left_m"] = data.depth_left_m.astype(np.float16)
@@ -291,6 +392,7 @@ def results_table(results: list[EpisodeResult]) -> dict:
 __all__ = [
     "EpisodeResult",
     "RecordConfig",
+    "RecordProgress",
     "annotate_prompts",
     "episode_dirname",
     "record",

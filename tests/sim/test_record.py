@@ -124,3 +124,32 @@ def test_render_frames_off_keeps_physics_and_ground_truth(tmp_path):
     assert bare.outcome == full.outcome and full.outcome.success
     with pytest.raises(ConfigError, match="render_frames"):
         write_episode(bare, tmp_path / "ep")
+
+
+def _episode_reports(events, episode):
+    return [(e.stage, e.frames) for e in events if e.episode == episode]
+
+
+def test_record_reports_progress_with_increasing_counts(tmp_path, recorded):
+    """`flowkit sim record` used to be silent for minutes at 640x480: the library reports frames and episodes
+    through a callback (the CLI draws the bars), and reporting does not change the episode."""
+    cfg0, results0 = recorded
+    events = []
+    cfg = RecordConfig(task=cfg0.task, robot=cfg0.robot, episodes=2, out=tmp_path, seed=cfg0.seed,
+                       resolution=cfg0.resolution, max_frames=cfg0.max_frames)
+    results = record(cfg, progress=events.append)
+    names = [r.path.name for r in results]
+    assert [e.episodes_done for e in events] == sorted(e.episodes_done for e in events)
+    assert events[-1].episodes_done == events[-1].episodes_total == 2
+    for name, r in zip(names, results):
+        reports = _episode_reports(events, name)
+        stages = [s for s, _ in reports]
+        assert stages[0] == "simulating" and stages[-2:] == ["writing", "done"], stages
+        frames = [f for _, f in reports]
+        assert frames == sorted(frames) and frames[0] == 0 and frames[-1] == r.num_frames == cfg.max_frames
+        assert len({f for s, f in reports if s == "simulating"}) >= 2  # frames reported while simulating
+    assert all(e.max_frames == cfg.max_frames for e in events)
+    # the reporting driver plays the same expert: the episode recorded without a callback is identical
+    same = results[0].path / "gt" / "tracks_world_m.npy"
+    np.testing.assert_array_equal(np.load(same), np.load(results0[0].path / "gt" / "tracks_world_m.npy"))
+    assert (results[0].path / "prompts.json").read_text() == (results0[0].path / "prompts.json").read_text()

@@ -2,7 +2,8 @@
 
 ``lift3d: stereo``: each tracked pixel ``(u, v)`` takes the disparity ``d`` bilinearly sampled at it
 (invalid neighbours ignored), ``z = fx B / d``, ``x_rect = z K_rect^-1 (u, v, 1)``, then
-``x_world = T_world_rect x_rect`` and ``x_obj = x_world - origin_world_m``. The object frame
+``x_world = T_world_rect x_rect`` and ``x_obj = x_world - origin_world_m``. With an ``egomotion`` stage in
+the pipeline, frame ``t`` uses ``T_world_rect @ egomotion.T_cam0_camt_m[t]`` (a moving endoscope). The object frame
 ``T_world_obj = (I, center(^wP_0))`` has the world's orientation and its origin at the centroid of the
 initial object point cloud ``^wP_0``: all frame-0 object-mask pixels (minus tools) with valid depth,
 back-projected into the world. Valid frame-0 depth is :func:`valid_object_depth`, the one rule the
@@ -160,6 +161,22 @@ def initial_object_origin(
     return object_origin_world(transform_points(ctx.rect.T_world_rect, p_rect))
 
 
+def camera_pose_world(rect: Any, frame: Mapping[str, np.ndarray]) -> np.ndarray:
+    """(4, 4) pose of frame ``t``'s rectified left camera in the world: ``rect.T_world_rect`` (frame 0's), times
+    ``frame["egomotion.T_cam0_camt_m"]`` when the pipeline has an ``egomotion`` stage (lift3d, tools, pointclouds)."""
+    T = np.asarray(rect.T_world_rect, dtype=np.float64)
+    if "egomotion.T_cam0_camt_m" in frame:
+        T = T @ np.asarray(frame["egomotion.T_cam0_camt_m"], dtype=np.float64)
+    return T
+
+
+def egomotion_frame(inputs: Mapping[str, Arrays], t: int) -> dict[str, np.ndarray]:
+    """``{"egomotion.T_cam0_camt_m": (4, 4)}`` of frame ``t`` when ``inputs`` hold an ``egomotion`` stage, else ``{}``."""
+    if "egomotion" not in inputs:
+        return {}
+    return {"egomotion.T_cam0_camt_m": np.asarray(inputs["egomotion"]["T_cam0_camt_m"][t])}
+
+
 class Lift3dCore:
     """The per-frame core of ``lift3d: stereo``, shared by :meth:`Lift3dStereo.process` (the offline
     episode runner) and :class:`flowkit.etl.online.OnlinePerception` (frame by frame).
@@ -193,7 +210,7 @@ class Lift3dCore:
             np.asarray(frame["depth.depth_m"]),
             K_rect=rect.K_rect,
             baseline_m=rect.baseline_m,
-            T_world_rect=rect.T_world_rect,
+            T_world_rect=camera_pose_world(rect, frame),
             origin_world_m=self.origin_world_m,
             params=self.params,
         )
@@ -209,6 +226,7 @@ class Lift3dStereo(EpisodeStage):
     version = "2"  # 2: frame-0 depth outliers (valid_object_depth) stay out of the origin
     config_cls = Lift3dStereoConfig
     inputs = ("tracks2d", "disparity", "depth", "masks")
+    optional_inputs = ("egomotion",)  # a moving endoscope: frame t in the frame-0 camera
     outputs = ("queries_obj_m", "visibility", "origin_world_m")
 
     def frame_core(self, ctx: Any, inputs: Mapping[str, Arrays], frame0: Mapping[str, np.ndarray]) -> Lift3dCore:
@@ -239,7 +257,8 @@ class Lift3dStereo(EpisodeStage):
         vis = np.zeros((T, K), dtype=bool)
         for t in range(T):  # one frame of the (possibly memory-mapped) maps at a time
             step = core.step({"tracks2d.tracks_uv": tracks[t], "tracks2d.visible": tracked[t],
-                              "disparity.disparity_px": disp[t], "depth.depth_m": depth[t]})
+                              "disparity.disparity_px": disp[t], "depth.depth_m": depth[t],
+                              **egomotion_frame(inputs, t)})
             out[t] = step["queries_obj_m"]
             vis[t] = step["visibility"]
         if not vis.any():

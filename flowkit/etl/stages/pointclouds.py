@@ -2,7 +2,8 @@
 
 ``pointclouds: masked_depth`` per frame: the object-mask pixels not on a tool (tool mask dilated by
 ``tool_margin_px``, so mixed object/tool depth at the tool's silhouette is dropped) with valid depth,
-back-projected with ``K_rect`` and moved into the object frame (``lift3d.origin_world_m``); then
+back-projected with ``K_rect`` and moved into the object frame (``lift3d.origin_world_m``; frame ``t``
+through ``egomotion.T_cam0_camt_m[t]`` when the pipeline has it); then
 
 1. voxel downsampling (``voxel_mm``; open3d ``voxel_down_sample``, voxel centroids), first, so that
    the cost of what follows depends on the object's extent in millimetres, not on its area in pixels
@@ -15,8 +16,9 @@ back-projected with ``K_rect`` and moved into the object frame (``lift3d.origin_
    point spacing, the larger of the voxel edge and the pixel pitch ``z / fx``, ``cluster_min_points``) keeps the largest cluster and every cluster or point
    within ``cluster_keep_gap_mm`` of it, so a detached clump of stereo outliers (dense enough to pass
    the statistical test, e.g. 28 of 1024 points 30 mm behind the surface) is removed,
-3. farthest point sampling down to ``num_points`` when more remain (open3d's, started like
-   :func:`flowkit.geometry.fps.farthest_point_sampling` at the point nearest the centroid),
+3. farthest point sampling down to ``num_points`` when more remain
+   (:func:`flowkit.geometry.fps.farthest_point_rows`, started at the point nearest the centroid, rows kept
+   in input order; open3d's C++ loop when installed, which picks the same rows),
 4. exactly ``num_points`` rows: when fewer real points remain they are repeated cyclically
    (``points[i % count]``), and ``count`` keeps the number of real ones.
 
@@ -40,23 +42,23 @@ from flowkit.errors import ConfigError
 from flowkit.etl.registry import register_stage
 from flowkit.etl.stage import Arrays, FrameStage, StageConfig, StageOutput
 from flowkit.etl.stages.masks import frame_array
-from flowkit.geometry.fps import farthest_point_sampling
+from flowkit.geometry.fps import farthest_point_rows
 from flowkit.geometry.frames import world_to_object
 
 
-def resample_exact(points: np.ndarray, n: int, *, fast: bool = False) -> tuple[np.ndarray, int]:
+def resample_exact(points: np.ndarray, n: int, *, fast: bool = True) -> tuple[np.ndarray, int]:
     """``(n, 3)`` rows from ``points`` (M, 3): FPS when M > n, cyclic repetition when M < n; returns (rows, real count).
 
-    ``fast`` uses open3d's C++ farthest point sampling (same start point, same greedy rule; ties may
-    break differently) instead of :func:`flowkit.geometry.fps.farthest_point_sampling` (O(M n) numpy).
+    FPS is :func:`flowkit.geometry.fps.farthest_point_rows`: the rows of
+    :func:`flowkit.geometry.fps.farthest_point_sampling` (started at the point nearest the centroid), in
+    input order. ``fast`` lets it run in open3d's C++ loop, which picks the same rows; ``fast=False`` forces
+    the numpy loop (same output, O(M n)).
     """
     m = points.shape[0]
     if m == 0:
         return np.full((n, 3), np.nan), 0
     if m > n:
-        if fast:
-            return _fps_open3d(points, n), n
-        return points[farthest_point_sampling(points, n)], n
+        return farthest_point_rows(points, n, use_open3d=fast), n
     return points[np.arange(n) % m], m
 
 
@@ -76,14 +78,6 @@ def _pixels_to_object(us: np.ndarray, vs: np.ndarray, z: np.ndarray, K: np.ndarr
     for i in range(3):
         out[:, i] = x * T[i, 0] + y * T[i, 1] + z * T[i, 2] + T[i, 3]
     return out
-
-
-def _fps_open3d(points: np.ndarray, n: int) -> np.ndarray:
-    import open3d as o3d
-
-    start = int(np.argmin(np.sum((points - points.mean(axis=0)) ** 2, axis=1)))
-    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, dtype=np.float64)))
-    return np.asarray(pcd.farthest_point_down_sample(n, start_index=start).points)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -157,6 +151,7 @@ class PointcloudsMaskedDepth(FrameStage):
     version = "3"  # 3: cluster-level outlier removal (DBSCAN)
     config_cls = PointcloudsMaskedDepthConfig
     inputs = ("masks", "depth", "lift3d")
+    optional_inputs = ("egomotion",)  # a moving endoscope: frame t through T_cam0_camt
     outputs = ("points_obj_m", "count")
 
     def process_frames(self, ctx: Any, inputs: Mapping[str, Arrays], frames: Iterator[Arrays]) -> Iterator[Arrays]:
@@ -200,7 +195,10 @@ class PointcloudsMaskedDepth(FrameStage):
             z = depth[vs, us].astype(np.float64)
             ok = np.isfinite(z) & (z > 0)
             vs, us, z = vs[ok], us[ok], z[ok]
-            pts = _pixels_to_object(us, vs, z, ctx.rect.K_rect, T_obj_rect)
+            T_obj_camt = T_obj_rect  # frame t's camera -> object frame (frame 0's without egomotion)
+            if "egomotion" in inputs:
+                T_obj_camt = T_obj_rect @ frame_array(item, inputs, "egomotion", "T_cam0_camt_m", t).astype(np.float64)
+            pts = _pixels_to_object(us, vs, z, ctx.rect.K_rect, T_obj_camt)
             # the cloud's point spacing before voxels: the pixel pitch on the surface, z / fx
             pitch_m = float(np.median(z)) / float(ctx.rect.K_rect[0, 0]) if z.size else 0.0
             pts = self._clean(pts, pixel_pitch_m=pitch_m)

@@ -1,7 +1,7 @@
 """``tools``: 3D jaw keypoints, jaw closure g_t and jaw midpoint p^jaw_t per tool (paper Sec. III-B).
 
 ``tools: stereo`` lifts the jaw keypoints of ``tracks2d`` (tip 1, tip 2, base) into the object frame of
-``lift3d.origin_world_m``.
+``lift3d.origin_world_m`` (frame ``t`` through ``egomotion.T_cam0_camt_m[t]`` when the pipeline has it).
 
 - Depth (``depth_source: tool_mask``, default): jaws are thin, so the disparity at a tip pixel is often
   invalid or belongs to the tissue behind it. Each keypoint takes the median valid depth of the pixels of
@@ -53,6 +53,7 @@ import numpy as np
 from flowkit.errors import ConfigError, StageError
 from flowkit.etl.registry import register_stage
 from flowkit.etl.stage import Arrays, EpisodeStage, StageConfig, StageOutput
+from flowkit.etl.stages.lift3d import camera_pose_world, egomotion_frame
 from flowkit.geometry.frames import backproject, transform_points, world_to_object
 from flowkit.geometry.jaws import point_on_ray_at_distance
 from flowkit.geometry.lifting import LiftParams, lift_points
@@ -184,7 +185,7 @@ class ToolsStereo(EpisodeStage):
     version = "5"
     config_cls = ToolsStereoConfig
     inputs = ("tracks2d", "disparity", "depth", "lift3d", "prompts")
-    optional_inputs = ("masks",)
+    optional_inputs = ("masks", "egomotion")
     outputs = ("jaw_points_obj_m", "jaw_midpoint_obj_m", "jaw_opening_m", "jaw_closed", "tool_visible")
 
     def frame_core(self, ctx: Any, inputs: Mapping[str, Arrays], frame0: Mapping[str, np.ndarray]) -> ToolsCore:
@@ -211,7 +212,7 @@ class ToolsStereo(EpisodeStage):
 
         def frame(t: int) -> dict[str, np.ndarray]:
             item = {"tracks2d.tool_kp_uv": kp_uv[t], "tracks2d.tool_kp_visible": kp_vis[t],
-                    "disparity.disparity_px": disp[t], "depth.depth_m": depth[t]}
+                    "disparity.disparity_px": disp[t], "depth.depth_m": depth[t], **egomotion_frame(inputs, t)}
             if tool_mask is not None:
                 item["masks.tool_mask"] = tool_mask[t]
             return item
@@ -352,6 +353,7 @@ class ToolsCore:
             for i in range(n):
                 pts[i], ok[i] = _lift_on_tool_mask(
                     kp_uv[i], kp_vis[i], depth, (tool_mask >> i) & 1 > 0, rect, self.origin_world_m, cfg,
+                    T_world_rect=camera_pose_world(rect, frame),
                 )
             return pts, ok
         p, v = lift_points(
@@ -361,7 +363,7 @@ class ToolsCore:
             depth,
             K_rect=rect.K_rect,
             baseline_m=rect.baseline_m,
-            T_world_rect=rect.T_world_rect,
+            T_world_rect=camera_pose_world(rect, frame),
             origin_world_m=self.origin_world_m,
             params=self.params,
         )
@@ -393,9 +395,10 @@ class ToolsCore:
 
 def _lift_on_tool_mask(
     uv: np.ndarray, vis: np.ndarray, depth_m: np.ndarray, mine: np.ndarray, rect: Any, origin: np.ndarray,
-    cfg: ToolsStereoConfig,
+    cfg: ToolsStereoConfig, *, T_world_rect: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """One tool's keypoints (3, 2) pixels -> (3, 3) object-frame metres and (3,) validity (module docstring)."""
+    """One tool's keypoints (3, 2) pixels -> (3, 3) object-frame metres and (3,) validity (module docstring);
+    ``T_world_rect``: this frame's camera pose (default ``rect.T_world_rect``, frame 0's)."""
     z = np.full(3, np.nan)
     for k in range(3):
         if vis[k] and np.all(np.isfinite(uv[k])):
@@ -436,7 +439,8 @@ def _lift_on_tool_mask(
             for k in tips_ok:
                 p_rect[k] = backproject(uv[k][None], np.array([mid[2]]), rect.K_rect)[0]
             p_rect[tips_ok] += mid - p_rect[tips_ok].mean(axis=0)
-    out[ok] = world_to_object(transform_points(rect.T_world_rect, p_rect[ok]), origin)
+    T = rect.T_world_rect if T_world_rect is None else T_world_rect
+    out[ok] = world_to_object(transform_points(T, p_rect[ok]), origin)
     return out, ok
 
 
