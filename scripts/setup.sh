@@ -60,4 +60,20 @@ fi
 pip_install -e '.[dev]'
 "$VENV/bin/python" -c 'import flowkit, lerobot, open3d, cv2, pybullet, rerun, mcap_ros2' \
   || { echo "flowkit's dependencies did not import; see the messages above" >&2; exit 1; }
+
+# LeRobot's own tools (lerobot-dataset-viz, lerobot-train, LeRobotDataset without video_backend=) decode videos
+# with torchcodec whenever it is installed and fall back to pyav only when it is not. The torchcodec that lerobot
+# 0.4.4 resolves to (0.10) is built for torch 2.10, not the torch 2.9.1 pinned above, and also needs FFmpeg's
+# shared libraries, so it fails on first use ("Could not load libtorchcodec"). flowkit itself probes and uses
+# pyav; remove a torchcodec that cannot decode so LeRobot's tools use pyav too (docs/dataset.md). To use
+# torchcodec instead: install FFmpeg 4-8 (apt-get install ffmpeg) and the torchcodec release of your torch
+# (torch 2.9: pip install 'torchcodec==0.9.*'); this check then keeps it.
+if "$VENV/bin/python" -c 'import importlib.util as u, sys; sys.exit(0 if u.find_spec("torchcodec") else 1)'; then
+  if ! "$VENV/bin/python" -c 'import sys; from flowkit.dataset.backend import probe_video_backend as p
+sys.exit(0 if p() == "torchcodec" else 1)' >/dev/null 2>&1; then
+    echo "torchcodec cannot decode videos here (FFmpeg's shared libraries or a matching torch are missing);" \
+         "removing it so that lerobot-dataset-viz and lerobot-train read videos with pyav"
+    "$VENV/bin/python" -m pip uninstall -y -q torchcodec
+  fi
+fi
 touch "$VENV/.flowkit-installed"

@@ -20,18 +20,39 @@ than every other episode's and fail (ValueError, or SIGABRT in its native code);
 motion to learn from."""
 
 
+def include_actions_for(arrays: EpisodeArrays, setting: bool | None, dataset: DatasetLayout | None) -> bool:
+    """Whether ``arrays`` gets ``observation.state``/``action``, given ``DatasetWriterConfig.include_actions``
+    (``setting``) and the layout of the dataset it joins (None: a new dataset).
+
+    None follows the data: on when the episode has kinematics (``ee_pose_world``), except that an existing
+    dataset keeps its features (one written without them stays without). True requires kinematics; False
+    never writes them.
+    """
+    if setting is None:
+        has = arrays.ee_pose_world is not None
+        return has if dataset is None else has and dataset.n_arms is not None
+    if setting and arrays.ee_pose_world is None:
+        raise InputError(
+            f"episode {arrays.name!r}: include_actions is set but the recording has no kinematics "
+            "(gt/ee_pose_world.npy, gt/jaw_angle_rad.npy); set dataset include_actions to null (on when "
+            "present) or false"
+        )
+    return bool(setting)
+
+
 def check_episode(
     arrays: EpisodeArrays,
     *,
     image_hw: tuple[int, int],
-    include_actions: bool,
+    include_actions: bool | None,
     dataset: tuple[DatasetLayout, int] | None = None,
 ) -> tuple[DatasetLayout, int]:
     """Raise :class:`InputError` unless ``arrays`` can be written as one more episode of a dataset.
 
     ``image_hw``: (height, width) of one rectified eye, pixels. ``dataset``: the (layout, fps) the
     dataset already has (from its ``meta/flowkit/dataset.json`` or from the first episode of this run);
-    None for the first episode. Returns this episode's (layout, integer fps). Checks: at least
+    None for the first episode. ``include_actions``: ``DatasetWriterConfig.include_actions`` (resolved by
+    :func:`include_actions_for`). Returns this episode's (layout, integer fps). Checks: at least
     ``MIN_FRAMES`` frames; no contact without a tool (a tool-free recording
     is allowed and has contact 0 everywhere); finite cloud rows within ``count``; finite covered
     queries (finite contact is checked by :class:`EpisodeArrays` itself); the same N, H, tools, image size and fps as the dataset (fewer queries K are padded
@@ -72,9 +93,10 @@ def check_episode(
             "splines stage's cache entry is corrupt: rerun flowkit extract with --from splines"
         )
     fps = round(float(arrays.fps))
+    with_actions = include_actions_for(arrays, include_actions, None if dataset is None else dataset[0])
     layout = DatasetLayout(K=arrays.num_queries, N=arrays.num_points, H=int(arrays.horizon),
                            n_tools=arrays.num_tools, image_hw=tuple(int(x) for x in image_hw),
-                           n_arms=arrays.num_arms if include_actions else None)
+                           n_arms=arrays.num_arms if with_actions else None)
     if dataset is None:
         return layout, fps
     want, want_fps = dataset

@@ -22,9 +22,14 @@ class DatasetWriterConfig:
     ``libsvtav1`` on CPU at 640x480 and gives smaller files at LeRobot's crf 30
     (benchmarks/bench_dataset.py, docs/dataset.md)."""
 
-    include_actions: bool = False
-    """Also write simulator action labels as ``observation.state``/``action`` for baselines (needs
-    ``EpisodeArrays.ee_pose_world``/``jaw_angle_rad``). Never read on the SurgFlow path."""
+    include_actions: bool | None = None
+    """Write LeRobot's conventional ``observation.state``/``action`` features from the recording's
+    kinematics (a simulator recording's ``gt/``): per arm the end-effector position (m, object frame),
+    orientation as a quaternion (qx, qy, qz, qw) and jaw angle (rad); ``action`` is the next frame's
+    state (docs/dataset.md). None (default): on when the episode has kinematics
+    (``EpisodeArrays.ee_pose_world``), and, when adding to an existing dataset, only if that dataset
+    has them; True: required (an episode without kinematics is refused); False: never. Stock LeRobot
+    policies (``lerobot-train --policy.type=act``) need them; the SurgFlow path never reads them."""
 
     commit_every: int = 1
     """Episodes written per stage-and-swap commit. 1: a crash loses at most the episode being written;
@@ -52,7 +57,9 @@ class DatasetWriterConfig:
     fall back to pyav)."""
 
     robot_type: str | None = None
-    """LeRobot ``robot_type`` in meta/info.json (None: video-only demonstrations)."""
+    """LeRobot ``robot_type`` in meta/info.json. None (default): the first episode's
+    ``EpisodeArrays.robot_type`` (the recording's ``meta.json`` ``robot``, e.g. ``dvrk``), itself None
+    when the recording does not name its robot."""
 
     def __post_init__(self) -> None:
         if not isinstance(self.vcodec, str) or not self.vcodec:
@@ -66,6 +73,15 @@ class DatasetWriterConfig:
         if self.commit_interval_s is not None and not self.commit_interval_s > 0:
             raise ConfigError(
                 f"DatasetWriterConfig.commit_interval_s must be > 0 seconds or None, got {self.commit_interval_s!r}"
+            )
+        if self.include_actions not in (None, True, False):
+            raise ConfigError(
+                f"DatasetWriterConfig.include_actions must be true, false or null (on when the recording has "
+                f"kinematics), got {self.include_actions!r}"
+            )
+        if self.robot_type is not None and (not isinstance(self.robot_type, str) or not self.robot_type):
+            raise ConfigError(
+                f"DatasetWriterConfig.robot_type must be a robot name such as 'dvrk' or None, got {self.robot_type!r}"
             )
         if self.encoder_threads is not None and self.encoder_threads < 1:
             raise ConfigError(

@@ -64,7 +64,10 @@ class EpisodeArrays:
       ``horizon``: H of the contact-flow targets (from the pipeline config).
     - ``quality``: extra JSON-able quality figures from the pipeline, stored in the episode's meta file.
     - ``ee_pose_world`` (T, n_arms, 4, 4) and ``jaw_angle_rad`` (T, n_arms): optional simulator action
-      labels (see :func:`load_gt_actions`), written only with ``DatasetWriterConfig.include_actions``.
+      labels (see :func:`load_gt_actions`), written as ``observation.state``/``action`` unless
+      ``DatasetWriterConfig.include_actions`` is False.
+    - ``robot_type``: the robot that made the recording (its ``meta.json`` ``robot``, e.g. ``dvrk``), or
+      None when unknown; becomes LeRobot's ``robot_type`` in ``meta/info.json``.
     """
 
     name: str
@@ -86,6 +89,7 @@ class EpisodeArrays:
     quality: dict[str, Any] = field(default_factory=dict)
     ee_pose_world: np.ndarray | None = None
     jaw_angle_rad: np.ndarray | None = None
+    robot_type: str | None = None
 
     def __post_init__(self) -> None:
         where = f"episode {self.name!r}"
@@ -134,6 +138,8 @@ class EpisodeArrays:
             )
         if not np.isfinite(np.asarray(self.origin_world_m)).all():
             raise InputError(f"{where}: origin_world_m is not finite: {self.origin_world_m}")
+        if self.robot_type is not None and (not isinstance(self.robot_type, str) or not self.robot_type):
+            raise InputError(f"{where}: EpisodeArrays.robot_type must be a robot name or None, got {self.robot_type!r}")
         if (self.ee_pose_world is None) != (self.jaw_angle_rad is None):
             raise InputError(f"{where}: give both ee_pose_world and jaw_angle_rad, or neither")
         if self.ee_pose_world is not None:
@@ -219,13 +225,27 @@ class LazyEpisode:
         return arrays
 
 
-def load_gt_actions(recording_dir: str | Path) -> tuple[np.ndarray, np.ndarray] | None:
+def recording_robot_type(meta: dict[str, Any]) -> str | None:
+    """LeRobot ``robot_type`` of a recording from its parsed ``meta.json``: the ``robot`` entry
+    (``flowkit sim record`` writes e.g. ``"dvrk"``, ``"lapsurgie"``), else ``robot_type``; None when it
+    names none."""
+    for key in ("robot", "robot_type"):
+        value = meta.get(key) if isinstance(meta, dict) else None
+        if isinstance(value, str) and value.strip():
+            return value.strip()
+    return None
+
+
+def load_gt_actions(recording_dir: str | Path, *, required: bool = True) -> tuple[np.ndarray, np.ndarray] | None:
     """Read simulator action labels ``gt/ee_pose_world.npy`` (T, n_arms, 4, 4) and
-    ``gt/jaw_angle_rad.npy`` (T, n_arms) of a recording folder; None when the folder has no ``gt/``."""
+    ``gt/jaw_angle_rad.npy`` (T, n_arms) of a recording folder; None when the folder has no ``gt/``, or
+    (``required`` False) when ``gt/`` lacks either file."""
     gt = Path(recording_dir) / GT_DIR
     if not gt.is_dir():
         return None
     pose_path, jaw_path = gt / GT_EE_POSE, gt / GT_JAW_ANGLE
+    if not required and not (pose_path.is_file() and jaw_path.is_file()):
+        return None
     for path in (pose_path, jaw_path):
         if not path.is_file():
             raise InputError(f"{path}: missing; {gt} must hold both {GT_EE_POSE} and {GT_JAW_ANGLE}")

@@ -16,7 +16,13 @@ import numpy as np
 
 from flowkit.dataset.checks import check_episode
 from flowkit.dataset.config import DatasetWriterConfig
-from flowkit.dataset.episode import EpisodeArrays, LazyEpisode, load_gt_actions, pad_queries
+from flowkit.dataset.episode import (
+    EpisodeArrays,
+    LazyEpisode,
+    load_gt_actions,
+    pad_queries,
+    recording_robot_type,
+)
 from flowkit.dataset.writer import WriteResult, write_dataset
 from flowkit.errors import ConfigError, FlowkitError
 from flowkit.etl.cache import StageCache
@@ -30,7 +36,7 @@ def _task_string(meta: dict[str, Any], episode: str, spec_path: Path, override: 
     for key in ("task", "task_description"):
         if isinstance(meta.get(key), str) and meta[key].strip():
             return meta[key].strip()
-    parent = spec_path.parent.name if spec_path.is_dir() else spec_path.parent.name
+    parent = spec_path.parent.name
     return parent or episode
 
 
@@ -48,8 +54,11 @@ def writer_config(dataset_section: dict[str, Any]) -> tuple[DatasetWriterConfig,
 
 
 def cached_episode_arrays(cache_dir: Path, episode: str, *, spec, task: str, horizon: int,
-                          pipeline_resolved: dict[str, Any], include_actions: bool) -> EpisodeArrays:
-    """Build the writer's arrays for ``episode`` from its cache entries (frames re-decoded and rectified)."""
+                          pipeline_resolved: dict[str, Any], include_actions: bool | None) -> EpisodeArrays:
+    """Build the writer's arrays for ``episode`` from its cache entries (frames re-decoded and rectified).
+
+    The recording's kinematics (``gt/``, simulator recordings) are read unless ``include_actions`` is False,
+    and its robot (``meta.json`` ``robot``) becomes ``robot_type``."""
     from flowkit.calib.rectify import compute_rectification
     from flowkit.calib.stereo import StereoCalibration
     from flowkit.io import open_source
@@ -70,7 +79,8 @@ def cached_episode_arrays(cache_dir: Path, episode: str, *, spec, task: str, hor
     rect = compute_rectification(calib, alpha=alpha)
     source = open_source(spec, left_topic=info.get("left_topic"), right_topic=info.get("right_topic"))
     frames = (rect.rectify(f.left, f.right) for f in source.frames())
-    actions = load_gt_actions(spec.path if Path(spec.path).is_dir() else Path(spec.path).parent) if include_actions else None
+    recording = spec.path if Path(spec.path).is_dir() else Path(spec.path).parent
+    actions = None if include_actions is False else load_gt_actions(recording, required=bool(include_actions))
     vis = np.asarray(lift["visibility"], bool)
     quality = {"num_queries": int(vis.shape[1]),  # before padding: summaries count real queries only
                "queries_lost_at_end": float(1.0 - vis[-1].mean()) if vis.size else 1.0,
@@ -87,6 +97,7 @@ def cached_episode_arrays(cache_dir: Path, episode: str, *, spec, task: str, hor
         calibration=info["calibration"], config=pipeline_resolved, quality=quality,
         ee_pose_world=None if actions is None else actions[0],
         jaw_angle_rad=None if actions is None else actions[1],
+        robot_type=recording_robot_type(info.get("meta") or {}),
     )
     # every episode of a dataset has the pipeline's K, even when its frame-0 mask gave fewer queries
     num_queries = pipeline_resolved["stages"].get("queries", {}).get("config", {}).get("num_queries")
@@ -125,7 +136,7 @@ def write_dataset_from_results(results: Iterable[Any], cache_dir: Path, pipeline
 
 
 def _checked_sources(results: Iterable[Any], source, out: Path, cache_dir: Path, *,
-                     include_actions: bool) -> Iterator[LazyEpisode]:
+                     include_actions: bool | None) -> Iterator[LazyEpisode]:
     """The successful results' episodes, each checked (:func:`flowkit.dataset.checks.check_episode`)
     before the writer gets it; a refused episode's result is marked failed with the reason and skipped,
     so the other episodes are still written. Episodes already in the dataset pass unloaded (the writer

@@ -26,6 +26,7 @@ import numpy as np
 
 import flowkit
 from flowkit.dataset import backend, keys
+from flowkit.dataset.checks import include_actions_for
 from flowkit.dataset.config import DatasetWriterConfig
 from flowkit.dataset.episode import EpisodeArrays, EpisodeSource, pad_queries
 from flowkit.dataset.features import DatasetLayout, build_features
@@ -35,6 +36,7 @@ from flowkit.dataset.meta import (
     episode_meta_path,
     read_dataset_meta,
     read_episode_metas,
+    read_json,
     read_layout,
     write_json_atomic,
 )
@@ -412,6 +414,7 @@ class _StagedSession:
         self.dataset: Any = None
         self.layout: DatasetLayout | None = None
         self.fps: int | None = None
+        self.robot_type: str | None = None  # LeRobot's meta/info.json robot_type of the dataset
         self.next_index = 0
         self.added: list[tuple[int, str, int]] = []  # (episode index, source name, frames) this commit
         self.video_backend = backend.resolve_video_backend(cfg.video_backend)
@@ -420,6 +423,7 @@ class _StagedSession:
             self.layout = read_layout(self.staging)
             meta = read_dataset_meta(self.staging)
             self.fps = int(meta["fps"])
+            self.robot_type = read_json(self.staging / "meta" / "info.json").get("robot_type")
             if meta.get("vcodec") != cfg.vcodec:
                 log.warning(
                     "%s was encoded with %s; new episodes use %s", root, meta.get("vcodec"), cfg.vcodec
@@ -447,14 +451,15 @@ class _StagedSession:
     def _required(self) -> tuple[str, ...]:
         return ("vcodec", "streaming_encoding", "encoder_threads")
 
-    def _create(self, layout: DatasetLayout, fps: int) -> None:
+    def _create(self, layout: DatasetLayout, fps: int, robot_type: str | None) -> None:
         cls = backend.lerobot_dataset_class()
+        self.robot_type = self.cfg.robot_type or robot_type
         self.dataset = cls.create(
             repo_id=self.repo_id,
             fps=fps,
             root=self.staging,
             features=build_features(layout),
-            robot_type=self.cfg.robot_type,
+            robot_type=self.robot_type,
             use_videos=True,
             **backend.supported_kwargs("create", self._encoder_kwargs(), required=self._required()),
         )
@@ -482,7 +487,8 @@ class _StagedSession:
             log.info("episode %r: %d queries padded to the dataset's K=%d (never covered)",
                      arrays.name, arrays.num_queries, self.layout.K)
             arrays = pad_queries(arrays, self.layout.K)
-        per_frame = episode_frame_arrays(arrays, include_actions=self.cfg.include_actions)
+        with_actions = include_actions_for(arrays, self.cfg.include_actions, self.layout)
+        per_frame = episode_frame_arrays(arrays, include_actions=with_actions)
         frames = iter(arrays.frames)
         first = next(frames, None)
         if first is None:
@@ -490,9 +496,13 @@ class _StagedSession:
                 f"episode {arrays.name!r}: frames yielded no stereo pair; expected {arrays.num_frames}"
             )
         image_hw = _check_pair(arrays.name, 0, first, None)
-        layout = layout_of(arrays, image_hw, include_actions=self.cfg.include_actions)
+        layout = layout_of(arrays, image_hw, include_actions=with_actions)
         if self.dataset is None:
-            self._create(layout, fps)
+            self._create(layout, fps, arrays.robot_type)
+        if self.cfg.robot_type is None and arrays.robot_type not in (None, self.robot_type) and self.robot_type:
+            warnings.append(f"recorded with robot {arrays.robot_type!r} but the dataset's robot_type is "
+                            f"{self.robot_type!r} (meta/info.json); LeRobot keeps one robot_type per dataset")
+            log.warning("episode %r: %s", arrays.name, warnings[-1])
         self._check_compatible(arrays.name, layout, fps)
 
         T = arrays.num_frames
@@ -543,7 +553,8 @@ class _StagedSession:
                 "calibration": _jsonable(arrays.calibration, arrays.name, "calibration"),
                 "config": _jsonable(arrays.config, arrays.name, "config"),
                 "quality": {**_jsonable(arrays.quality, arrays.name, "quality"), **quality},
-                "has_actions": bool(self.cfg.include_actions),
+                "has_actions": with_actions,
+                "robot_type": arrays.robot_type,
                 "warnings": warnings,
                 "flowkit_version": flowkit.__version__,
             },

@@ -30,6 +30,16 @@ def action_dataset(tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="session")
+def kinematic_dataset(tmp_path_factory) -> Path:
+    """Two episodes from a "dvrk" recording with kinematics, written with the default config (so with
+    observation.state/action and robot_type); treat as read-only."""
+    root = tmp_path_factory.mktemp("ds") / "kinematic"
+    episodes = [make_episode(f"rec_{i}", seed=i, with_actions=True, robot_type="dvrk") for i in range(2)]
+    write_dataset(root, REPO_ID, episodes, TEST_CFG)
+    return root
+
+
+@pytest.fixture(scope="session")
 def plain_dataset(tmp_path_factory) -> Path:
     """Two episodes (rec_a, rec_b), default config; treat as read-only."""
     root = tmp_path_factory.mktemp("ds") / "plain"

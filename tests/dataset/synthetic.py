@@ -41,6 +41,7 @@ def make_episode(
     task: str = "grasp and lift the tissue",
     with_actions: bool = False,
     fps: float = FPS,
+    robot_type: str | None = None,
 ) -> EpisodeArrays:
     """A deterministic episode: queries drift along +x, query 0 uncovered at the end, one tool closes."""
     rng = np.random.default_rng(seed)
@@ -89,4 +90,5 @@ def make_episode(
         quality={"tracker_lost": 0},
         ee_pose_world=pose,
         jaw_angle_rad=jaw_angle,
+        robot_type=robot_type,
     )

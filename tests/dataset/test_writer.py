@@ -12,9 +12,9 @@ import torch
 from flowkit.dataset import keys
 from flowkit.dataset.backend import probe_video_backend
 from flowkit.dataset.config import DatasetWriterConfig
+from flowkit.dataset.episode import pad_queries
 from flowkit.dataset.meta import episode_meta_path, read_dataset_meta
 from flowkit.dataset.reader import episode_arrays, load_dataset
-from flowkit.dataset.episode import pad_queries
 from flowkit.dataset.writer import episode_frame_arrays, write_dataset
 from flowkit.errors import ConfigError, InputError
 from tests.dataset.conftest import REPO_ID, TEST_CFG
