@@ -214,7 +214,7 @@ def _register_optional_commands() -> None:
     import importlib
 
     for mod in ("flowkit.cli.dataset_cmds", "flowkit.cli.train_cmds", "flowkit.cli.sim_cmds",
-                "flowkit.cli.deploy_cmds"):
+                "flowkit.cli.deploy_cmds", "flowkit.cli.eval_cmds"):
         try:
             m = importlib.import_module(mod)
         except ModuleNotFoundError as exc:
