@@ -73,7 +73,9 @@ def register(app: typer.Typer, friendly) -> None:
         num_queries: int = typer.Option(64, help="K, queries per episode (the extraction default)."),
         num_points: int = typer.Option(1024, help="N, object cloud points per frame."),
         horizon: int = typer.Option(16, help="H, future steps of the contact-flow targets."),
-        include_actions: bool = typer.Option(False, help="Also write gt/ action labels (observation.state, action)."),
+        include_actions: Optional[bool] = typer.Option(
+            None, "--include-actions/--no-include-actions",
+            help="Write gt/ kinematics as observation.state / action (default: when the recordings have them)."),
     ) -> None:
         """Write the contact-flow dataset of recordings from their ground truth (gt/), beside an extracted one."""
         from flowkit.cli.console import cli_console

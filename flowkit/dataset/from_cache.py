@@ -77,7 +77,8 @@ def cached_episode_arrays(cache_dir: Path, episode: str, *, spec, task: str, hor
     calib = StereoCalibration.from_dict(info["calibration"], source=info.get("calibration_source", "episode.json"))
     alpha = float(pipeline_resolved["stages"].get("rectify", {}).get("config", {}).get("alpha", 0.0))
     rect = compute_rectification(calib, alpha=alpha)
-    source = open_source(spec, left_topic=info.get("left_topic"), right_topic=info.get("right_topic"))
+    source = open_source(spec, left_topic=info.get("left_topic"), right_topic=info.get("right_topic"),
+                         stamp_tolerance_s=info.get("stamp_tolerance_s"), stamp_offset_s=info.get("stamp_offset_s"))
     frames = (rect.rectify(f.left, f.right) for f in source.frames())
     recording = spec.path if Path(spec.path).is_dir() else Path(spec.path).parent
     actions = None if include_actions is False else load_gt_actions(recording, required=bool(include_actions))

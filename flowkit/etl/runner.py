@@ -533,7 +533,9 @@ def _write_episode_record(cache: StageCache, spec, source, calib, opts: ExtractO
     rec = {"episode": spec.name, "path": str(Path(spec.path).absolute()), "kind": spec.kind,
            "files": [str(Path(f).absolute()) for f in spec.files], "num_frames": ctx.num_frames, "fps": ctx.fps,
            "image_size": list(ctx.image_size), "calibration": calib.to_dict(), "calibration_source": calib.source,
-           "left_topic": opts.left_topic, "right_topic": opts.right_topic, "meta": ctx.meta}
+           "left_topic": opts.left_topic, "right_topic": opts.right_topic, "meta": ctx.meta,
+           # how the eyes were paired (stamped sources), so that re-reading the frames pairs them the same way
+           "stamp_tolerance_s": opts.stamp_tolerance_s, "stamp_offset_s": getattr(source, "stamp_offset_s", None)}
     _atomic_write_text(d / "episode.json", json.dumps(rec, indent=1, sort_keys=True, default=str) + "\n")
 
 

@@ -35,7 +35,14 @@ from typing import Any
 import numpy as np
 
 from flowkit.dataset.config import DatasetWriterConfig
-from flowkit.dataset.episode import GT_DIR, EpisodeArrays, LazyEpisode, load_gt_actions, pad_queries
+from flowkit.dataset.episode import (
+    GT_DIR,
+    EpisodeArrays,
+    LazyEpisode,
+    load_gt_actions,
+    pad_queries,
+    recording_robot_type,
+)
 from flowkit.dataset.writer import WriteResult, write_dataset
 from flowkit.errors import ConfigError, InputError
 from flowkit.etl.stages.contact import ContactFilteredConfig, contact_evidence, contact_filter
@@ -178,9 +185,12 @@ def truth_episode_arrays(folder: str | Path, cfg: TruthDatasetConfig) -> Episode
     if spec is None:
         raise InputError(f"{folder}: no stereo videos found; re-record the episode with flowkit sim record")
     frames = (rect.rectify(f.left, f.right) for f in open_source(spec).frames())
-    actions = load_gt_actions(folder) if cfg.writer.include_actions else None
+    # kinematics unless switched off (None: when the recording has them), as extracted datasets do
+    include = cfg.writer.include_actions
+    actions = None if include is False else load_gt_actions(folder, required=bool(include))
     arrays = EpisodeArrays(
         name=spec.name, task=str(meta.get("task") or meta.get("task_name") or spec.name), fps=float(meta["fps"]),
+        robot_type=recording_robot_type(meta),
         horizon=cfg.horizon, frames=frames, points_obj_m=points, count=count,
         queries_smooth_m=queries.astype(np.float32), coverage=np.ones(vis_q.shape, dtype=bool), visibility=vis_q,
         contact=contact.astype(np.float32), jaw_midpoint_obj_m=mid.astype(np.float32), jaw_closed=closed,

@@ -88,7 +88,8 @@ def _frames(info: dict, rect, rectify_entry):
     try:
         specs = [s for s in discover_episodes(Path(info["path"])) if s.name == info["episode"]] or \
             discover_episodes(Path(info["path"]))
-        source = open_source(specs[0], left_topic=info.get("left_topic"), right_topic=info.get("right_topic"))
+        source = open_source(specs[0], left_topic=info.get("left_topic"), right_topic=info.get("right_topic"),
+                             stamp_tolerance_s=info.get("stamp_tolerance_s"), stamp_offset_s=info.get("stamp_offset_s"))
     except Exception:  # recording moved away: show the arrays without images
         return iter(())
     return (rect.rectify(f.left, f.right) for f in source.frames())

@@ -74,3 +74,25 @@ def test_unrecognisable_folder(tmp_path):
     (tmp_path / "in" / "notes.txt").write_text("hello")
     with pytest.raises(InputError):
         extract(ExtractOptions(pipeline="stereo", input=tmp_path / "in", out=tmp_path / "ds"))
+
+
+def test_the_pairing_of_an_offset_mcap_is_recorded_for_rereading(tmp_path):
+    """A right eye trailing by 1.2 frame periods is paired on the estimated offset; episode.json records it, so
+    the dataset writer and inspect (which re-open the recording from it) pair the frames the same way."""
+    from flowkit.io import discover_episodes, open_source
+
+    frames = render_frames(SPEC)
+    d = tmp_path / "in" / "ep"
+    d.mkdir(parents=True)
+    li, ri = _infos(SPEC)
+    write_stereo_mcap(d / "ep.mcap", [(t / SPEC.fps, l, r) for t, (l, r) in enumerate(frames)],
+                      left_info=li, right_info=ri, compressed=False, right_stamp_offset_s=1.2 / SPEC.fps)
+    r = extract(ExtractOptions(pipeline="stereo", input=tmp_path / "in", out=tmp_path / "ds", until="depth"))
+    assert r.ok, r.episodes[0].error
+    info = json.loads((r.cache_dir / "episodes" / "ep" / "episode.json").read_text())
+    assert info["stamp_offset_s"] == pytest.approx(0.12, abs=1e-6) and info["stamp_tolerance_s"] is None
+    again = open_source(discover_episodes(d)[0], stamp_offset_s=info["stamp_offset_s"],
+                        stamp_tolerance_s=info["stamp_tolerance_s"])
+    first = next(iter(again.frames()))
+    np.testing.assert_array_equal(first.right, frames[0][1])  # the right frame stamped 120 ms later
+    assert _median_disparity_error(r, "ep") < 0.5
