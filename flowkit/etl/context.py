@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 from flowkit.calib.rectify import Rectification
@@ -24,6 +25,8 @@ class EpisodeContext:
         prompts: the frame-0 annotator prompts (:class:`flowkit.etl.prompts.Prompts`) or None when the
             recording has none; only stages that list ``"prompts"`` among their inputs may read it.
         meta: recording metadata (task string, robot name, ...) from ``meta.json`` when present.
+        recording_dir: the folder of the recording (its own folder, or the folder holding its file), where
+            side files such as ``camera_poses.csv`` are found; None when the caller does not know it.
     """
 
     episode: str
@@ -34,3 +37,4 @@ class EpisodeContext:
     rect: Rectification
     prompts: Any = None
     meta: dict[str, Any] = field(default_factory=dict)
+    recording_dir: Path | None = None

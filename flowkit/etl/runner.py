@@ -25,7 +25,7 @@ import cv2
 import numpy as np
 
 from flowkit.errors import ConfigError, FlowkitError, InputError, StageError
-from flowkit.etl.cache import CacheEntry, RunLock, StageCache, stable_json, stage_key
+from flowkit.etl.cache import CacheEntry, RunLock, StageCache, file_sha256, stable_json, stage_key
 from flowkit.etl.context import EpisodeContext
 from flowkit.etl.pipeline import Pipeline, load_pipeline
 from flowkit.etl.stage import EpisodeStage, FrameStage, StageOutput
@@ -435,7 +435,8 @@ def run_episode(spec, pipeline: Pipeline, opts: ExtractOptions, progress: Progre
             prompts, prompts_digest = _prompts_for(source, spec.name)
         ctx = EpisodeContext(episode=spec.name, num_frames=num_frames, fps=float(source.fps),
                              image_size=(int(w), int(h)), calibration=calib, rect=rect, prompts=prompts,
-                             meta=_episode_meta(source, opts, result.warnings if makes_dataset else None))
+                             meta=_episode_meta(source, opts, result.warnings if makes_dataset else None),
+                             recording_dir=Path(spec.path) if Path(spec.path).is_dir() else Path(spec.path).parent)
         cache = StageCache(opts.cache_dir)
         cache.clean_stale(spec.name)
         _write_episode_record(cache, spec, source, calib, opts, ctx)
@@ -460,6 +461,9 @@ def run_episode(spec, pipeline: Pipeline, opts: ExtractOptions, progress: Progre
                         f"episode {spec.name}: stage {stage_name} needs frame-0 prompts but there is no "
                         f"prompts.json next to {spec.path}; write one (see schemas/prompts.schema.json)")
             input_keys = {n: keys[n] for n in reads}
+            files = spec_stage.build().external_files(ctx)
+            if files:  # side files the stage reads (a recorded pose stream): their content is part of the key
+                input_keys["files"] = {str(p): file_sha256(p) if Path(p).is_file() else "missing" for p in files}
             key = stage_key(stage=stage_name, impl=spec_stage.impl, version=cls.version,
                             config=spec_stage.config.to_dict(), inputs=input_keys)
             forced = first_forced is not None and i >= first_forced

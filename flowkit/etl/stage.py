@@ -20,6 +20,7 @@ import math
 from abc import ABC, abstractmethod
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, ClassVar
 
 import numpy as np
@@ -125,6 +126,12 @@ class Stage(ABC):
                 f"got {type(self.config).__name__}"
             )
 
+
+    def external_files(self, ctx: Any) -> list[Path]:
+        """Files outside the pipeline's arrays that this stage reads for the episode (e.g. a recorded camera
+        pose stream): the runner puts their sha256 into the stage's cache key, so editing one recomputes the
+        stage. Default: none."""
+        return []
 
     def reads_frames(self) -> bool:
         """Whether the runner must decode and rectify frames for this stage (``"frames"`` in inputs)."""

@@ -215,3 +215,35 @@ def test_pointclouds_lift_frame_t_through_the_camera_motion():
     np.testing.assert_allclose(still[1], still[0], atol=1e-6)  # the same pixels: the same points
     # ... seen from 10 mm to the right: 10 mm to the right in the frame-0 camera (to the 1 mm voxels and FPS)
     np.testing.assert_allclose(moved[1] - moved[0], [0.01, 0, 0], atol=1.5e-3)
+
+
+def test_a_pose_csv_next_to_the_recording_is_found_and_keys_the_cache(tmp_path: Path):
+    """egomotion: recorded finds camera_poses.csv beside the recording (the runner's ctx.recording_dir), and the
+    CSV's content is part of the stage's cache key: unchanged -> cached, edited -> recomputed."""
+    from flowkit.etl.cache import load_array
+    from flowkit.etl.runner import ExtractOptions, extract
+    from flowkit.testing.synthetic import SyntheticStereoSpec, write_frame_dir_episode
+
+    ep = write_frame_dir_episode(tmp_path / "in" / "ep", SyntheticStereoSpec(width=96, height=72, num_frames=3))
+    (ep / "camera_poses.csv").write_text("frame,x,y,z,qx,qy,qz,qw\n0,0,0,0,0,0,0,1\n1,1,0,0,0,0,0,1\n2,2,0,0,0,0,0,1\n")
+    pipe = tmp_path / "recorded.yaml"
+    pipe.write_text("name: recorded\nstages:\n  rectify: {impl: opencv, config: {}}\n"
+                    "  egomotion: {impl: recorded, config: {position_unit: mm}}\n")
+    opts = ExtractOptions(pipeline=pipe, input=tmp_path / "in", out=tmp_path / "ds", workers=1)
+
+    def run():
+        r = extract(opts)
+        (e,) = r.episodes
+        assert e.ok, e.error
+        status = {s.stage: s.status for s in e.stages}["egomotion"]
+        T = np.asarray(load_array(r.cache_dir / "episodes" / "ep" / "egomotion" / "T_cam0_camt_m"))
+        return status, T
+
+    status, T = run()
+    assert status == "computed"
+    np.testing.assert_allclose(T[2, :3, 3], [0.002, 0, 0], atol=1e-12)  # 2 mm along the rectified x
+    assert run()[0] == "cached"
+    (ep / "camera_poses.csv").write_text("frame,x,y,z,qx,qy,qz,qw\n0,0,0,0,0,0,0,1\n1,1,0,0,0,0,0,1\n2,5,0,0,0,0,0,1\n")
+    status, T = run()
+    assert status == "computed"
+    np.testing.assert_allclose(T[2, :3, 3], [0.005, 0, 0], atol=1e-12)

@@ -618,6 +618,10 @@ class EgomotionRecorded(EpisodeStage):
     inputs = ()
     outputs = OUTPUTS
 
+    def external_files(self, ctx: Any) -> list[Path]:
+        """The pose CSV: its content is part of the cache key (editing it recomputes the stage)."""
+        return [resolve_poses_path(ctx, self.config.path)]
+
     def process(self, ctx: Any, inputs: Mapping[str, Arrays]) -> tuple[Arrays, StageOutput]:
         """Read the CSV, move it into the rectified frame-0 camera; every frame valid, 0 inliers, reference 0."""
         path = resolve_poses_path(ctx, self.config.path)
