@@ -80,9 +80,10 @@ def test_pixel_lengths_scale_with_the_image_width():
     tools = half.stages[half.index("tools")].config
     assert (tools.mask_radius_px, tools.window_radius_px) == (3, 1)
     assert tools.jaw_length_mm == 10.0  # millimetres are not pixels
+    assert half.stages[half.index("contact")].config.mask_radius_px == 3  # the same radius as the tools'
     # Every other stage is unchanged, and a larger image scales up.
     for a, b in zip(p.stages, half.stages):
-        if a.name not in ("tracks2d", "tools"):
+        if a.name not in ("tracks2d", "tools", "contact"):
             assert a.config == b.config
     big = p.at_image_width(1280).stages[p.index("tracks2d")].config
     assert (big.win_size_px, big.jaw_win_size_px, big.patch_radius_px) == (23, 63, 10)

@@ -17,6 +17,9 @@
 - Deviation, off by default (``occluded_by_jaw: true``): while closed, a query that is not visible and
   whose position (or, where unknown, its last known position) lies within ``d_prox`` of p^jaw is updated
   as if visible (the closing jaw hides the region it grasps); Eq. (4) holds it otherwise.
+- ``g_t`` of a tool is its ``tools.jaw_closed`` where its mask (``masks.tool_mask``) lies at its tracked jaw
+  keypoints (``tracks2d.tool_kp_uv``) and False elsewhere (``closed_needs_mask``, on by default): a tool mask
+  that left the instrument its prompt named hands contact nothing.
 - Bimanual: each tool runs its own filter (its own ``g_t``, its own evidence) and the contact field is the
   per-query maximum over tools, ``c_t^i = max_n c_t^{i,n}``: one field over the object, no tool labels.
   A tool that releases decays with ``gamma`` while the other's grasp keeps its region high.
@@ -109,6 +112,8 @@ def _forward_fill(x: np.ndarray) -> np.ndarray:
 class ContactFilteredConfig(StageConfig):
     """Eq. (3)-(4) parameters; lengths in millimetres."""
 
+    pixel_fields = ("mask_radius_px",)
+
     d_prox_mm: float = 5.0
     """d_prox: plateau radius of maximum evidence around the jaw midpoint, millimetres."""
     lambda_mm: float = 2.0
@@ -119,6 +124,15 @@ class ContactFilteredConfig(StageConfig):
     """gamma in (0, 1): per-frame decay while the jaw is open."""
     positions: str = "smooth"
     """Query positions q_t: ``smooth`` (splines.queries_smooth_m) or ``raw`` (lift3d.queries_obj_m)."""
+    closed_needs_mask: bool = True
+    """A tool counts as closed (``g_t``) only where its mask (``masks.tool_mask`` bit) lies within
+    ``mask_radius_px`` of one of its tracked jaw keypoints (``tracks2d.tool_kp_uv``): where the mask left the
+    instrument its prompt named (e.g. for a vessel loop of the same colour), the jaw's 3D position came from
+    the wrong pixels, so that tool hands contact nothing there. Needs the pipeline's masks and tracks2d
+    stages; ``tools.jaw_closed`` itself stays the geometric closure."""
+    mask_radius_px: int = 6
+    """Radius of the square searched around each keypoint for the tool's mask bit, pixels (for 640-px-wide
+    images; scaled with the image like the tools stage's ``mask_radius_px``)."""
     occluded_by_jaw: bool = False
     """Deviation from Eq. (4), off by default: while the jaw is closed, a query that is not visible but
     whose position (where unknown: its last known one, e.g. before the spline's coverage ended) lies
@@ -134,6 +148,8 @@ class ContactFilteredConfig(StageConfig):
             raise ConfigError(f"ContactFilteredConfig.alpha must be in (0, 1], got {self.alpha!r}")
         if not 0.0 < self.gamma < 1.0:
             raise ConfigError(f"ContactFilteredConfig.gamma must be in (0, 1), got {self.gamma!r}")
+        if self.mask_radius_px < 0:
+            raise ConfigError(f"ContactFilteredConfig.mask_radius_px must be >= 0 (px), got {self.mask_radius_px!r}")
         if self.positions not in ("smooth", "raw"):
             raise ConfigError(f"ContactFilteredConfig.positions must be 'smooth' or 'raw', got {self.positions!r}")
 
@@ -144,9 +160,10 @@ class ContactFiltered(EpisodeStage):
 
     name = "contact"
     impl = "filtered"
-    version = "1"
+    version = "2"  # 2: g_t only where the tool's mask is at its tracked jaw (closed_needs_mask)
     config_cls = ContactFilteredConfig
     inputs = ("lift3d", "splines", "tools")
+    optional_inputs = ("masks", "tracks2d")
     outputs = ("evidence", "contact")
 
     def process(self, ctx: Any, inputs: Mapping[str, Arrays]) -> tuple[Arrays, StageOutput]:
@@ -165,6 +182,15 @@ class ContactFiltered(EpisodeStage):
         closed = np.asarray(inputs["tools"]["jaw_closed"], dtype=bool)
         T, K = vis.shape
         n = mid.shape[1]
+        gated = 0
+        tool_mask = inputs.get("masks", {}).get("tool_mask")
+        kp_uv = inputs.get("tracks2d", {}).get("tool_kp_uv")
+        if cfg.closed_needs_mask and n and tool_mask is not None and kp_uv is not None:
+            from flowkit.etl.stages.tools import tool_mask_coverage
+
+            on_mask = tool_mask_coverage(tool_mask, kp_uv, radius_px=cfg.mask_radius_px)
+            gated = int(np.count_nonzero(closed & ~on_mask))
+            closed = closed & on_mask
         evidence = np.full((T, K), np.nan)
         contact = np.zeros((T, K))
         for i in range(n):
@@ -180,7 +206,8 @@ class ContactFiltered(EpisodeStage):
             evidence = np.fmax(evidence, e)  # fmax ignores NaN unless both are NaN
             contact = np.maximum(contact, c)
         warnings = [] if n else [f"episode {ctx.episode}: no tools in the prompts; contact is 0 everywhere"]
-        meta = {"max_contact": float(contact.max()) if contact.size else 0.0}
+        meta = {"max_contact": float(contact.max()) if contact.size else 0.0,
+                "closed_frames_without_mask": gated}
         return {"evidence": evidence.astype(np.float32), "contact": contact.astype(np.float32)}, StageOutput(
             meta=meta, warnings=warnings
         )

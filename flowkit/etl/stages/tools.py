@@ -137,10 +137,6 @@ class ToolsStereoConfig(StageConfig):
     min_mask_coverage: float = 0.5
     """Warn when a tool's mask lies within ``mask_radius_px`` of its tracked jaw keypoints in fewer than
     this fraction of the frames (the meta's ``mask_coverage``; 0 never warns)."""
-    closed_needs_mask: bool = True
-    """With ``depth_source: tool_mask``: at frames where a tool's mask is not within ``mask_radius_px`` of its
-    tracked jaw keypoints (the mask left the instrument its prompt named, e.g. for a vessel loop of the same
-    colour), the tool counts as open (``g_t = 0`` in Eq. 4): a mask that left its prompt hands contact nothing."""
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.min_mask_coverage <= 1.0:
@@ -186,7 +182,7 @@ class ToolsStereo(EpisodeStage):
 
     name = "tools"
     impl = "stereo"
-    version = "6"  # 6: closed only where the tool mask is at the tracked jaw (closed_needs_mask)
+    version = "5"
     config_cls = ToolsStereoConfig
     inputs = ("tracks2d", "disparity", "depth", "lift3d", "prompts")
     optional_inputs = ("masks", "egomotion")
@@ -233,10 +229,6 @@ class ToolsStereo(EpisodeStage):
         covered = None
         if inputs.get("masks", {}).get("tool_mask") is not None:
             covered = tool_mask_coverage(inputs["masks"]["tool_mask"], kp_uv, radius_px=cfg.mask_radius_px)
-        gated = 0
-        if covered is not None and cfg.closed_needs_mask and cfg.depth_source == "tool_mask":
-            gated = int(np.count_nonzero(closed & ~covered))
-            closed &= covered
         warnings = []
         for i in range(n):
             if not tips_ok[:, i].any():
@@ -268,7 +260,6 @@ class ToolsStereo(EpisodeStage):
             "visible_fraction": [float(mid_ok[:, i].mean()) for i in range(n)],
             "closed_fraction": [float(closed[:, i].mean()) for i in range(n)],
             "mask_coverage": coverage,
-            "closed_frames_without_mask": gated,
         }
         return arrays, StageOutput(meta=meta, warnings=warnings)
 

@@ -131,3 +131,30 @@ def test_occluded_by_jaw_variant_by_hand():
     assert np.isnan(gap["evidence"][3:, 0]).all()  # the evidence output stays Eq. (3) on known positions
     paper_gap = ContactFiltered(ContactFilteredConfig(**base)).process(make_ctx(T), inputs)[0]["contact"]
     np.testing.assert_allclose(paper_gap[:, 0], paper[:, 0], rtol=1e-6)
+
+
+def test_a_tool_whose_mask_left_its_jaw_hands_contact_nothing():
+    """Issue 13 §4: where tool 0's mask is not at its tracked jaw keypoints (t = 2, 3: it went to a vessel
+    loop), it counts as open in Eq. 4 (decay with gamma); closed_needs_mask=False gives the bare filter."""
+    inputs = _stage_inputs()
+    T, H, W = 6, 40, 60
+    kp = np.zeros((T, 2, 3, 2))
+    kp[:, 0] = [[10, 20], [12, 20], [11, 10]]
+    kp[:, 1] = [[40, 20], [42, 20], [41, 10]]
+    tool_mask = np.zeros((T, H, W), np.uint8)
+    tool_mask[:, 8:24, 8:15] |= 1  # tool 0 on its jaw ...
+    tool_mask[2:4, 8:24, 8:15] &= ~np.uint8(1)
+    tool_mask[2:4, 30:38, 50:58] |= 1  # ... except at t = 2, 3: far from it
+    tool_mask[:, 8:24, 38:45] |= 2  # tool 1 always on its jaw
+    inputs = {**inputs, "masks": {"tool_mask": tool_mask}, "tracks2d": {"tool_kp_uv": kp}}
+    cfg = ContactFilteredConfig(d_prox_mm=3.0, lambda_mm=2.0, alpha=0.5, gamma=0.5)
+    bare = ContactFiltered(cfg.replace(closed_needs_mask=False)).process(make_ctx(T), inputs)[0]["contact"]
+    np.testing.assert_allclose(bare[:, 0], [0, 0.5, 0.75, 0.875, 0.4375, 0.21875], atol=2e-3)
+    arrays, out = ContactFiltered(cfg).process(make_ctx(T), inputs)
+    # tool 0 closed at t = 1 only where its mask is: .5, then decays .25, .125, .0625, .03125
+    np.testing.assert_allclose(arrays["contact"][:, 0], [0, 0.5, 0.25, 0.125, 0.0625, 0.03125], atol=2e-3)
+    np.testing.assert_allclose(arrays["contact"][4:, 1], [0.5, 0.75], atol=1e-6)  # tool 1's grasp unchanged
+    assert out.meta["closed_frames_without_mask"] == 2
+    # without the masks/tracks2d stages in the pipeline the gate cannot apply: the bare filter
+    plain = ContactFiltered(cfg).process(make_ctx(T), _stage_inputs())[0]["contact"]
+    np.testing.assert_allclose(plain, bare, atol=1e-6)

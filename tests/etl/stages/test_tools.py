@@ -202,26 +202,3 @@ def test_mask_coverage_in_meta_and_a_warning_when_low():
     with pytest.raises(ConfigError, match="min_mask_coverage"):
         ToolsStereoConfig(min_mask_coverage=1.5)
 
-
-def test_a_tool_whose_mask_left_its_jaws_hands_contact_nothing():
-    """Issue 13 §4: where a tool's mask is not at its tracked jaw (it went to a vessel loop), the tool counts as
-    open, so Eq. 4 gives no contact from it there; closed_needs_mask=False keeps the geometry's closure."""
-    prompts = Prompts(
-        object=ObjectPrompt(points=((10.0, 10.0),)),
-        tools=(ToolPrompt(name="psm1", jaw_tips=((40, 30), (41, 30)), jaw_base=(40, 20)),),
-    )
-    T = 4
-    kp = np.zeros((T, 1, 3, 2))
-    kp[:, 0] = [[40, 30], [41, 30], [40, 20]]  # tips 1 px apart: closed by the geometry in every frame
-    vis = np.isfinite(kp).all(axis=-1)
-    tool_mask = np.zeros((T, H, W), np.uint8)
-    tool_mask[[0, 3], 18:32, 38:44] = 1  # on the jaw at frames 0 and 3 ...
-    tool_mask[1:3, 50:60, 10:20] = 1  # ... elsewhere at frames 1-2
-    inputs = {**_inputs(kp, vis), "masks": {"tool_mask": tool_mask}}
-    ctx = make_ctx(T, prompts=prompts, episode="epG")
-    free, _ = ToolsStereo(ToolsStereoConfig(closed_needs_mask=False)).process(ctx, inputs)
-    assert free["jaw_closed"][:, 0].tolist() == [True, True, True, True]
-    gated, out = ToolsStereo(ToolsStereoConfig()).process(ctx, inputs)
-    assert gated["jaw_closed"][:, 0].tolist() == [True, False, False, True]
-    assert out.meta["closed_frames_without_mask"] == 2
-    np.testing.assert_array_equal(gated["jaw_points_obj_m"], free["jaw_points_obj_m"])  # only g_t changes
