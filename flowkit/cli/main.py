@@ -99,6 +99,8 @@ def extract(
     overlap_write: bool = typer.Option(True, "--overlap-write/--no-overlap-write",
                                        help="Write finished episodes into the dataset while the next ones extract."),
     verify: str = typer.Option("full", help="Cache verification: full (sha256) or size."),
+    scene_cuts: str = typer.Option("end", "--scene-cuts",
+                                   help="end: an episode ends at its first scene cut, with a warning; off: no check."),
     executor: str = typer.Option("local", help="Where episodes run: local (processes here) or ray (Ray tasks; "
                                                "the cache must be on a filesystem every node shares)."),
     address: Optional[str] = typer.Option(None, help="With --executor ray: 'auto' (this machine's running "
@@ -126,7 +128,8 @@ def extract(
                           stamp_tolerance_s=stamp_tolerance, stamp_offset_s=stamp_offset,
                           rerun_save=save, rerun_spawn=rerun,
                           write_dataset=not no_dataset, overlap_write=overlap_write,
-                          task=task, verify=verify, executor=executor, ray_address=address)
+                          task=task, verify=verify, executor=executor, ray_address=address,
+                          scene_cuts=scene_cuts)
     progress = RichExtractProgress(console)
     t0 = time.perf_counter()
     try:

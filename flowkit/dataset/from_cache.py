@@ -79,7 +79,8 @@ def cached_episode_arrays(cache_dir: Path, episode: str, *, spec, task: str, hor
     rect = compute_rectification(calib, alpha=alpha)
     source = open_source(spec, left_topic=info.get("left_topic"), right_topic=info.get("right_topic"),
                          stamp_tolerance_s=info.get("stamp_tolerance_s"), stamp_offset_s=info.get("stamp_offset_s"))
-    frames = (rect.rectify(f.left, f.right) for f in source.frames())
+    # the frames the stages saw: an episode that ended early (a scene cut) has fewer than the recording
+    frames = (rect.rectify(f.left, f.right) for f in source.frames(0, info.get("num_frames")))
     recording = spec.path if Path(spec.path).is_dir() else Path(spec.path).parent
     actions = None if include_actions is False else load_gt_actions(recording, required=bool(include_actions))
     vis = np.asarray(lift["visibility"], bool)

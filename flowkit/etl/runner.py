@@ -91,6 +91,9 @@ class ExtractOptions:
     """With several episodes, write each finished one into the dataset (in a thread of this process)
     while the next ones extract in worker processes, instead of writing them all after the last one.
     The dataset is the same either way (episodes in input order)."""
+    scene_cuts: str = "end"
+    """``end``: an episode ends at its first scene cut (:mod:`flowkit.io.cuts`), with a warning, instead of
+    tracking its frame-0 queries into unrelated images; ``off``: no check."""
     task: str | None = None
     """Task string for every episode (default: meta.json of the recording, else the folder name)."""
     executor: str = "local"
@@ -114,6 +117,8 @@ class ExtractOptions:
             raise ConfigError(f"frame_memory_mb must be >= 0, got {self.frame_memory_mb}")
         if self.threads is not None and self.threads < 1:
             raise ConfigError(f"threads must be >= 1 or None, got {self.threads}")
+        if self.scene_cuts not in ("end", "off"):
+            raise ConfigError(f"--scene-cuts must be 'end' or 'off', got {self.scene_cuts!r}")
         if self.verify not in ("full", "size"):
             raise ConfigError(f"verify must be 'full' or 'size', got {self.verify!r}")
         from flowkit.calib.adapt import check_crop_and_scale
@@ -418,9 +423,11 @@ def run_episode(spec, pipeline: Pipeline, opts: ExtractOptions, progress: Progre
             from flowkit.io.checks import check_dataset_fps
 
             check_dataset_fps(source)
-        num_frames = len(source)
-        if num_frames == 0:
+        if len(source) == 0:
             raise InputError(f"episode {spec.name}: {spec.path} holds no frames; remove it or re-record it")
+        if opts.scene_cuts == "end":
+            source = _end_at_scene_cut(source, StageCache(opts.cache_dir), result.warnings)
+        num_frames = len(source)
         result.num_frames = num_frames
         calib = _calibration_for(source, opts, result.warnings)
         w, h = source.image_size
@@ -528,6 +535,45 @@ def os_error_message(exc: OSError, folder: Path, what: str) -> str:
     elif what == "the dataset":
         fix += " (--out FOLDER)"
     return f"cannot write or read {where}: {reason}; {fix}"
+
+
+def _end_at_scene_cut(source, cache: StageCache, warnings: list[str]):
+    """``source`` up to its first scene cut (with a warning), else ``source``.
+
+    The cuts of a recording are cached beside its stage entries (``episodes/<ep>/scene_cuts.json``, keyed by
+    the recording's fingerprint), so a resumed or cached run does not decode it again for the check.
+    """
+    from flowkit.io.cuts import scene_cuts
+    from flowkit.io.source import TruncatedSource
+
+    fp = source.fingerprint()
+    path = cache.root / "episodes" / source.spec.name / "scene_cuts.json"
+    found = None
+    if path.exists():
+        try:
+            rec = json.loads(path.read_text())
+            found = rec["cuts"] if rec.get("fingerprint") == fp else None
+        except (OSError, ValueError, KeyError, TypeError):
+            found = None
+    if found is None:
+        found = [vars(c) for c in scene_cuts(f.left for f in source.frames())]
+        path.parent.mkdir(parents=True, exist_ok=True)
+        _atomic_write_text(path, json.dumps({"fingerprint": fp, "cuts": found}, indent=1) + "\n")
+    if not found:
+        return source
+    cut = found[0]
+    t = int(cut["frame"])
+    more = f"; {len(found) - 1} more cut(s) after it" if len(found) > 1 else ""
+    warnings.append(
+        f"scene cut at frame {t} of {source.spec.path} (the left image changes abruptly: correlation "
+        f"{cut['correlation']:.2f}, colour-histogram distance {cut['histogram_distance']:.2f}){more}: the episode "
+        f"ends at frame {t - 1} ({t} of {len(source)} frames extracted) so that its queries are not tracked into "
+        "another scene. To keep the rest, split the recording at the cut and give the new part its own "
+        "prompts.json; --scene-cuts off disables the check")
+    if t < 2:
+        raise InputError(f"episode {source.spec.name}: {source.spec.path} cuts to another scene at frame {t}, "
+                         "leaving fewer than 2 frames; split the recording there (or --scene-cuts off)")
+    return TruncatedSource(source, t)
 
 
 def _write_episode_record(cache: StageCache, spec, source, calib, opts: ExtractOptions, ctx) -> None:
@@ -952,6 +998,7 @@ def resume_command(opts: ExtractOptions) -> str:
     add("--stamp-offset", opts.stamp_offset_s)
     add("--task", opts.task)
     add("--verify", opts.verify, "full")
+    add("--scene-cuts", opts.scene_cuts, "end")
     add("--executor", opts.executor, "local")
     add("--address", opts.ray_address)
     if not opts.write_dataset:

@@ -12,7 +12,7 @@ from abc import ABC, abstractmethod
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -176,6 +176,44 @@ SourceFactory = Callable[..., StereoSource]
 _SOURCES: dict[str, SourceFactory] = {}
 
 
+class TruncatedSource(StereoSource):
+    """The first ``num_frames`` frames of another source (an episode that ends early, e.g. at a scene cut).
+
+    Everything else (spec, fps, image size, calibration and prompts lookup, warnings, stamp pairing) is the
+    wrapped source's; the fingerprint adds the frame count, so cache keys differ from the whole recording's.
+    """
+
+    def __init__(self, source: StereoSource, num_frames: int) -> None:
+        if not 1 <= num_frames <= len(source):
+            raise ValueError(f"TruncatedSource: num_frames must be in [1, {len(source)}], got {num_frames}")
+        self._inner = source
+        self._stop = int(num_frames)
+        self.spec, self.fps, self.image_size, self.warnings = source.spec, source.fps, source.image_size, source.warnings
+
+    def __len__(self) -> int:
+        return self._stop
+
+    def _iter_frames(self, start: int, stop: int) -> Iterator[StereoFrame]:
+        yield from self._inner.frames(start, min(stop, self._stop))
+
+    def fingerprint(self) -> str:
+        return hashlib.sha256(f"{self._inner.fingerprint()}|first {self._stop} frames".encode()).hexdigest()
+
+    def calibration_path(self) -> Path | None:
+        return self._inner.calibration_path()
+
+    def embedded_calibration(self) -> StereoCalibration | None:
+        return self._inner.embedded_calibration()
+
+    def prompts_path(self) -> Path | None:
+        return self._inner.prompts_path()
+
+    def __getattr__(self, name: str) -> Any:  # source-specific attributes (stamp_offset_s, topics, ...)
+        if name == "_inner":
+            raise AttributeError(name)
+        return getattr(self._inner, name)
+
+
 def register_source(kind: str) -> Callable[[SourceFactory], SourceFactory]:
     """Class decorator: register the :class:`StereoSource` that opens episodes of ``kind``.
 
@@ -209,4 +247,5 @@ def source_factory(kind: str) -> SourceFactory:
         ) from None
 
 
-__all__ = ["EPISODE_KINDS", "EpisodeSpec", "StereoFrame", "StereoSource", "register_source", "source_factory"]
+__all__ = ["EPISODE_KINDS", "EpisodeSpec", "StereoFrame", "StereoSource", "TruncatedSource", "register_source",
+           "source_factory"]

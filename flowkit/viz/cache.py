@@ -92,7 +92,7 @@ def _frames(info: dict, rect, rectify_entry):
                              stamp_tolerance_s=info.get("stamp_tolerance_s"), stamp_offset_s=info.get("stamp_offset_s"))
     except Exception:  # recording moved away: show the arrays without images
         return iter(())
-    return (rect.rectify(f.left, f.right) for f in source.frames())
+    return (rect.rectify(f.left, f.right) for f in source.frames(0, info.get("num_frames")))
 
 
 def _extraction_loggers() -> dict:
