@@ -425,13 +425,14 @@ def run_episode(spec, pipeline: Pipeline, opts: ExtractOptions, progress: Progre
             check_dataset_fps(source)
         if len(source) == 0:
             raise InputError(f"episode {spec.name}: {spec.path} holds no frames; remove it or re-record it")
-        if opts.scene_cuts == "end":
-            source = _end_at_scene_cut(source, StageCache(opts.cache_dir), result.warnings)
-        num_frames = len(source)
-        result.num_frames = num_frames
+        result.num_frames = len(source)
         calib = _calibration_for(source, opts, result.warnings)
         w, h = source.image_size
         calib.check_image_size(w, h, what=f"episode {spec.name} left image")
+        if opts.scene_cuts == "end":  # after the cheap checks: it decodes the left video once (then cached)
+            source = _end_at_scene_cut(source, StageCache(opts.cache_dir), result.warnings)
+        num_frames = len(source)
+        result.num_frames = num_frames
         pipeline = pipeline.at_image_width(int(w))  # pixel lengths for this episode's images (cache keys too)
         alpha = 0.0
         if "rectify" in pipeline.stage_names:

@@ -103,18 +103,23 @@ def _weights(path: Path) -> dict[str, np.ndarray]:
     return {k: v.numpy() for k, v in load_file(str(path)).items()}
 
 
-@pytest.fixture(scope="module")
-def ddp(synth_ds, tmp_path_factory):
-    """The two-process launch: (output folder, rank reports by rank)."""
+def _launch(synth_ds, tmp_path_factory, launcher: str):
+    """A two-process launch with ``torchrun`` or ``accelerate launch``: (output folder, rank reports by rank)."""
     if not (torch.distributed.is_available() and torch.distributed.is_gloo_available()):
         pytest.skip("torch.distributed with the gloo backend is not available in this torch build")
-    root = tmp_path_factory.mktemp("ddp")
+    root = tmp_path_factory.mktemp(f"ddp-{launcher}")
     out, reports = root / "out", root / "reports"
     reports.mkdir()
     env = {k: v for k, v in os.environ.items() if k not in ("WORLD_SIZE", "RANK", "LOCAL_RANK", "MASTER_PORT")}
     env.update(OMP_NUM_THREADS="1", CUDA_VISIBLE_DEVICES="", PYTHONPATH=str(REPO))
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", str(WORLD), "--master_addr",
-           "127.0.0.1", "--master_port", str(_free_port()), __file__, str(synth_ds), str(out), str(reports)]
+    args = [__file__, str(synth_ds), str(out), str(reports)]
+    if launcher == "torchrun":
+        cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", str(WORLD), "--master_addr",
+               "127.0.0.1", "--master_port", str(_free_port()), *args]
+    else:  # accelerate's multi-process launcher (torch.distributed.run inside); gloo on a CPU-only host
+        cmd = [sys.executable, "-m", "accelerate.commands.launch", "--multi_gpu", "--num_processes", str(WORLD),
+               "--num_machines", "1", "--mixed_precision", "no", "--dynamo_backend", "no",
+               "--main_process_port", str(_free_port()), *args]
     proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                             start_new_session=True)  # its own process group: a hung launch is killed whole
     try:
@@ -122,9 +127,28 @@ def ddp(synth_ds, tmp_path_factory):
     except subprocess.TimeoutExpired:
         os.killpg(proc.pid, signal.SIGKILL)
         log, _ = proc.communicate()
-        pytest.fail("torchrun launch did not finish in 240 s:\n" + log[-4000:])
+        pytest.fail(f"{launcher} launch did not finish in 240 s:\n" + log[-4000:])
     assert proc.returncode == 0, log[-4000:]
     return out, {r["rank"]: r for r in (json.loads(p.read_text()) for p in sorted(reports.glob("rank*.json")))}
+
+
+@pytest.fixture(scope="module")
+def ddp(synth_ds, tmp_path_factory):
+    """The torchrun launch: (output folder, rank reports by rank)."""
+    return _launch(synth_ds, tmp_path_factory, "torchrun")
+
+
+def test_accelerate_launch_gives_the_torchrun_run(ddp, synth_ds, tmp_path_factory):
+    """``accelerate launch`` (issue 16 §3) runs the same train(cfg): the same global-batch losses as torchrun's
+    ranks, and only its rank 0 writes."""
+    pytest.importorskip("accelerate")
+    _, torchrun_reports = ddp
+    _, reports = _launch(synth_ds, tmp_path_factory, "accelerate")
+    assert sorted(reports) == [0, 1] and all(r["world"] == WORLD for r in reports.values())
+    ref = np.array([v for _, v in torchrun_reports[0]["full"]])
+    for r in reports.values():
+        assert np.abs(np.array([v for _, v in r["full"]]) - ref).max() < LOSS_ATOL
+    assert reports[1]["writes"] == [] and reports[0]["writes"]
 
 
 def test_two_processes_match_one_process_with_the_same_global_batch(ddp, synth_ds, tmp_path):
