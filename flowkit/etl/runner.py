@@ -92,8 +92,9 @@ class ExtractOptions:
     while the next ones extract in worker processes, instead of writing them all after the last one.
     The dataset is the same either way (episodes in input order)."""
     scene_cuts: str = "end"
-    """``end``: an episode ends at its first scene cut (:mod:`flowkit.io.cuts`), with a warning, instead of
-    tracking its frame-0 queries into unrelated images; ``off``: no check."""
+    """``end``: an episode ends at its first scene cut (:mod:`flowkit.io.cuts`), and where its object mask stays
+    empty to the end (the object is lost), with a warning, instead of tracking its frame-0 queries into
+    unrelated images; ``off``: no check."""
     task: str | None = None
     """Task string for every episode (default: meta.json of the recording, else the folder name)."""
     executor: str = "local"
@@ -406,8 +407,31 @@ class _FrameItem(dict):
             return default
 
 
-def run_episode(spec, pipeline: Pipeline, opts: ExtractOptions, progress: ProgressFn | None = None) -> EpisodeResult:
-    """Run the pipeline on one episode, reusing valid cache entries. Never raises for episode errors."""
+class _EndEarly(Exception):  # control flow inside run_episode, never raised out of it
+    """The object is lost from ``frame`` on: run the episode again on its first ``frame`` frames."""
+
+    def __init__(self, frame: int):
+        super().__init__(frame)
+        self.frame = frame
+
+
+def object_lost_from(object_mask) -> int | None:
+    """The frame from which an episode's object mask stays empty to the end (the object left the view or the
+    masks stage lost it), or None when it is seen in the last frame. ``object_mask``: (T, H, W)."""
+    seen = [bool(np.any(object_mask[t])) for t in range(len(object_mask))]
+    if not any(seen):
+        return None  # nothing to end at: the masks stage already fails or warns for an object never seen
+    last = max(t for t, v in enumerate(seen) if v)
+    return last + 1 if last + 1 < len(seen) else None
+
+
+def run_episode(spec, pipeline: Pipeline, opts: ExtractOptions, progress: ProgressFn | None = None, *,
+                frame_limit: int | None = None) -> EpisodeResult:
+    """Run the pipeline on one episode, reusing valid cache entries. Never raises for episode errors.
+
+    With ``opts.scene_cuts == "end"`` the episode ends at its first scene cut, and where its object mask stays
+    empty to the end (the episode is run again on the frames before; ``frame_limit`` is that run's length).
+    """
     t0 = time.perf_counter()
     result = EpisodeResult(episode=spec.name, path=str(spec.path), ok=False)
     stage_name = None
@@ -431,6 +455,20 @@ def run_episode(spec, pipeline: Pipeline, opts: ExtractOptions, progress: Progre
         calib.check_image_size(w, h, what=f"episode {spec.name} left image")
         if opts.scene_cuts == "end":  # after the cheap checks: it decodes the left video once (then cached)
             source = _end_at_scene_cut(source, StageCache(opts.cache_dir), result.warnings)
+        if opts.scene_cuts == "end" and frame_limit is None:
+            known = _known_object_loss(source, StageCache(opts.cache_dir), pipeline.at_image_width(int(w)))
+            if known is not None:  # an earlier run found the object lost: start on the shortened episode
+                return run_episode(spec, pipeline, opts, progress, frame_limit=known) if known >= 2 else \
+                    _object_lost_too_early(result, spec, known, t0)
+        if frame_limit is not None and frame_limit < len(source):
+            from flowkit.io.source import TruncatedSource
+
+            result.warnings.append(
+                f"the object is lost from frame {frame_limit} of {spec.path} on (its mask stays empty to the end: it "
+                f"left the view, or the masks stage lost it): the episode ends at frame {frame_limit - 1} so that its "
+                "queries are not tracked into images without it; check the prompts, or use masks: sam2 if the "
+                "object is still there (--scene-cuts off disables the check)")
+            source = TruncatedSource(source, frame_limit)
         num_frames = len(source)
         result.num_frames = num_frames
         pipeline = pipeline.at_image_width(int(w))  # pixel lengths for this episode's images (cache keys too)
@@ -482,6 +520,7 @@ def run_episode(spec, pipeline: Pipeline, opts: ExtractOptions, progress: Progre
                 if entry is not None:
                     keys[stage_name] = key
                     entries[stage_name] = entry
+                    _check_object_kept(stage_name, entry, opts, frame_limit, cache, source)
                     result.stages.append(StageRun(stage_name, "cached", warnings=entry.manifest.get("warnings", []),
                                                   meta=entry.manifest.get("meta", {})))
                     if stage_name == "rectify" and "left" in entry.manifest["arrays"]:
@@ -493,6 +532,7 @@ def run_episode(spec, pipeline: Pipeline, opts: ExtractOptions, progress: Progre
                                         if progress else None)
             keys[stage_name] = key
             entries[stage_name] = entry
+            _check_object_kept(stage_name, entry, opts, frame_limit, cache, source)
             if stage_name == "rectify" and "left" in entry.manifest["arrays"]:
                 feeder.cached = entry
             result.stages.append(StageRun(stage_name, "computed", seconds=time.perf_counter() - ts,
@@ -501,6 +541,12 @@ def run_episode(spec, pipeline: Pipeline, opts: ExtractOptions, progress: Progre
             result.warnings.extend(f"{stage_name}: {w}" for w in out.warnings)
         stage_name = None
         result.ok = True
+    except _EndEarly as end:
+        if end.frame < 2:
+            return _object_lost_too_early(result, spec, end.frame, t0)
+        again = run_episode(spec, pipeline, opts, progress, frame_limit=end.frame)
+        again.seconds += time.perf_counter() - t0
+        return again
     except FlowkitError as exc:
         result.error = str(exc) if stage_name is None or isinstance(exc, StageError) else f"stage {stage_name}: {exc}"
     except OSError as exc:  # a full disk, a read-only cache, an unreadable recording: say which file
@@ -536,6 +582,59 @@ def os_error_message(exc: OSError, folder: Path, what: str) -> str:
     elif what == "the dataset":
         fix += " (--out FOLDER)"
     return f"cannot write or read {where}: {reason}; {fix}"
+
+
+OBJECT_LOST_FILE = "object_lost.json"
+"""``episodes/<ep>/object_lost.json``: where a recording's object was lost (keyed by its fingerprint), so that a
+resumed or cached run starts on the shortened episode at once and finds its stage entries."""
+
+
+def _object_lost_too_early(result: EpisodeResult, spec, frame: int, t0: float) -> EpisodeResult:
+    result.error = (f"episode {spec.name}: the object mask is empty from frame {frame} on, leaving fewer than 2 "
+                    "frames; check the prompts (or --scene-cuts off)")
+    result.seconds = time.perf_counter() - t0
+    return result
+
+
+def _check_object_kept(stage_name: str, entry: CacheEntry, opts: ExtractOptions, frame_limit: int | None,
+                       cache: StageCache, source) -> None:
+    """After the masks stage: raise :class:`_EndEarly` when the object is lost before the episode's end."""
+    if stage_name != "masks" or opts.scene_cuts != "end" or frame_limit is not None:
+        return
+    if "object_mask" not in entry.manifest.get("arrays", {}):
+        return
+    lost = object_lost_from(entry.load("object_mask"))
+    if lost is not None:
+        path = cache.root / "episodes" / source.spec.name / OBJECT_LOST_FILE
+        rec = {"fingerprint": source.fingerprint(), "masks": _masks_identity(entry.manifest), "lost_from": lost}
+        _atomic_write_text(path, json.dumps(rec, sort_keys=True, default=str) + "\n")
+        raise _EndEarly(lost)
+
+
+def _masks_identity(manifest_or_spec) -> dict:
+    """What makes two masks runs the same (impl, version, config), from a manifest or a pipeline stage."""
+    if isinstance(manifest_or_spec, dict):
+        m = manifest_or_spec
+        return json.loads(json.dumps({"impl": m.get("impl"), "version": m.get("stage_version"),
+                                      "config": m.get("config")}, sort_keys=True, default=str))
+    st = manifest_or_spec
+    return json.loads(json.dumps({"impl": st.impl, "version": st.cls.version, "config": st.config.to_dict()},
+                                 sort_keys=True, default=str))
+
+
+def _known_object_loss(source, cache: StageCache, pipeline: Pipeline) -> int | None:
+    """The frame from which this recording's object was found lost by an earlier run with the same masks
+    stage, else None."""
+    if "masks" not in pipeline.stage_names:
+        return None
+    path = cache.root / "episodes" / source.spec.name / OBJECT_LOST_FILE
+    try:
+        rec = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    same = (isinstance(rec, dict) and rec.get("fingerprint") == source.fingerprint()
+            and rec.get("masks") == _masks_identity(pipeline.stages[pipeline.index("masks")]))
+    return int(rec["lost_from"]) if same and isinstance(rec.get("lost_from"), int) else None
 
 
 def _end_at_scene_cut(source, cache: StageCache, warnings: list[str]):

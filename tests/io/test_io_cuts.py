@@ -66,3 +66,55 @@ def test_an_episode_ends_at_its_first_scene_cut_with_a_warning(tmp_path):
             cv2.imwrite(str(p), np.ascontiguousarray(img[:, :, ::-1][::-1]))
     bad = extract(ExtractOptions(pipeline="stereo", input=tmp_path / "in2", out=tmp_path / "ds3", until="depth"))
     assert not bad.episodes[0].ok and "cuts to another scene at frame 1" in bad.episodes[0].error
+
+
+def test_an_episode_ends_where_its_object_is_lost(tmp_path):
+    """Issue 13 §4: a masks stage whose object mask stays empty from frame 4 on ends the episode there (the
+    episode is run again on frames 0-3, with a warning); the decision is cached, so a second run starts on the
+    shortened episode and reuses every stage."""
+    from dataclasses import dataclass
+
+    from flowkit.etl.registry import available, register_stage
+    from flowkit.etl.runner import object_lost_from
+    from flowkit.etl.stage import FrameStage, StageConfig
+
+    if ("masks", "vanishing_test") not in available("masks"):
+
+        @dataclass(frozen=True, kw_only=True)
+        class VanishingConfig(StageConfig):
+            lost_from: int = 4
+
+        @register_stage
+        class VanishingMasks(FrameStage):
+            """Test double: an object mask that is full until ``lost_from`` and empty after."""
+
+            name, impl, version, config_cls = "masks", "vanishing_test", "1", VanishingConfig
+            inputs, outputs = ("frames",), ("object_mask",)
+
+            def process_frames(self, ctx, inputs, frames):
+                for t, f in enumerate(frames):
+                    yield {"object_mask": np.full(f["left"].shape[:2], t < self.config.lost_from, np.uint8)}
+
+    assert object_lost_from(np.array([[1], [1], [0], [0]])) == 2
+    assert object_lost_from(np.array([[1], [0], [1]])) is None and object_lost_from(np.zeros((3, 1))) is None
+    write_frame_dir_episode(tmp_path / "in" / "ep", SyntheticStereoSpec(**{**SPEC.__dict__, "num_frames": 7}))
+    pipe = tmp_path / "p.yaml"
+    pipe.write_text("name: p\nstages:\n  rectify: {impl: opencv, config: {}}\n"
+                    "  masks: {impl: vanishing_test, config: {}}\n  disparity: {impl: sgbm, config: {}}\n")
+    opts = ExtractOptions(pipeline=pipe, input=tmp_path / "in", out=tmp_path / "ds", workers=1)
+    r = extract(opts)
+    (e,) = r.episodes
+    assert e.ok, e.error
+    assert e.num_frames == 4
+    assert any("object is lost from frame 4" in w and "ends at frame 3" in w for w in e.warnings), e.warnings
+    from flowkit.etl.cache import load_array
+
+    assert load_array(r.cache_dir / "episodes" / "ep" / "disparity" / "disparity_px").shape[0] == 4
+    again = extract(opts)
+    assert again.episodes[0].num_frames == 4
+    assert {s.status for s in again.episodes[0].stages} == {"cached"}
+    off = extract(ExtractOptions(pipeline=pipe, input=tmp_path / "in", out=tmp_path / "ds2", scene_cuts="off"))
+    assert off.episodes[0].num_frames == 7
+    from flowkit.etl import registry
+
+    registry._STAGES.pop(("masks", "vanishing_test"), None)  # a test double: not left in the registry
