@@ -118,6 +118,11 @@ def find_calibration(path: Path) -> Path | None:
     for left, right in CAMERA_INFO_PAIRS:
         if (folder / left).is_file() and (folder / right).is_file():
             return folder / left
+    # the scikit-surgery text layout (<prefix>.l2r.txt beside the intrinsics and distortion files): its
+    # left-to-right file stands for the set (flowkit.calib.loaders.load_sksurgery reads the whole layout)
+    l2r = sorted(p for p in folder.glob("*l2r.txt") if p.is_file())
+    if l2r and any(folder.glob("*intrinsics.txt")):
+        return l2r[0]
     return None
 
 

@@ -105,3 +105,24 @@ def test_options_resume_command_and_cli(episode, tmp_path: Path) -> None:
     res = CliRunner().invoke(app, ["extract", str(inp), "--out", str(tmp_path / "ds"), "--calibration-crop", "1,2"])
     assert res.exit_code == 2
     assert "--calibration-crop is '1,2'; give X,Y,W,H" in " ".join(res.output.split())
+
+
+def test_a_scikit_surgery_calibration_beside_the_recording_is_found(tmp_path: Path) -> None:
+    """The scikit-surgery text layout next to the frames is found like calibration.json (no --calibration)."""
+    from flowkit.io.paths import find_calibration
+    from flowkit.testing.synthetic import calibration_dict
+
+    from .test_loaders import write_sksurgery
+
+    spec = SyntheticStereoSpec(width=96, height=72, num_frames=2, fx_px=80.0)
+    ep = write_frame_dir_episode(tmp_path / "in" / "ep", spec)
+    rig = StereoCalibration.from_dict(calibration_dict(spec), source="test")
+    (ep / "calibration.json").unlink()
+    write_sksurgery(ep, rig)
+    assert find_calibration(ep) == ep / "calib.l2r.txt"
+    r = extract(ExtractOptions(pipeline="stereo", input=tmp_path / "in", out=tmp_path / "ds", until="rectify"))
+    (e,) = r.episodes
+    assert e.ok, e.error
+    info = json.loads((r.cache_dir / "episodes" / "ep" / "episode.json").read_text())
+    assert info["calibration_source"].endswith("calib.*.txt")
+    assert any("no image size" in w and "96x72" in w for w in e.warnings), e.warnings
