@@ -4,7 +4,6 @@ import json
 
 import numpy as np
 import pytest
-import torch
 from typer.testing import CliRunner
 
 from flowkit.cli.main import app
@@ -32,17 +31,9 @@ def test_oracle_rollout_with_online_perception_closes_the_loop():
 
 @pytest.fixture(scope="module")
 def tiny_checkpoint(tmp_path_factory):
-    from flowkit.model import ContactFlowGenerator, Normalization
-    from flowkit.model.checkpoint import LATEST_FILE, write_model_files
-    from flowkit.train.synthetic import tiny_model_config
+    from flowkit.testing.checkpoints import write_tiny_checkpoint
 
-    torch.manual_seed(0)
-    model = ContactFlowGenerator(tiny_model_config(cloud_tokens=16),
-                                 Normalization(mean=(0, 0, 0, 0.3), std=(0.002, 0.002, 0.002, 0.3))).eval()
-    run = tmp_path_factory.mktemp("run")
-    write_model_files(run / "checkpoints" / "step_000001", model)
-    (run / "checkpoints" / LATEST_FILE).write_text("step_000001\n")
-    return run
+    return write_tiny_checkpoint(tmp_path_factory.mktemp("run"))
 
 
 def test_model_rollout_runs_and_logs_through_the_cli(tiny_checkpoint, tmp_path):
