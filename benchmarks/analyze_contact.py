@@ -32,7 +32,6 @@ from pathlib import Path
 
 import numpy as np
 
-
 from flowkit.etl.stages.contact import ContactFilteredConfig
 from flowkit.sim.grading import (
     ContactGrade,

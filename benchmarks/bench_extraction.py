@@ -50,7 +50,6 @@ from pathlib import Path
 
 import numpy as np
 
-
 NEEDLE_TASKS = ("needle_pickup", "needle_handover")  # rigid objects: the bar rule and the arc distance
 
 
@@ -64,6 +63,7 @@ def contact_config(overrides: list[str]):
 
 def evaluate_episode(rec_dir: Path, cache_dir: Path, task: str = "", contact_cfg=None) -> dict:
     """Metrics of one extracted episode (``cache_dir`` is the stage cache root) against ``rec_dir/gt``."""
+    from flowkit.etl.cache import load_array
     from flowkit.sim.grading import (
         attach_queries,
         engaged_queries,
@@ -71,7 +71,6 @@ def evaluate_episode(rec_dir: Path, cache_dir: Path, task: str = "", contact_cfg
         grasp_point_errors_m,
         true_input_contact,
     )
-    from flowkit.etl.cache import load_array
     from flowkit.sim.truth_dataset import recording_tool_arms
 
     ep = rec_dir.name

@@ -16,7 +16,7 @@ Used by the ``stereo_check`` stage (``--pipeline stereo``) and by the disparity 
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -76,6 +76,13 @@ def epipolar_inliers(pts_left: np.ndarray, pts_right: np.ndarray, *, threshold_p
     return np.ones(n, bool) if mask is None else mask.ravel().astype(bool)
 
 
+def good_matches(left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`match_features` kept to the :func:`epipolar_inliers`: ``(pts_left, pts_right)``, (N, 2) pixels."""
+    pl, pr = match_features(left, right)
+    keep = epipolar_inliers(pl, pr)
+    return pl[keep], pr[keep]
+
+
 def relative_pose_errors_deg(pts_left: np.ndarray, pts_right: np.ndarray, K: np.ndarray,
                              image_size: tuple[int, int]) -> tuple[float, float, int]:
     """Rotation angle of the estimated right-from-left pose and the angle of its translation from -x, degrees.
@@ -128,9 +135,6 @@ class PairCheck:
     rotation_error_deg: float
     translation_direction_error_deg: float
 
-    def to_dict(self) -> dict[str, float]:
-        return {k: (None if isinstance(v, float) and not np.isfinite(v) else v) for k, v in asdict(self).items()}
-
 
 def check_rectified_pair(left: np.ndarray, right: np.ndarray, K_rect: np.ndarray, *,
                          pose: bool = True) -> PairCheck | None:
@@ -138,9 +142,7 @@ def check_rectified_pair(left: np.ndarray, right: np.ndarray, K_rect: np.ndarray
 
     Returns None when the pair has fewer than :data:`MIN_MATCHES` good matches.
     """
-    pl, pr = match_features(left, right)
-    keep = epipolar_inliers(pl, pr)
-    pl, pr = pl[keep], pr[keep]
+    pl, pr = good_matches(left, right)
     if len(pl) < MIN_MATCHES:
         return None
     dy = np.abs(pl[:, 1] - pr[:, 1])
@@ -161,8 +163,6 @@ def check_rectified_pair(left: np.ndarray, right: np.ndarray, K_rect: np.ndarray
 
 def row_aligned_disparities(left: np.ndarray, right: np.ndarray, *, max_row_px: float = 1.5) -> np.ndarray:
     """Disparities (pixels) of the feature matches of a rectified pair that lie on the same row (sparse)."""
-    pl, pr = match_features(left, right)
-    keep = epipolar_inliers(pl, pr)
-    pl, pr = pl[keep], pr[keep]
+    pl, pr = good_matches(left, right)
     on_row = np.abs(pl[:, 1] - pr[:, 1]) <= max_row_px
     return (pl[on_row, 0] - pr[on_row, 0]).astype(np.float64)

@@ -31,9 +31,14 @@ DEFAULT_HORIZON = 16
 
 
 def _task_string(meta: dict[str, Any], episode: str, spec_path: Path, override: str | None) -> str:
+    """The episode's task: ``--task``, else the recording meta the runner stored in ``episode.json`` (which
+    holds the task :func:`flowkit.io.checks.resolve_task` chose), else, for caches from before that, the
+    folder name."""
+    from flowkit.io.checks import TASK_KEYS
+
     if override:
         return override
-    for key in ("task", "task_description"):
+    for key in TASK_KEYS:
         if isinstance(meta.get(key), str) and meta[key].strip():
             return meta[key].strip()
     parent = spec_path.parent.name

@@ -585,8 +585,10 @@ def os_error_message(exc: OSError, folder: Path, what: str) -> str:
 
 
 OBJECT_LOST_FILE = "object_lost.json"
-"""``episodes/<ep>/object_lost.json``: where a recording's object was lost (keyed by its fingerprint), so that a
-resumed or cached run starts on the shortened episode at once and finds its stage entries."""
+"""``episodes/<ep>/object_lost.json``: the lost-object check of the episode's last masks entry (its key, and
+from which frame the object is lost, or null), keyed by the recording's fingerprint and the masks stage: a
+cached run reads the verdict instead of the masks, and a run on a recording whose object was lost starts on the
+shortened episode at once and finds its stage entries."""
 
 
 def _object_lost_too_early(result: EpisodeResult, spec, frame: int, t0: float) -> EpisodeResult:
@@ -603,12 +605,20 @@ def _check_object_kept(stage_name: str, entry: CacheEntry, opts: ExtractOptions,
         return
     if "object_mask" not in entry.manifest.get("arrays", {}):
         return
-    lost = object_lost_from(entry.load("object_mask"))
-    if lost is not None:
-        path = cache.root / "episodes" / source.spec.name / OBJECT_LOST_FILE
-        rec = {"fingerprint": source.fingerprint(), "masks": _masks_identity(entry.manifest), "lost_from": lost}
+    path = cache.root / "episodes" / source.spec.name / OBJECT_LOST_FILE
+    try:  # this masks entry was checked before (a cached run): its verdict, without reading the masks again
+        rec = json.loads(path.read_text())
+        checked = isinstance(rec, dict) and rec.get("masks_key") == entry.key and "lost_from" in rec
+        lost = rec["lost_from"] if checked else None
+    except (OSError, ValueError):
+        checked, lost = False, None
+    if not checked:
+        lost = object_lost_from(entry.load("object_mask"))
+        rec = {"fingerprint": source.fingerprint(), "masks": _masks_identity(entry.manifest), "masks_key": entry.key,
+               "lost_from": lost}
         _atomic_write_text(path, json.dumps(rec, sort_keys=True, default=str) + "\n")
-        raise _EndEarly(lost)
+    if lost is not None:
+        raise _EndEarly(int(lost))
 
 
 def _masks_identity(manifest_or_spec) -> dict:

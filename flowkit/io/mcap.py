@@ -35,7 +35,6 @@ from flowkit.io.stamps import (  # noqa: F401  (pair_by_stamp & co. were defined
     ImageReader,
     StampedStereoSource,
     StampPairing,
-    check_stamps,
     median_period_ns,
     pair_by_stamp,
 )
@@ -368,15 +367,8 @@ class McapSource(StampedStereoSource):
                 raise InputError(
                     f"{path}: MCAP file is truncated or corrupt ({_why(exc)}); run `mcap recover` on it"
                 ) from exc
-        check_stamps(path, stamps, log_times, self.warnings)
-        self._log_times = log_times
-        self._pair_and_check(
-            path,
-            stamps[self.left_topic],
-            stamps[self.right_topic],
-            stamp_tolerance_s=stamp_tolerance_s,
-            stamp_offset_s=stamp_offset_s,
-        )
+        self._pair_and_check(path, stamps, log_times, stamp_tolerance_s=stamp_tolerance_s,
+                             stamp_offset_s=stamp_offset_s)
 
     def _image_readers(self) -> tuple[ImageReader, ImageReader]:
         left = _McapImageReader(self._path, self.left_topic, self._log_times[self.left_topic],

@@ -37,7 +37,7 @@ from flowkit.io.mcap import (
     select_side_topics,
 )
 from flowkit.io.source import EpisodeSpec, register_source
-from flowkit.io.stamps import ImageReader, StampedStereoSource, check_stamps
+from flowkit.io.stamps import ImageReader, StampedStereoSource
 
 _FIX = {
     "rosbag1": "re-record it or repair it with `rosbag reindex`",
@@ -202,15 +202,8 @@ class RosbagSource(StampedStereoSource):
                     ) from exc
         finally:
             bag.close()
-        check_stamps(path, stamps, log_times, self.warnings)
-        self._log_times = log_times
-        self._pair_and_check(
-            path,
-            stamps[self.left_topic],
-            stamps[self.right_topic],
-            stamp_tolerance_s=stamp_tolerance_s,
-            stamp_offset_s=stamp_offset_s,
-        )
+        self._pair_and_check(path, stamps, log_times, stamp_tolerance_s=stamp_tolerance_s,
+                             stamp_offset_s=stamp_offset_s)
 
     def _image_readers(self) -> tuple[ImageReader, ImageReader]:
         left = _BagImageReader(self._path, self._kind, self.left_topic, self._log_times[self.left_topic])

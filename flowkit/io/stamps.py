@@ -342,13 +342,17 @@ class StampedStereoSource(StereoSource):
     def _pair_and_check(
         self,
         path: Path,
-        left_ns: list[int],
-        right_ns: list[int],
+        stamps: dict[str, list[int]],
+        log_times: dict[str, list[int]],
         *,
         stamp_tolerance_s: float | None,
         stamp_offset_s: float | None,
     ) -> None:
-        """Pair the eyes (:func:`pair_stereo_stamps`), derive ``fps`` and stamps, decode the first pair."""
+        """Check the topics' stamps (:func:`check_stamps`), pair the eyes (:func:`pair_stereo_stamps`), derive
+        ``fps`` and stamps, decode the first pair. ``stamps`` / ``log_times``: per topic, ns by message ordinal."""
+        check_stamps(path, stamps, log_times, self.warnings)
+        self._log_times = log_times
+        left_ns, right_ns = stamps[self.left_topic], stamps[self.right_topic]
         self._path = path
         pairing = pair_stereo_stamps(
             left_ns,

@@ -12,6 +12,7 @@ median over the frame's matches, NaN on frames not checked).
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 
@@ -93,10 +94,10 @@ class FeatureStereoCheckStage(FrameStage):
                       "frames_checked": len(getattr(self, "_pairs", [])), "frames_matched": len(pairs)}
         meta["depth_mm_p5"], meta["depth_mm_p50"], meta["depth_mm_p95"] = (
             (float(v) for v in np.percentile(depths, [5, 50, 95])) if depths.size else (None, None, None))
-        for key in ("matches", "vertical_residual_px_median", "vertical_residual_px_p95", "disparity_px_p5",
-                    "disparity_px_median", "disparity_px_p95", "negative_disparity_fraction",
-                    "rotation_error_deg", "translation_direction_error_deg"):
-            meta[key] = _median([getattr(p, key) for p in pairs])
+        from flowkit.calib.check import PairCheck
+
+        for f in dataclasses.fields(PairCheck):  # the median over the checked frames of every figure
+            meta[f.name] = _median([getattr(p, f.name) for p in pairs])
         return {}, StageOutput(meta=meta, warnings=self._warnings(meta))
 
     def _warnings(self, meta: dict) -> list[str]:
