@@ -58,6 +58,12 @@ if ! "$VENV/bin/python" -c 'import torch, torchvision' >/dev/null 2>&1; then
   pip_install 'torch==2.9.1' 'torchvision==0.24.1'
 fi
 pip_install -e '.[dev]'
+# SAM 2 (`masks: sam2`) from the sdist its authors publish on PyPI: without its CUDA extension (only hole
+# filling uses it; SAM2_BUILD_CUDA=1 with nvcc builds it) and without build isolation, so pip does not fetch a
+# second torch for the build. Its weights are never downloaded here (docs/extraction.md, "masks: sam2").
+if ! "$VENV/bin/python" -c 'import sam2' >/dev/null 2>&1; then
+  SAM2_BUILD_CUDA="${SAM2_BUILD_CUDA:-0}" pip_install --no-build-isolation 'sam2>=1.1,<2'
+fi
 "$VENV/bin/python" -c 'import flowkit, lerobot, open3d, cv2, pybullet, rerun, mcap_ros2' \
   || { echo "flowkit's dependencies did not import; see the messages above" >&2; exit 1; }
 

@@ -70,8 +70,24 @@ def stage_key(*, stage: str, impl: str, version: str, config: Mapping[str, Any],
     return hashlib.sha256(stable_json(payload).encode()).hexdigest()
 
 
+_SHA_MEMO: dict[tuple[str, int, int], str] = {}
+
+
 def file_sha256(path: Path, chunk: int = 1 << 22) -> str:
-    """sha256 hex digest of a file, read in 4 MiB chunks."""
+    """sha256 hex digest of a file, read in 4 MiB chunks.
+
+    Memoised per process by (path, size, mtime): a learned model's checkpoint (hundreds of MB) is part of
+    every episode's cache key and is read once per run, not once per episode.
+    """
+    st = os.stat(path)
+    memo_key = (str(Path(path).resolve()), st.st_size, st.st_mtime_ns)
+    if memo_key in _SHA_MEMO:
+        return _SHA_MEMO[memo_key]
+    _SHA_MEMO[memo_key] = digest = _sha256_uncached(path, chunk)
+    return digest
+
+
+def _sha256_uncached(path: Path, chunk: int) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:
         while True:

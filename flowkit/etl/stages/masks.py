@@ -9,7 +9,7 @@ Implementations:
   refined there: the object by a foreground/background colour histogram learned at frame 0 and updated
   as it goes (or, with ``refine: grabcut``, GrabCut) in a band around the warped mask, each tool by its
   colour model around its warped mask. See ``docs/extraction.md``.
-- ``masks: sam2``: SAM2's video predictor, when the ``sam2`` package and a local checkpoint exist.
+- ``masks: sam2``: SAM 2's video predictor from a local checkpoint (:mod:`flowkit.etl.stages.masks_sam2`).
 
 Outputs per frame ``t`` (stacked by the runner into ``(T, ...)``):
 
@@ -22,17 +22,14 @@ Outputs per frame ``t`` (stacked by the runner into ``(T, ...)``):
 
 from __future__ import annotations
 
-import shutil
-import tempfile
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import cv2
 import numpy as np
 
-from flowkit.errors import ConfigError, InputError, PluginUnavailableError, StageError
+from flowkit.errors import ConfigError, InputError, StageError
 from flowkit.etl.prompts import Prompts
 from flowkit.etl.registry import register_stage
 from flowkit.etl.stage import Arrays, FrameStage, StageConfig, StageOutput
@@ -667,114 +664,6 @@ def _warp_many(masks: list[np.ndarray], flow: np.ndarray) -> list[np.ndarray]:
         res = cv2.remap(img, m1, m2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0) > 0.5
         out.extend([res] if res.ndim == 2 else [res[..., k] for k in range(res.shape[-1])])
     return out
-
-
-# ---------------------------------------------------------------------------------------------- SAM2
-
-
-@dataclass(frozen=True, kw_only=True)
-class MasksSam2Config(StageConfig):
-    """SAM2 video predictor. Needs the ``sam2`` package and a local checkpoint (no download)."""
-
-    checkpoint: str = ""
-    """Path of the SAM2 checkpoint (``sam2.1_hiera_large.pt``)."""
-    model_cfg: str = "configs/sam2.1/sam2.1_hiera_l.yaml"
-    """SAM2 model config name matching the checkpoint (resolved by SAM2's hydra config search path)."""
-    device: str = "cuda"
-    """Torch device, ``cuda`` or ``cpu``."""
-    roi_margin_px: int = 16
-    """Margin added around object and tools for ``roi``, pixels."""
-
-    def __post_init__(self) -> None:
-        _check_nonneg(self, "roi_margin_px")
-        if not self.model_cfg:
-            raise ConfigError("MasksSam2Config.model_cfg must name a SAM2 config, got ''")
-
-
-@register_stage
-class MasksSam2(FrameStage):
-    """``masks: sam2``: object id 1 = the object, ids 2.. = the tools, prompted on frame 0."""
-
-    name = "masks"
-    impl = "sam2"
-    version = "1"
-    config_cls = MasksSam2Config
-    inputs = ("frames", "prompts")
-    outputs = ("object_mask", "tool_mask", "roi")
-    causal = False  # needs the whole clip before its first output: offline only (flowkit.etl.online)
-
-    def _check_available(self) -> None:
-        cfg = self.config
-        try:
-            import sam2  # noqa: F401
-        except ImportError:
-            raise PluginUnavailableError(
-                "masks: sam2 needs the 'sam2' package (pip install 'git+https://github.com/facebookresearch/"
-                "sam2'), which is not installed; use masks: classical or install SAM2"
-            ) from None
-        if not cfg.checkpoint or not Path(cfg.checkpoint).is_file():
-            raise PluginUnavailableError(
-                f"masks: sam2 checkpoint {cfg.checkpoint!r} not found (masks.checkpoint); download a SAM2 "
-                "checkpoint and set masks.checkpoint to its path, or use masks: classical"
-            )
-
-    def process_frames(self, ctx: Any, inputs: Mapping[str, Arrays], frames: Iterator[Arrays]) -> Iterator[Arrays]:
-        """Same outputs as ``masks: classical``; refuses with :class:`PluginUnavailableError` up front."""
-        self._check_available()
-        prompts = rectified_prompts(ctx, self.name)
-        return self._run(ctx, prompts, frames)
-
-    def _run(self, ctx: Any, prompts: Prompts, frames: Iterator[Arrays]) -> Iterator[Arrays]:  # pragma: no cover
-        import torch
-        from sam2.build_sam import build_sam2_video_predictor
-
-        cfg = self.config
-        # SAM2's video predictor reads a folder of JPEG frames named by index.
-        tmp = Path(tempfile.mkdtemp(prefix=f"flowkit-sam2-{ctx.episode}-"))
-        try:
-            n = 0
-            for t, item in enumerate(frames):
-                cv2.imwrite(str(tmp / f"{t:05d}.jpg"), cv2.cvtColor(np.asarray(item["left"]), cv2.COLOR_RGB2BGR))
-                n += 1
-            w, h = ctx.image_size
-            predictor = build_sam2_video_predictor(cfg.model_cfg, cfg.checkpoint, device=cfg.device)
-            with torch.inference_mode():
-                state = predictor.init_state(video_path=str(tmp), offload_video_to_cpu=True)
-                pts = prompts.object.points_array()
-                neg = prompts.object.negative_array()
-                all_pts = np.concatenate([pts, neg]).astype(np.float32)
-                labels = np.concatenate([np.ones(len(pts)), np.zeros(len(neg))]).astype(np.int32)
-                box = None if prompts.object.box is None else np.asarray(prompts.object.box, dtype=np.float32)
-                predictor.add_new_points_or_box(state, frame_idx=0, obj_id=1, points=all_pts, labels=labels, box=box)
-                for i, tool in enumerate(prompts.tools):
-                    kp = tool.keypoints().astype(np.float32)
-                    predictor.add_new_points_or_box(
-                        state, frame_idx=0, obj_id=2 + i, points=kp, labels=np.ones(3, dtype=np.int32)
-                    )
-                results: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-                for frame_idx, obj_ids, mask_logits in predictor.propagate_in_video(state):
-                    obj = np.zeros((h, w), dtype=bool)
-                    bits = np.zeros((h, w), dtype=np.uint8)
-                    for k, oid in enumerate(obj_ids):
-                        m = (mask_logits[k] > 0.0).cpu().numpy().reshape(h, w)
-                        if oid == 1:
-                            obj = m
-                        else:
-                            bits[m] |= np.uint8(1 << (oid - 2))
-                    results[int(frame_idx)] = (obj & (bits == 0), bits)
-            if not results.get(0, (np.zeros(1, bool),))[0].any():
-                raise StageError(
-                    "SAM2 returns an empty object mask at frame 0 for the object prompt; move the prompt onto "
-                    "the object",
-                    episode=ctx.episode,
-                    stage=self.name,
-                )
-            for t in range(n):
-                obj, bits = results[t]
-                box = _bbox(obj | (bits > 0), cfg.roi_margin_px, (h, w)) or (0, 0, w, h)
-                yield {"object_mask": obj.astype(np.uint8), "tool_mask": bits, "roi": np.asarray(box, np.int32)}
-        finally:
-            shutil.rmtree(tmp, ignore_errors=True)
 
 
 def frame_array(item: Mapping[str, Any], inputs: Mapping[str, Arrays], slot: str, name: str, t: int) -> np.ndarray:

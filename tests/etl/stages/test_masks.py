@@ -9,7 +9,8 @@ import pytest
 
 from flowkit.errors import ConfigError, InputError, PluginUnavailableError, StageError
 from flowkit.etl.prompts import ObjectPrompt
-from flowkit.etl.stages.masks import MasksClassical, MasksClassicalConfig, MasksSam2, MasksSam2Config
+from flowkit.etl.stages.masks import MasksClassical, MasksClassicalConfig
+from flowkit.etl.stages.masks_sam2 import MasksSam2, MasksSam2Config
 
 from .synth import H, W, default_prompts, make_ctx, scene
 
