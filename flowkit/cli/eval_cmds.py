@@ -16,7 +16,7 @@ def _names(items: list[str] | None) -> tuple[str, ...]:
 
 
 def build_config(*, suite, robot, tasks, methods, trials, seed, viewpoints, checkpoint, methods_file, out,
-                 perception, resolution, max_duration, controller, decision_seeds, workers) -> object:
+                 perception, resolution, max_duration, controller, decision_seeds, workers, save_rollouts=0) -> object:
     """The :class:`EvalSuiteConfig` of the command's options (raises ConfigError naming the bad option)."""
     from flowkit.cli.deploy_cmds import build_config as deploy_config
     from flowkit.eval.config import EvalSuiteConfig, read_methods_file
@@ -35,7 +35,7 @@ def build_config(*, suite, robot, tasks, methods, trials, seed, viewpoints, chec
                            viewpoints=_names(viewpoints), checkpoints=tuple(sorted(ckpts.items())), trials=trials,
                            decision_seeds=decision_seeds, seed=seed,
                            perception=perception, resolution=d.resolution, max_duration_s=max_duration,
-                           controller=d.controller, workers=workers)
+                           controller=d.controller, workers=workers, save_rollouts=save_rollouts)
 
 
 def register(app: typer.Typer, friendly) -> None:
@@ -63,6 +63,8 @@ def register(app: typer.Typer, friendly) -> None:
         max_duration: Annotated[float | None, typer.Option(help="Rollout time limit, simulated seconds.")] = None,
         controller: Annotated[list[str] | None, typer.Option("--controller", help="Controller override K=V (repeatable).")] = None,
         workers: Annotated[int, typer.Option(help="Rollouts in parallel processes.")] = 1,
+        save_rollouts: Annotated[int, typer.Option("--save-rollouts", help="Record the first N trials of each "
+            "method x task x viewpoint to OUT/rollouts/METHOD-TASK-VIEWPOINT.rrd (rerun; 0: none).")] = 0,
     ) -> None:
         """Compare methods as the paper does: task success (Wilson intervals), grasp-point accuracy at decision
         states (paired Wilcoxon, Holm), LapSurgie transfer; writes report.md, PNGs and trials.jsonl (resumable)."""
@@ -72,7 +74,8 @@ def register(app: typer.Typer, friendly) -> None:
         cfg = build_config(suite=suite, robot=robot, tasks=tasks, methods=methods, trials=trials, seed=seed,
                            viewpoints=viewpoints, checkpoint=checkpoint, methods_file=methods_file, out=out,
                            perception=perception, resolution=resolution, max_duration=max_duration,
-                           controller=controller, decision_seeds=decision_seeds, workers=workers)
+                           controller=controller, decision_seeds=decision_seeds, workers=workers,
+                           save_rollouts=save_rollouts)
         con = cli_console()
         result, path = evaluate(cfg, log=lambda s: con.print(s, highlight=False, markup=False))
         for m, why in result.not_run.items():

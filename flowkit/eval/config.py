@@ -36,7 +36,7 @@ class EvalSuiteConfig:
     """A suite of methods x tasks x viewpoints on one robot, written into ``out`` (``flowkit eval``)."""
 
     out: Path
-    """Report folder (``reports/NAME``): report.md, figures, trials.jsonl, per-cell rollout logs."""
+    """Report folder (``reports/NAME``): report.md, figures, trials.jsonl, per-cell rollout logs (and recordings)."""
     suite: str = "paper"
     robot: str = "dvrk"
     tasks: tuple[str, ...] = ()
@@ -65,6 +65,11 @@ class EvalSuiteConfig:
     top_k: int = MAX_FLOW_TOP_K
     """Max Flow's k."""
     workers: int = 1
+    save_rollouts: int = 0
+    """Record the first N trials of each success cell to ``OUT/rollouts/<method>-<task>-<viewpoint>.rrd`` (rerun).
+    Default 0: a recording keeps every replanning step of a trial in memory and on disk, and a suite has up to
+    24 cells; turn it on to look at a few trials. Trials that finished before it was turned on are not re-run to
+    be recorded (the report says which cells have no recording)."""
     progress: bool = True
 
     def __post_init__(self) -> None:
@@ -92,6 +97,8 @@ class EvalSuiteConfig:
         for name in ("trials", "grasp_samples", "top_k", "workers"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"EvalSuiteConfig.{name} = {getattr(self, name)!r}; give >= 1")
+        if self.save_rollouts < 0:
+            raise ConfigError(f"EvalSuiteConfig.save_rollouts = {self.save_rollouts!r}; give >= 0 (0: no recordings)")
         if self.decision_seeds < 0:
             raise ConfigError(f"EvalSuiteConfig.decision_seeds = {self.decision_seeds!r}; give >= 0 (0: no Table II)")
         if self.seed < 0:

@@ -6,9 +6,10 @@ needle_handover). Its observation P_{t-1}, P_t, Q_t is built by the deploy's tru
 (``flowkit.deploy.rollout._TruePerception``: object frame at the centroid of the points visible at frame 0, K
 queries by FPS, their true tracks and visibility, N cloud points) from the rendered demonstration, so a model sees
 what ``flowkit deploy --perception true`` gives it; the simulator's grasp point is the truth. Each method's grasp
-point then comes from :func:`flowkit.train.evaluation.grasp_errors` (``select_grasp_points`` with the paper's
+point then comes from :func:`flowkit.train.evaluation.grasp_selections` (``select_grasp_points`` with the paper's
 rules; Euclidean error for tissue, along the needle arc for needles), so this module adds only the sampling of
-states; the statistics are :func:`flowkit.train.metrics.grasp_point_summary`'s.
+states and what the grasp log keeps of each (:func:`grasp_log_fields`: the points the strip figure draws); the
+statistics are :func:`flowkit.train.metrics.grasp_point_summary`'s.
 """
 
 from __future__ import annotations
@@ -21,12 +22,17 @@ import numpy as np
 from flowkit.train.evaluation import (
     NEEDLE_TASKS,
     DecisionState,
-    grasp_errors,
     grasp_onsets,
+    grasp_selections,
 )
 from flowkit.train.metrics import fit_circle
 
-__all__ = ["SimDecisionState", "method_grasp_error", "sim_decision_states"]
+__all__ = ["GraspSelection", "SimDecisionState", "grasp_log_fields", "method_grasp_error", "method_grasp_selection",
+           "sim_decision_states", "state_points"]
+
+#: Rounding of the positions kept in the grasp log, mm (0.1 mm keeps a K x 3 query set small and is far below
+#: the errors measured).
+LOG_ROUND_MM = 1
 
 
 @dataclass
@@ -75,13 +81,59 @@ def sim_decision_states(deploy_cfg, seed: int) -> tuple[list[SimDecisionState], 
     return out, note
 
 
-def method_grasp_error(rule: str, ds: SimDecisionState, prediction, *, seed: int, top_k: int) -> float:
-    """Grasp-point error (mm) of one rule at one decision state; ``prediction`` is a
-    :class:`ContactFlowPrediction` (None for ``random``, which reads no prediction)."""
+@dataclass
+class GraspSelection:
+    """One grasp rule's choice at one decision state."""
+
+    points_obj_m: np.ndarray
+    """(n, 3) selected grasp points, metres, object frame (n = 2 for bimanual_reveal; 0 rows: no usable query)."""
+    error_mm: float
+    """Error of the nearest selected point (NaN without one)."""
+
+
+def _inputs(ds: SimDecisionState, prediction) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     q = np.asarray(ds.observation.queries_obj_m, np.float64)
     q = np.where(np.asarray(ds.observation.query_valid, bool)[:, None], q, np.nan)
     if prediction is None:
         flow, contact = np.zeros((len(q), 1, 3)), np.zeros((len(q), 1))
     else:
         flow, contact = np.asarray(prediction.flow_m, np.float64), np.asarray(prediction.contact, np.float64)
-    return float(grasp_errors(ds.state, q, flow, contact, seed=seed, top_k=top_k)[rule])
+    return q, flow, contact
+
+
+def method_grasp_selection(rule: str, ds: SimDecisionState, prediction, *, seed: int, top_k: int) -> GraspSelection:
+    """The grasp point(s) one rule selects at one decision state and their error; ``prediction`` is a
+    :class:`ContactFlowPrediction` (None for ``random``, which reads no prediction)."""
+    q, flow, contact = _inputs(ds, prediction)
+    pts, err = grasp_selections(ds.state, q, flow, contact, seed=seed, top_k=top_k)[rule]
+    return GraspSelection(points_obj_m=np.asarray(pts, np.float64).reshape(-1, 3), error_mm=float(err))
+
+
+def method_grasp_error(rule: str, ds: SimDecisionState, prediction, *, seed: int, top_k: int) -> float:
+    """Grasp-point error (mm) of one rule at one decision state (:func:`method_grasp_selection`'s error)."""
+    return method_grasp_selection(rule, ds, prediction, seed=seed, top_k=top_k).error_mm
+
+
+def _mm(x_m: np.ndarray) -> list:
+    return np.round(1000.0 * np.asarray(x_m, np.float64), LOG_ROUND_MM).tolist()
+
+
+def grasp_log_fields(ds: SimDecisionState, sel: GraspSelection) -> dict:
+    """What ``OUT/grasp.jsonl`` keeps of one method at one decision state besides its error, all object frame,
+    millimetres rounded to 0.1 mm: ``points_obj_mm`` (n x 3, the selected points), ``truth_obj_mm`` (3, the
+    simulator's grasp point) and ``queries_obj_mm`` (K' x 3, the valid queries), from which
+    :func:`flowkit.eval.figures.grasp_strip_figure` draws the state."""
+    q = np.asarray(ds.observation.queries_obj_m, np.float64)[np.asarray(ds.observation.query_valid, bool)]
+    return {"points_obj_mm": _mm(sel.points_obj_m), "truth_obj_mm": _mm(ds.state.grasp_point_m),
+            "queries_obj_mm": _mm(q[np.isfinite(q).all(axis=1)])}
+
+
+def state_points(records: dict[str, dict]) -> dict:
+    """The drawable part of one decision state from its grasp-log records ``{method: state record}``:
+    ``queries_obj_mm`` and ``truth_obj_mm`` (from the first record that has them) and ``points_obj_mm``
+    {method: n x 3}; ``{}`` for records written before the log kept points (the strip figure skips the state)."""
+    with_q = [r for r in records.values() if r.get("queries_obj_mm") is not None and r.get("truth_obj_mm") is not None]
+    if not with_q:
+        return {}
+    return {"queries_obj_mm": with_q[0]["queries_obj_mm"], "truth_obj_mm": with_q[0]["truth_obj_mm"],
+            "points_obj_mm": {m: r["points_obj_mm"] for m, r in records.items() if r.get("points_obj_mm") is not None}}

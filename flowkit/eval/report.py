@@ -13,7 +13,15 @@ import math
 from pathlib import Path
 
 from flowkit.errors import ConfigError
-from flowkit.eval.figures import GRASP_PNG, SUCCESS_PNG, grasp_figure, success_figure
+from flowkit.eval.figures import (
+    GRASP_PNG,
+    STRIP_PNG,
+    SUCCESS_PNG,
+    grasp_figure,
+    grasp_strip_figure,
+    strip_states,
+    success_figure,
+)
 from flowkit.eval.methods import PLANNED_METHODS, get_method
 
 REPORT_FILE = "report.md"
@@ -184,6 +192,25 @@ def table_iii(result, notes: list[str]) -> list[str]:
     return lines
 
 
+def recordings(result) -> list[str]:
+    """Markdown of the rerun recordings of the success cells (``--save-rollouts``); [] when none was asked for."""
+    n = result.config.save_rollouts
+    cells = [c for c in result.cells if c.status == "run"]
+    if not n or not cells:
+        return []
+    out = Path(result.config.out)
+    lines = ["", "## Rollout recordings", "",
+             f"The first {n} trial(s) of each cell, for the rerun viewer (`rerun FILE.rrd`):", ""]
+    for c in cells:
+        what = f"{_label(c.method)}, {c.task}, {c.viewpoint} view"
+        if c.recording is not None:
+            rel = Path(c.recording).relative_to(out) if Path(c.recording).is_relative_to(out) else c.recording
+            lines.append(f"- {what}: `{rel}`")
+        else:
+            lines.append(f"- {what}: {c.recording_note or 'not recorded'}")
+    return lines
+
+
 def write_report(result, out: Path) -> Path:
     """Write ``out/report.md`` and its PNG figures; returns the report's path."""
     out = Path(out)
@@ -240,6 +267,15 @@ def write_report(result, out: Path) -> Path:
         lines.append(f"![task success]({SUCCESS_PNG})")
     if grasp_figure(result, out / GRASP_PNG):
         lines.append(f"![grasp-point error]({GRASP_PNG})")
+    if grasp_strip_figure(result, out / STRIP_PNG):
+        lines += ["", ("Selected grasp points against the truth at the first decision states of each task (object "
+                       "frame, mm, on the two axes of largest spread of the queries):"), "",
+                  f"![grasp points against the truth]({STRIP_PNG})"]
+    skipped = strip_states(result)[1]
+    if skipped:
+        lines += ["", (f"{skipped} decision state(s) of `grasp.jsonl` were logged before it kept the grasp points and "
+                       "are not drawn in the strip (delete `grasp.jsonl` to measure them again with their points).")]
+    lines += recordings(result)
     lines += ["", "## Against the paper", "",
               ("A success cell disagrees when the paper's rate is outside the measured Wilson interval, a "
                "grasp-error cell when the paper's median is outside the measured IQR, a comparison when the paper's "

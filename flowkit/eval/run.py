@@ -4,7 +4,9 @@
   viewpoint through :func:`flowkit.deploy.run.deploy`, one deploy folder per cell under ``OUT/rollouts/``, so a
   rerun skips finished trials (deploy's ``rollouts.jsonl``). Cells get Wilson 95 % intervals
   (:func:`flowkit.deploy.run.summarize`). ``needle_handover`` is scored, as in the paper, on the trials whose first
-  arm picked the needle up (a ``grasped`` event in the rollout's log).
+  arm picked the needle up (a ``grasped`` event in the rollout's log). With ``cfg.save_rollouts = N`` the first N
+  trials of each cell run first with deploy's ``save``, recorded to ``OUT/rollouts/<method>-<task>-<viewpoint>.rrd``
+  (:func:`recording_path`); finished trials are never re-run to record them (the cell's ``recording_note`` says so).
 - **Grasp-point accuracy** (Table II): the decision states of the first ``cfg.decision_seeds`` evaluation seeds per
   task (:mod:`flowkit.eval.grasp`), each grasp method's error at each, cached in ``OUT/grasp.jsonl`` (a rerun skips
   finished states), summarised by :func:`flowkit.train.metrics.grasp_point_summary` (median [IQR], paired
@@ -28,7 +30,15 @@ import numpy as np
 
 import flowkit.eval.object_flow  # noqa: F401  (registers the object_flow policy)
 from flowkit.deploy.config import DeployConfig
-from flowkit.deploy.run import DeploySummary, _json_default, _read_log, check_checkpoint, deploy, summarize
+from flowkit.deploy.run import (
+    LOG_FILE,
+    DeploySummary,
+    _json_default,
+    _read_log,
+    check_checkpoint,
+    deploy,
+    summarize,
+)
 from flowkit.errors import InputError
 from flowkit.eval.config import EvalSuiteConfig
 from flowkit.eval.methods import Method, MissingCheckpointError, get_method
@@ -56,6 +66,10 @@ class SuccessCell:
     """Over the scored trials."""
     scored_on: str = "all trials"
     """Which trials count: 'all trials' or 'trials with a successful pickup'."""
+    recording: Path | None = None
+    """The rerun recording of the cell's first ``save_rollouts`` trials (:func:`recording_path`), if made."""
+    recording_note: str = ""
+    """Why the cell has no recording although one was asked for."""
 
 
 @dataclass
@@ -69,7 +83,8 @@ class EvalResult:
     cells: list[SuccessCell]
     grasp_methods: list[str]
     grasp_states: list[dict]
-    """One per decision state: task, seed, arm, frame, and ``errors_mm`` {method: error}."""
+    """One per decision state: task, seed, arm, frame, ``errors_mm`` {method: error} and, when the grasp log has
+    them, :func:`flowkit.eval.grasp.state_points`'s ``queries_obj_mm``, ``truth_obj_mm``, ``points_obj_mm``."""
     grasp_summary: dict | None
     """:func:`grasp_point_summary` of the paired errors (None without SurgFlow or without states)."""
     grasp_notes: list[str]
@@ -135,6 +150,31 @@ def _check_seeds(cfg: EvalSuiteConfig, paths: dict[str, Path]) -> list[TrainingS
     return out
 
 
+def recording_path(cfg: EvalSuiteConfig, method: str, task: str, viewpoint: str) -> Path:
+    """``OUT/rollouts/<method>-<task>-<viewpoint>.rrd``: the rerun recording of a success cell's first trials."""
+    return Path(cfg.out) / ROLLOUTS_DIR / f"{method}-{task}-{viewpoint}.rrd"
+
+
+def _record_first_trials(cfg: EvalSuiteConfig, dcfg: DeployConfig, path: Path, on_result) -> tuple[Path | None, str]:
+    """Record the cell's first ``cfg.save_rollouts`` trials: one deploy call of those seeds with ``save`` (same
+    folder and log, so the cell's main call then skips them). An existing recording is kept; seeds that finished
+    unrecorded (an earlier run without ``save_rollouts``, or one killed while recording) are not re-run: the
+    returned note says so and how to get the recording."""
+    import os
+
+    if path.is_file() and path.stat().st_size > 0:
+        return path, ""
+    first = cfg.trial_seeds[: cfg.save_rollouts]
+    finished = {int(r["seed"]) for r in _read_log(Path(dcfg.out) / LOG_FILE)}
+    if finished & set(first):
+        return None, (f"not recorded: seed(s) {sorted(finished & set(first))} had finished unrecorded and are not "
+                      f"re-run (delete {dcfg.out} to re-run the cell with its recording)")
+    tmp = path.with_name(path.name + ".tmp")
+    deploy(replace(dcfg, episodes=len(first), save=tmp), on_result=on_result)
+    os.replace(tmp, path)  # a recording cut by a kill is never taken for a finished one
+    return path, ""
+
+
 def _success(cfg: EvalSuiteConfig, methods: list[Method], paths: dict[str, Path], log: Callable[[str], None]
              ) -> list[SuccessCell]:
     cells = []
@@ -153,11 +193,19 @@ def _success(cfg: EvalSuiteConfig, methods: list[Method], paths: dict[str, Path]
                 if m.policy != "model" and ckpt is not None:  # deploy checks only its own model policy's
                     check_checkpoint(replace(dcfg, policy="model"))
                 log(f"task success: {m.name} on {task} ({vp} view), {cfg.trials} trials")
-                records = deploy(dcfg, on_result=lambda r, d, n, _m=m.name: log(
-                    f"  {_m} seed {r.seed}: {'ok' if r.success else r.reason} ({d}/{n})"))
+
+                def on_result(r, d, n, _m=m.name):
+                    log(f"  {_m} seed {r.seed}: {'ok' if r.success else r.reason} ({d}/{n})")
+
+                rrd, why = None, ""
+                if cfg.save_rollouts:
+                    rrd, why = _record_first_trials(cfg, dcfg, recording_path(cfg, m.name, task, vp), on_result)
+                    if why:
+                        log(f"  {m.name} on {task} ({vp} view): {why}")
+                records = deploy(dcfg, on_result=on_result)
                 scored, on = scored_trials(task, records)
                 cells.append(SuccessCell(m.name, task, vp, "run", records=records, summary=summarize(scored),
-                                         scored_on=on))
+                                         scored_on=on, recording=rrd, recording_note=why))
     return cells
 
 
@@ -165,7 +213,7 @@ def _grasp(cfg: EvalSuiteConfig, methods: list[Method], paths: dict[str, Path], 
            ) -> tuple[list[str], list[dict], list[str]]:
     from flowkit.deploy.policy import RolloutState, build_policy
     from flowkit.deploy.run import expected_sizes
-    from flowkit.eval.grasp import method_grasp_error, sim_decision_states
+    from flowkit.eval.grasp import grasp_log_fields, method_grasp_selection, sim_decision_states, state_points
 
     gm = [m for m in methods if m.grasp_rule is not None]
     if not gm or cfg.decision_seeds == 0:
@@ -205,8 +253,9 @@ def _grasp(cfg: EvalSuiteConfig, methods: list[Method], paths: dict[str, Path], 
                                 preds[m.checkpoint] = [pol.predict(s.observation, RolloutState(
                                     frames_elapsed=0, holding=0, points_world_m=s.points_world_m)) for s in sds]
                             pred = preds[m.checkpoint][i]
-                        err = method_grasp_error(m.grasp_rule, ds, pred, seed=cfg.seed, top_k=cfg.top_k)
-                        per_state.append({"arm": ds.state.arm, "frame": ds.state.frame, "error_mm": err})
+                        sel = method_grasp_selection(m.grasp_rule, ds, pred, seed=cfg.seed, top_k=cfg.top_k)
+                        per_state.append({"arm": ds.state.arm, "frame": ds.state.frame, "error_mm": sel.error_mm,
+                                          **grasp_log_fields(ds, sel)})
                     rec = {"key": key(task, seed, m), "task": task, "seed": seed, "method": m.name,
                            "checkpoint": str(paths.get(m.checkpoint, "")) if m.checkpoint else "",
                            "states": per_state, "note": note}
@@ -217,9 +266,10 @@ def _grasp(cfg: EvalSuiteConfig, methods: list[Method], paths: dict[str, Path], 
             if first["note"]:
                 notes.append(f"{task}: {first['note']}")
             for i, s in enumerate(first["states"]):
+                per = {m.name: done[key(task, seed, m)]["states"][i] for m in gm}
                 states.append({"task": task, "seed": seed, "arm": s["arm"], "frame": s["frame"],
-                               "errors_mm": {m.name: _nan(done[key(task, seed, m)]["states"][i]["error_mm"])
-                                             for m in gm}})
+                               "errors_mm": {name: _nan(r["error_mm"]) for name, r in per.items()},
+                               **state_points(per)})
     return [m.name for m in gm], states, notes
 
 

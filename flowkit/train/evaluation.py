@@ -282,24 +282,35 @@ def decision_states(table: FrameTable, episodes: tuple[int, ...], recordings: Pa
     return states, notes
 
 
-def grasp_errors(state: DecisionState, queries_m: np.ndarray, flow_m: np.ndarray, contact: np.ndarray, *,
-                 seed: int, top_k: int = MAX_FLOW_TOP_K) -> dict[str, float]:
-    """Each method's grasp-point error at one decision state, mm (the nearest of its proposals for
-    :data:`TWO_CONTACT_TASKS`); needles along the arc (:func:`arc_distance_m`), tissue Euclidean."""
+def grasp_selections(state: DecisionState, queries_m: np.ndarray, flow_m: np.ndarray, contact: np.ndarray, *,
+                     seed: int, top_k: int = MAX_FLOW_TOP_K) -> dict[str, tuple[np.ndarray, float]]:
+    """Each method's grasp points at one decision state and their error: ``{method: (points_obj_m, error_mm)}``.
+
+    ``points_obj_m``: (n, 3) metres, object frame (n <= 2 for :data:`TWO_CONTACT_TASKS`, 0 rows when no query is
+    usable, then the error is NaN); the error is the nearest proposal's, along the arc for needles
+    (:func:`arc_distance_m`), Euclidean for tissue."""
     n = 2 if state.task in TWO_CONTACT_TASKS else 1
     out = {}
     for method in GRASP_METHODS:
         rng = np.random.default_rng([seed, state.episode, state.frame, zlib.crc32(state.arm.encode())])
         pts = select_grasp_points(method, queries_m, flow_m, contact, n_points=n, rng=rng, top_k=top_k)
         if len(pts) == 0:
-            out[method] = math.nan
+            out[method] = (pts, math.nan)
             continue
         if state.needle_circle is not None:
             d = [arc_distance_m(p, state.grasp_point_m, *state.needle_circle) for p in pts]
         else:
             d = [float(np.linalg.norm(p - state.grasp_point_m)) for p in pts]
-        out[method] = 1000.0 * min(d)
+        out[method] = (pts, 1000.0 * min(d))
     return out
+
+
+def grasp_errors(state: DecisionState, queries_m: np.ndarray, flow_m: np.ndarray, contact: np.ndarray, *,
+                 seed: int, top_k: int = MAX_FLOW_TOP_K) -> dict[str, float]:
+    """Each method's grasp-point error at one decision state, mm (the nearest of its proposals for
+    :data:`TWO_CONTACT_TASKS`); needles along the arc (:func:`arc_distance_m`), tissue Euclidean. The points
+    themselves: :func:`grasp_selections`."""
+    return {m: e for m, (_, e) in grasp_selections(state, queries_m, flow_m, contact, seed=seed, top_k=top_k).items()}
 
 
 # --- the evaluation ---------------------------------------------------------------------------------------
