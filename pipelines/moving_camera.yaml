@@ -2,9 +2,11 @@
 # "Moving endoscopes"): the camera's motion is estimated from the static background and lift3d, tools and
 # pointclouds express every frame in the frame-0 camera, so camera motion does not become object flow.
 #   flowkit extract videos/ --out ds/ --pipeline moving_camera
-# A recorded pose stream instead (a CSV, docs/extraction.md): --set egomotion.impl=recorded
-#   --set 'egomotion.path=/data/videos/{episode}/camera_poses.csv' (an absolute path for now: the runner does
-#   not yet tell stages where the recording is).
+# A recorded pose stream instead (a CSV, docs/extraction.md): --set egomotion.impl=recorded reads
+#   camera_poses.csv beside each recording (egomotion.path: a relative path resolves in the recording's
+#   folder, or give an absolute one with {episode}, e.g. 'egomotion.path=/data/poses/{episode}.csv').
+# Online (flowkit deploy --perception online, OnlinePerception) this pipeline runs as is: egomotion: pnp is
+#   causal and gives the offline numbers; egomotion: recorded is offline only (refused online).
 name: moving_camera
 dataset:
   horizon: 16            # H, contact-flow horizon in frames (paper Eq. 2)

@@ -20,7 +20,9 @@ How each kind of stage is driven (docs/extraction.md, "Offline and online"):
   origin from frame 0, then per-frame lifting; ``tools: stereo``: per-frame lifting and the jaw-closure
   hysteresis state). The offline ``process`` loops over frames with the same core.
 - any other EpisodeStage needs the whole episode (``splines``: smoothing over all frames; ``contact``:
-  the offline contact filter) and is offline only, together with every stage that reads it.
+  the offline contact filter) and is offline only, together with every stage that reads it. One that
+  cannot run live at all says why in an ``online_refusal`` class attribute (``egomotion: recorded``: its
+  poses are a file beside a recording) and the pipeline is refused with that reason and its fix.
 
 Frames: the images given to :meth:`OnlinePerception.step` are the raw (unrectified) left and right RGB
 frames of the calibration's size; they are rectified with the runner's remap (byte-identical). All 3D
@@ -231,6 +233,11 @@ class OnlinePerception:
             reads = list(cls.inputs) + [n for n in cls.optional_inputs if n in names[:i]]
             causal = (issubclass(cls, FrameStage) and getattr(cls, "causal", True)) or (
                 issubclass(cls, EpisodeStage) and hasattr(cls, "frame_core"))
+            if not causal and getattr(cls, "online_refusal", None):
+                # a stage that says why it cannot run live (egomotion: recorded): its reason and fix, not the
+                # generic "offline only" list of every stage downstream of it
+                raise ConfigError(f"{self.pipeline.source}: stage {spec.name} ({spec.impl}) cannot run online: "
+                                  f"{cls.online_refusal} (docs/extraction.md, Offline and online)")
             if not causal or any(n in offline for n in reads if n not in SPECIAL_INPUTS):
                 offline.append(spec.name)
                 continue

@@ -33,6 +33,13 @@ pipeline (``pipelines/moving_camera.yaml``), ``lift3d``, ``tools`` and ``pointcl
 ``egomotion: recorded`` reads a recorded pose stream instead (:func:`read_camera_poses_csv`), a
 ``camera_poses.csv`` next to the recording (docs/extraction.md, "Moving endoscopes").
 
+Online (:mod:`flowkit.etl.online`, ``flowkit deploy --perception online``): ``egomotion: pnp`` is causal. It
+is a FrameStage whose generator holds the keyframes, the movers and the previous pose, and frame ``t``'s pose
+uses frames ``<= t`` only (no global refinement or smoothing), so the episode runner and the online driver
+run the same generator and give the same numbers (tests/etl/test_online_egomotion.py). ``egomotion:
+recorded`` is offline only: its CSV lies beside a recording, which a live stream does not have
+(:attr:`EgomotionRecorded.online_refusal`); the online driver refuses a pipeline with it.
+
 Outputs per frame:
 
 - ``T_cam0_camt_m``: (T, 4, 4) float64, translation in metres: the rectified left camera at ``t`` in the
@@ -343,11 +350,13 @@ class EgomotionPnp(FrameStage):
         self._invalid: list[int] = []
         self._keyframes: list[int] = []
         self._weak = 0
+        self._num_frames = 0  # frames seen: online, ctx.num_frames is 0 (the stream's length is unknown)
         kf0: _Keyframe | None = None
         kf: _Keyframe | None = None
         last: _Frame | None = None
         T_prev = np.eye(4)
         for t, item in enumerate(frames):
+            self._num_frames = t + 1
             gray = cv2.cvtColor(np.asarray(item["left"]), cv2.COLOR_RGB2GRAY)
             obj = frame_array(item, inputs, "masks", "object_mask", t)
             tools = frame_array(item, inputs, "masks", "tool_mask", t) if _has(item, inputs, "masks", "tool_mask") else None
@@ -390,10 +399,10 @@ class EgomotionPnp(FrameStage):
             shown = ", ".join(map(str, inv[:10])) + (" ..." if len(inv) > 10 else "")
             warnings.append(
                 f"episode {ctx.episode}: the endoscope's motion could not be estimated in {len(inv)} of "
-                f"{ctx.num_frames} frames (frames {shown}: fewer than egomotion.min_inliers="
+                f"{getattr(self, '_num_frames', ctx.num_frames)} frames (frames {shown}: fewer than egomotion.min_inliers="
                 f"{self.config.min_inliers} background points agree); they keep the previous frame's pose. Too "
                 "little static textured background outside the object and tool masks? Lower egomotion.min_inliers "
-                "or use a recorded pose stream (egomotion: recorded)")
+                "or, offline, use a recorded pose stream (egomotion: recorded)")
         meta = {"keyframes": list(getattr(self, "_keyframes", [])), "invalid_frames": len(inv),
                 "weak_frames": int(getattr(self, "_weak", 0))}
         return {}, StageOutput(meta=meta, warnings=warnings)
@@ -617,6 +626,11 @@ class EgomotionRecorded(EpisodeStage):
     config_cls = EgomotionRecordedConfig
     inputs = ()
     outputs = OUTPUTS
+    online_refusal = (
+        "egomotion: recorded reads the endoscope's poses from a CSV beside a recording (egomotion.path), and a "
+        "live stream has no recording; for flowkit deploy / OnlinePerception use egomotion: pnp (causal: the "
+        "motion from the images, frame by frame), e.g. --set egomotion.impl=pnp, or run flowkit extract offline")
+    """Why the online driver refuses this stage, and the fix (read by :class:`flowkit.etl.online.OnlinePerception`)."""
 
     def external_files(self, ctx: Any) -> list[Path]:
         """The pose CSV: its content is part of the cache key (editing it recomputes the stage)."""
