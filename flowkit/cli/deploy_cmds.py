@@ -30,7 +30,8 @@ def _number(text: str, what: str):
 
 
 def build_config(*, robot, task, checkpoint, policy, episodes, seed, viewpoint, robot_option, controller, out, save,
-                 workers, perception, resolution, max_duration, set_, model_samples: int = 1) -> object:
+                 workers, perception, resolution, max_duration, set_, model_samples: int = 1,
+                 pipeline: str = "default") -> object:
     """The :class:`DeployConfig` of the command's options (raises ConfigError naming the bad option)."""
     from dataclasses import fields
 
@@ -60,6 +61,13 @@ def build_config(*, robot, task, checkpoint, policy, episodes, seed, viewpoint, 
                                                                     f"; fields: {sorted(known)}"))
         cvals[k] = _number(v, f"--controller {k}")
     ccfg = ControllerConfig(**cvals)  # not replace(): a default tau_off resolved from the default tau_on must follow
+    if pipeline != "default" and perception != "online":
+        raise ConfigError(f"--pipeline {pipeline!r} is the online perception's pipeline; it needs --perception online "
+                          f"(got --perception {perception})")
+    if pipeline != "default":
+        from flowkit.etl.pipeline import load_pipeline
+
+        load_pipeline(pipeline, tuple(set_))  # an unknown name, a bad file or a bad --set fails here, before a rollout
     try:
         w, h = (int(x) for x in resolution.lower().split("x"))
     except ValueError:
@@ -67,7 +75,8 @@ def build_config(*, robot, task, checkpoint, policy, episodes, seed, viewpoint, 
     return DeployConfig(task=task, robot=robot, policy=policy, checkpoint=checkpoint, episodes=episodes, seed=seed,
                         viewpoint=viewpoint, robot_options=tuple(sorted(ropts.items())), out=out, save=save,
                         workers=workers, perception=perception, resolution=(w, h), controller=ccfg,
-                        max_duration_s=max_duration, pipeline_overrides=tuple(set_), model_samples=model_samples)
+                        max_duration_s=max_duration, pipeline=pipeline, pipeline_overrides=tuple(set_),
+                        model_samples=model_samples)
 
 
 def register(app: typer.Typer, friendly) -> None:
@@ -92,6 +101,7 @@ def register(app: typer.Typer, friendly) -> None:
         perception: str = typer.Option("online", help="online (the extraction's stages on the video) or true (simulator points)."),
         resolution: str = typer.Option("320x240", help="Endoscope resolution per eye, WIDTHxHEIGHT."),
         max_duration: Optional[float] = typer.Option(None, help="Rollout time limit, simulated seconds (default per task)."),
+        pipeline: str = typer.Option("default", help="Online perception pipeline: a name in pipelines/ (e.g. moving_camera) or a YAML file."),
         set_: list[str] = typer.Option([], "--set", help="Perception pipeline override, e.g. --set disparity.num_disparities=96."),
         model_samples: int = typer.Option(1, "--model-samples", help="Generator samples per replanning, averaged (--policy model)."),
     ) -> None:
@@ -106,7 +116,7 @@ def register(app: typer.Typer, friendly) -> None:
         cfg = build_config(robot=robot, task=task, checkpoint=checkpoint, policy=policy, episodes=episodes, seed=seed,
                            viewpoint=viewpoint, robot_option=robot_option, controller=controller, out=out, save=save,
                            workers=workers, perception=perception, resolution=resolution, max_duration=max_duration,
-                           set_=set_, model_samples=model_samples)
+                           set_=set_, model_samples=model_samples, pipeline=pipeline)
         con = cli_console()
         with Progress(TextColumn("[bold]deploy"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.description}"),
                       TimeElapsedColumn(), console=con, transient=False) as prog:

@@ -61,6 +61,8 @@ def test_model_rollout_runs_and_logs_through_the_cli(tiny_checkpoint, tmp_path):
     (["--viewpoint", "top"], "viewpoint"),
     (["--policy", "dp3"], "unknown policy"),
     (["--controller", "tau_onn=0.3"], "did you mean 'tau_on'"),
+    (["--pipeline", "moving_camera", "--perception", "true"], "needs --perception online"),
+    (["--pipeline", "no_such_pipeline"], "no_such_pipeline"),
 ])
 def test_bad_input_exits_2_with_a_message(extra, message, tmp_path):
     args = ["deploy", "--task", "needle_pickup", "--policy", "oracle", "--out", str(tmp_path / "o")] + extra
@@ -76,6 +78,12 @@ def test_controller_overrides_build_a_consistent_config():
                        viewpoint="default", robot_option=[], controller=["tau_on=0.3"], out=None, save=None,
                        workers=1, perception="true", resolution="320x240", max_duration=None, set_=[])
     assert cfg.controller.tau_on == 0.3 and cfg.controller.tau_off == 0.3  # tau_off follows tau_on by default
+    assert cfg.pipeline == "default"
+    cfg = build_config(robot="dvrk", task="needle_pickup", checkpoint=None, policy="oracle", episodes=1, seed=0,
+                       viewpoint="default", robot_option=[], controller=[], out=None, save=None, workers=1,
+                       perception="online", resolution="320x240", max_duration=None, set_=[],
+                       pipeline="moving_camera")
+    assert cfg.pipeline == "moving_camera"  # the online driver runs it (tests/etl/test_online_egomotion.py)
 
 
 def test_a_dataset_passed_as_checkpoint_exits_2(tmp_path):
