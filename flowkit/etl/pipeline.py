@@ -125,8 +125,15 @@ def load_pipeline(name_or_path: str | Path = "default", overrides: list[str] | t
 
 
 def apply_overrides(raw: dict[str, Any], overrides: list[str] | tuple[str, ...]) -> dict[str, Any]:
-    """Apply ``stage.field=value`` / ``stage.impl=name`` / ``dataset.field=value`` to a raw pipeline dict."""
+    """Apply ``stage.field=value`` / ``stage.impl=name`` / ``dataset.field=value`` to a raw pipeline dict.
+
+    ``stage.impl=name`` that changes a stage's implementation keeps only the pipeline file's config fields that
+    the new implementation also has (``--set disparity.impl=raft`` on the default pipeline drops SGBM's
+    ``block_size``, ``mode``, ...; the new one's defaults apply); fields given by ``--set`` are always kept, so a
+    field the new implementation lacks is still refused by name.
+    """
     raw = copy.deepcopy(raw)
+    explicit: dict[str, set[str]] = {}
     for item in overrides:
         if "=" not in item or "." not in item.split("=", 1)[0]:
             raise ConfigError(f"override {item!r}: expected SECTION.FIELD=VALUE, e.g. disparity.num_disparities=96")
@@ -144,9 +151,14 @@ def apply_overrides(raw: dict[str, Any], overrides: list[str] | tuple[str, ...])
             raise ConfigError(f"override {item!r}: stage {section!r} is not in the pipeline; stages: {list(stages)}")
         entry = stages[section] or {}
         if fieldname == "impl":
+            if value != entry.get("impl") and entry.get("config"):
+                new_fields = {f.name for f in dataclasses.fields(get_stage(section, str(value)).config_cls)}
+                keep = new_fields | explicit.get(section, set())
+                entry["config"] = {k: v for k, v in entry["config"].items() if k in keep}
             entry["impl"] = value
         else:
             entry.setdefault("config", {})[fieldname] = value
+            explicit.setdefault(section, set()).add(fieldname)
         stages[section] = entry
     return raw
 

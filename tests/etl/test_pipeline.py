@@ -29,6 +29,23 @@ def test_overrides_change_config_and_impl():
     assert p.dataset["horizon"] == 8
 
 
+def test_changing_the_impl_drops_the_files_fields_the_new_impl_lacks():
+    """--set disparity.impl=raft on the default pipeline: SGBM's block_size/mode go, the shared use_roi stays, and
+    a field given by --set is kept (and refused by name when the new impl lacks it)."""
+    from flowkit.etl.stages.raft import RaftDisparityConfig
+
+    p = load_pipeline("default", ["disparity.impl=raft", "disparity.checkpoint=/w/raft.pth"])
+    spec = p.stages[p.index("disparity")]
+    assert spec.impl == "raft" and isinstance(spec.config, RaftDisparityConfig)
+    assert spec.config.checkpoint == "/w/raft.pth" and spec.config.use_roi is True
+    with pytest.raises(ConfigError, match="block_size"):
+        load_pipeline("default", ["disparity.block_size=7", "disparity.impl=raft"])
+    with pytest.raises(ConfigError, match="block_size"):
+        load_pipeline("default", ["disparity.impl=raft", "disparity.block_size=7"])
+    same = load_pipeline("default", ["disparity.impl=sgbm"])  # the same impl keeps the file's fields
+    assert same.stages[same.index("disparity")].config.mode == "sgbm_3way"
+
+
 @pytest.mark.parametrize("override, message", [
     ("disparity.num_disparities=50", "multiple of 16"),
     ("disparity.block_size=4", "odd"),

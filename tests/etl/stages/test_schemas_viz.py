@@ -23,7 +23,7 @@ def _schema(stage: str) -> dict:
     return json.loads((SCHEMAS / f"{stage}.schema.json").read_text())
 
 
-@pytest.mark.parametrize("stage", STAGES)
+@pytest.mark.parametrize("stage", STAGES + ("disparity",))
 def test_schema_lists_exactly_the_outputs_of_every_impl(stage):
     schema = _schema(stage)
     assert schema["x-flowkit-stage"] == stage
