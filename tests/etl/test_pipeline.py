@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import pytest
 
 from flowkit.errors import ConfigError
@@ -78,7 +80,7 @@ def test_registering_twice_raises():
 
 def test_configs_are_frozen_and_hashable_to_json():
     cfg = SGBMConfig()
-    with pytest.raises(Exception):
+    with pytest.raises(dataclasses.FrozenInstanceError):
         cfg.block_size = 7  # type: ignore[misc]
     assert SGBMConfig.from_dict(cfg.to_dict()) == cfg
 
