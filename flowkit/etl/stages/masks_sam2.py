@@ -229,19 +229,19 @@ class MasksSam2(FrameStage):
             raise StageError(f"masks: sam2 handles at most {_MAX_TOOLS} tools (tool_mask is 8 bits), the prompts "
                              f"name {len(prompts.tools)}", episode=ctx.episode, stage=self.name)
         ckpt, cfg_file, device = self.check_available()
-        self._warnings: list[str] = list(prompt_warnings)
-        self._meta: dict[str, Any] = {}
-        return self._run(ctx, prompts, frames, ckpt, cfg_file, device)
+        return self._run(ctx, prompts, frames, ckpt, cfg_file, device, warnings=list(prompt_warnings))
 
     def finalize(self, ctx: Any) -> tuple[Arrays, StageOutput]:
         """Warnings (object lost, prompts clipped) and meta (device, seconds per frame) of the run."""
         return {}, StageOutput(warnings=list(getattr(self, "_warnings", [])), meta=dict(getattr(self, "_meta", {})))
 
     def _run(self, ctx: Any, prompts: Any, frames: Iterator[Arrays], ckpt: Path, cfg_file: Path,
-             device: str) -> Iterator[Arrays]:
+             device: str, warnings: list[str] | None = None) -> Iterator[Arrays]:
         import torch
 
         cfg = self.config
+        self._warnings: list[str] = list(warnings or [])
+        self._meta: dict[str, Any] = {}
         hole = cfg.fill_hole_area_px if sam2_has_extension() else 0
         tmp = Path(tempfile.mkdtemp(prefix=f"flowkit-sam2-{ctx.episode}-"))
         try:
