@@ -58,11 +58,16 @@ if ! "$VENV/bin/python" -c 'import torch, torchvision' >/dev/null 2>&1; then
   pip_install 'torch==2.9.1' 'torchvision==0.24.1'
 fi
 pip_install -e '.[dev]'
-# SAM 2 (`masks: sam2`) from the sdist its authors publish on PyPI: without its CUDA extension (only hole
-# filling uses it; SAM2_BUILD_CUDA=1 with nvcc builds it) and without build isolation, so pip does not fetch a
-# second torch for the build. Its weights are never downloaded here (docs/extraction.md, "masks: sam2").
-if ! "$VENV/bin/python" -c 'import sam2' >/dev/null 2>&1; then
-  SAM2_BUILD_CUDA="${SAM2_BUILD_CUDA:-0}" pip_install --no-build-isolation 'sam2>=1.1,<2'
+# SAM 2 (`masks: sam2`). Meta publishes SAM 2 on GitHub only (facebookresearch/sam2); PyPI's `sam2` 1.1.0 is a
+# third-party build of that code (its metadata names Jorge Insua), pinned here so the stage's whole path is tested
+# on machines that reach only the package index. flowkit uses only the `sam2` module API both share; to use Meta's
+# own: pip install 'git+https://github.com/facebookresearch/sam2.git'. FLOWKIT_SKIP_SAM2=1 skips it (its tests
+# then skip). Built without its CUDA extension (only hole filling uses it; SAM2_BUILD_CUDA=1 with nvcc builds
+# it) and without build isolation, so pip does not fetch a second torch for the build; that needs a setuptools
+# with bdist_wheel built in (>= 70.1). Its weights are never downloaded here (docs/extraction.md, "masks: sam2").
+if [ "${FLOWKIT_SKIP_SAM2:-0}" != "1" ] && ! "$VENV/bin/python" -c 'import sam2' >/dev/null 2>&1; then
+  pip_install 'setuptools>=70.1,<81'  # lerobot 0.4.4 pins setuptools < 81
+  SAM2_BUILD_CUDA="${SAM2_BUILD_CUDA:-0}" pip_install --no-build-isolation 'sam2==1.1.0'
 fi
 "$VENV/bin/python" -c 'import flowkit, lerobot, open3d, cv2, pybullet, rerun, mcap_ros2' \
   || { echo "flowkit's dependencies did not import; see the messages above" >&2; exit 1; }

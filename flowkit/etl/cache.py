@@ -70,21 +70,25 @@ def stage_key(*, stage: str, impl: str, version: str, config: Mapping[str, Any],
     return hashlib.sha256(stable_json(payload).encode()).hexdigest()
 
 
+def file_sha256(path: Path, chunk: int = 1 << 22) -> str:
+    """sha256 hex digest of a file, read in 4 MiB chunks (every call reads the file)."""
+    return _sha256_uncached(path, chunk)
+
+
 _SHA_MEMO: dict[tuple[str, int, int], str] = {}
 
 
-def file_sha256(path: Path, chunk: int = 1 << 22) -> str:
-    """sha256 hex digest of a file, read in 4 MiB chunks.
-
-    Memoised per process by (path, size, mtime): a learned model's checkpoint (hundreds of MB) is part of
-    every episode's cache key and is read once per run, not once per episode.
-    """
+def file_sha256_memo(path: Path) -> str:
+    """:func:`file_sha256` memoised per process by (path, size, mtime), for the side files that key a stage
+    (a learned model's checkpoint of hundreds of MB is in every episode's key): read once per run, not once
+    per episode. Not for verifying the cache, which must re-read."""
     st = os.stat(path)
     memo_key = (str(Path(path).resolve()), st.st_size, st.st_mtime_ns)
-    if memo_key in _SHA_MEMO:
-        return _SHA_MEMO[memo_key]
-    _SHA_MEMO[memo_key] = digest = _sha256_uncached(path, chunk)
-    return digest
+    if memo_key not in _SHA_MEMO:
+        if len(_SHA_MEMO) > 256:
+            _SHA_MEMO.clear()
+        _SHA_MEMO[memo_key] = _sha256_uncached(path, 1 << 22)
+    return _SHA_MEMO[memo_key]
 
 
 def _sha256_uncached(path: Path, chunk: int) -> str:

@@ -42,6 +42,10 @@ def resolve_device(device: str, stage: str) -> str:
         raise PluginUnavailableError(
             f"{stage}.device = {device!r} but torch sees no CUDA GPU on this machine; "
             f"use --set {stage}.device=cpu (or auto)")
+    if device.startswith("cuda:") and int(device[5:]) >= torch.cuda.device_count():
+        raise PluginUnavailableError(
+            f"{stage}.device = {device!r} but torch sees {torch.cuda.device_count()} CUDA GPU(s) (cuda:0.."
+            f"cuda:{torch.cuda.device_count() - 1}); use --set {stage}.device=cuda:0 (or auto)")
     return device
 
 

@@ -241,7 +241,12 @@ class OnlinePerception:
             if not causal or any(n in offline for n in reads if n not in SPECIAL_INPUTS):
                 offline.append(spec.name)
                 continue
-            online.append(_Online(spec=spec, stage=spec.build(), reads=reads))
+            stage = spec.build()
+            problem = stage.online_problem()
+            if problem:  # causal as a class, not as configured (a learned stage batching frames ahead)
+                raise ConfigError(f"{self.pipeline.source}: stage {spec.name} ({spec.impl}) cannot run online as "
+                                  f"configured: {problem} (docs/extraction.md, Offline and online)")
+            online.append(_Online(spec=spec, stage=stage, reads=reads))
         for name in REQUIRED_ONLINE:
             if name in offline:
                 spec = self.pipeline.stages[self.pipeline.index(name)]

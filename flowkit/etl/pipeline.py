@@ -134,6 +134,7 @@ def apply_overrides(raw: dict[str, Any], overrides: list[str] | tuple[str, ...])
     """
     raw = copy.deepcopy(raw)
     explicit: dict[str, set[str]] = {}
+    file_impl = {name: (entry or {}).get("impl") for name, entry in (raw.get("stages") or {}).items()}
     for item in overrides:
         if "=" not in item or "." not in item.split("=", 1)[0]:
             raise ConfigError(f"override {item!r}: expected SECTION.FIELD=VALUE, e.g. disparity.num_disparities=96")
@@ -151,15 +152,20 @@ def apply_overrides(raw: dict[str, Any], overrides: list[str] | tuple[str, ...])
             raise ConfigError(f"override {item!r}: stage {section!r} is not in the pipeline; stages: {list(stages)}")
         entry = stages[section] or {}
         if fieldname == "impl":
-            if value != entry.get("impl") and entry.get("config"):
-                new_fields = {f.name for f in dataclasses.fields(get_stage(section, str(value)).config_cls)}
-                keep = new_fields | explicit.get(section, set())
-                entry["config"] = {k: v for k, v in entry["config"].items() if k in keep}
+            get_stage(section, str(value))  # an unknown impl is refused here, naming the known ones
             entry["impl"] = value
         else:
             entry.setdefault("config", {})[fieldname] = value
             explicit.setdefault(section, set()).add(fieldname)
         stages[section] = entry
+    # Once, against each stage's final impl: a file's fields stay only where the impl is still the file's or the
+    # new impl has them too (switching away and back keeps the file's values).
+    for section, entry in raw.get("stages", {}).items():
+        if not entry or entry.get("impl") == file_impl.get(section) or not entry.get("config"):
+            continue
+        new_fields = {f.name for f in dataclasses.fields(get_stage(section, str(entry["impl"])).config_cls)}
+        keep = new_fields | explicit.get(section, set())
+        entry["config"] = {k: v for k, v in entry["config"].items() if k in keep}
     return raw
 
 

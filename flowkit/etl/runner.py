@@ -25,7 +25,7 @@ import cv2
 import numpy as np
 
 from flowkit.errors import ConfigError, FlowkitError, InputError, StageError
-from flowkit.etl.cache import CacheEntry, RunLock, StageCache, file_sha256, stable_json, stage_key
+from flowkit.etl.cache import CacheEntry, RunLock, StageCache, file_sha256_memo, stable_json, stage_key
 from flowkit.etl.context import EpisodeContext
 from flowkit.etl.pipeline import Pipeline, load_pipeline
 from flowkit.etl.stage import EpisodeStage, FrameStage, StageOutput
@@ -509,7 +509,7 @@ def run_episode(spec, pipeline: Pipeline, opts: ExtractOptions, progress: Progre
             input_keys = {n: keys[n] for n in reads}
             files = spec_stage.build().external_files(ctx)
             if files:  # side files the stage reads (a recorded pose stream): their content is part of the key
-                input_keys["files"] = {str(p): file_sha256(p) if Path(p).is_file() else "missing" for p in files}
+                input_keys["files"] = {str(p): file_sha256_memo(p) if Path(p).is_file() else "missing" for p in files}
             key = stage_key(stage=stage_name, impl=spec_stage.impl, version=cls.version,
                             config=spec_stage.config.to_dict(), inputs=input_keys)
             forced = first_forced is not None and i >= first_forced

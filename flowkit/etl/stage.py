@@ -133,6 +133,11 @@ class Stage(ABC):
         stage. Default: none."""
         return []
 
+    def online_problem(self) -> str | None:
+        """Why this configured stage cannot run frame by frame in the online driver although its class is
+        causal (e.g. ``batch_size > 1`` reads frames ahead), with the fix; None when it can. Default: None."""
+        return None
+
     def reads_frames(self) -> bool:
         """Whether the runner must decode and rectify frames for this stage (``"frames"`` in inputs)."""
         return "frames" in self.inputs

@@ -32,7 +32,7 @@ __all__ = ["GraspSelection", "SimDecisionState", "grasp_log_fields", "method_gra
 
 #: Rounding of the positions kept in the grasp log, mm (0.1 mm keeps a K x 3 query set small and is far below
 #: the errors measured).
-LOG_ROUND_MM = 1
+LOG_DECIMALS_MM = 1
 
 
 @dataclass
@@ -115,7 +115,7 @@ def method_grasp_error(rule: str, ds: SimDecisionState, prediction, *, seed: int
 
 
 def _mm(x_m: np.ndarray) -> list:
-    return np.round(1000.0 * np.asarray(x_m, np.float64), LOG_ROUND_MM).tolist()
+    return np.round(1000.0 * np.asarray(x_m, np.float64), LOG_DECIMALS_MM).tolist()
 
 
 def grasp_log_fields(ds: SimDecisionState, sel: GraspSelection) -> dict:

@@ -5,8 +5,8 @@
   rerun skips finished trials (deploy's ``rollouts.jsonl``). Cells get Wilson 95 % intervals
   (:func:`flowkit.deploy.run.summarize`). ``needle_handover`` is scored, as in the paper, on the trials whose first
   arm picked the needle up (a ``grasped`` event in the rollout's log). With ``cfg.save_rollouts = N`` the first N
-  trials of each cell run first with deploy's ``save``, recorded to ``OUT/rollouts/<method>-<task>-<viewpoint>.rrd``
-  (:func:`recording_path`); finished trials are never re-run to record them (the cell's ``recording_note`` says so).
+  trials of each cell run first with deploy's ``save``, recorded to ``OUT/rollouts/<method>/<task>_<viewpoint>/
+  first_trials.rrd``, inside the cell's deploy folder (:func:`recording_path`); finished trials are never re-run to record them (the cell's ``recording_note`` says so).
 - **Grasp-point accuracy** (Table II): the decision states of the first ``cfg.decision_seeds`` evaluation seeds per
   task (:mod:`flowkit.eval.grasp`), each grasp method's error at each, cached in ``OUT/grasp.jsonl`` (a rerun skips
   finished states), summarised by :func:`flowkit.train.metrics.grasp_point_summary` (median [IQR], paired
@@ -150,9 +150,15 @@ def _check_seeds(cfg: EvalSuiteConfig, paths: dict[str, Path]) -> list[TrainingS
     return out
 
 
+def cell_dir(cfg: EvalSuiteConfig, method: str, task: str, viewpoint: str) -> Path:
+    """``OUT/rollouts/<method>/<task>_<viewpoint>``: a success cell's deploy folder (its ``rollouts.jsonl``)."""
+    return Path(cfg.out) / ROLLOUTS_DIR / method / f"{task}_{viewpoint}"
+
+
 def recording_path(cfg: EvalSuiteConfig, method: str, task: str, viewpoint: str) -> Path:
-    """``OUT/rollouts/<method>-<task>-<viewpoint>.rrd``: the rerun recording of a success cell's first trials."""
-    return Path(cfg.out) / ROLLOUTS_DIR / f"{method}-{task}-{viewpoint}.rrd"
+    """``<cell folder>/first_trials.rrd``: the rerun recording of a success cell's first trials, inside the cell's
+    deploy folder, so deleting the folder (what deploy says to do when a cell's config changed) deletes it too."""
+    return cell_dir(cfg, method, task, viewpoint) / "first_trials.rrd"
 
 
 def _record_first_trials(cfg: EvalSuiteConfig, dcfg: DeployConfig, path: Path, on_result) -> tuple[Path | None, str]:
@@ -187,7 +193,7 @@ def _success(cfg: EvalSuiteConfig, methods: list[Method], paths: dict[str, Path]
                 if not m.applies_to(task):
                     cells.append(SuccessCell(m.name, task, vp, "inapplicable", f"{m.label} is not defined on {task}"))
                     continue
-                out = Path(cfg.out) / ROLLOUTS_DIR / m.name / f"{task}_{vp}"
+                out = cell_dir(cfg, m.name, task, vp)
                 dcfg = _deploy_config(cfg, task=task, policy=m.policy, checkpoint=ckpt, viewpoint=vp, out=out,
                                       samples=cfg.model_samples)
                 if m.policy != "model" and ckpt is not None:  # deploy checks only its own model policy's

@@ -46,6 +46,11 @@ def test_changing_the_impl_drops_the_files_fields_the_new_impl_lacks():
         load_pipeline("default", ["disparity.impl=raft", "disparity.block_size=7"])
     same = load_pipeline("default", ["disparity.impl=sgbm"])  # the same impl keeps the file's fields
     assert same.stages[same.index("disparity")].config.mode == "sgbm_3way"
+    raw = {"stages": {"rectify": {"impl": "opencv"}, "disparity": {"impl": "sgbm", "config": {"block_size": 7}}}}
+    back = pipeline_from_dict(raw, overrides=["disparity.impl=raft", "disparity.impl=sgbm"])  # away and back
+    assert back.stages[back.index("disparity")].config.block_size == 7
+    away = pipeline_from_dict(raw, overrides=["disparity.impl=raft"])
+    assert away.stages[away.index("disparity")].impl == "raft"
 
 
 @pytest.mark.parametrize("override, message", [

@@ -120,13 +120,13 @@ def test_save_rollouts_records_the_first_trials_and_a_rerun_runs_nothing(tiny_ch
             "--checkpoint", f"surgflow={tiny_checkpoint}", "--save-rollouts", "1", "--out", str(out)]
     res = CliRunner().invoke(app, args)
     assert res.exit_code == 0, res.output
-    rrd = out / "rollouts" / "surgflow-needle_pickup-default.rrd"
-    assert rrd.is_file() and rrd.stat().st_size > 0 and not list(out.glob("rollouts/*.tmp"))
+    rrd = out / "rollouts" / "surgflow" / "needle_pickup_default" / "first_trials.rrd"
+    assert rrd.is_file() and rrd.stat().st_size > 0 and not list(out.glob("rollouts/**/*.tmp"))
     log = out / "rollouts" / "surgflow" / "needle_pickup_default" / "rollouts.jsonl"
     seeds = [json.loads(x)["seed"] for x in log.read_text().splitlines()]
     assert seeds == [900000, 900001]  # the recorded first trial, then the rest, each once
     text = (out / "report.md").read_text()
-    assert "## Rollout recordings" in text and "`rollouts/surgflow-needle_pickup-default.rrd`" in text
+    assert "## Rollout recordings" in text and "`rollouts/surgflow/needle_pickup_default/first_trials.rrd`" in text
 
     # A rerun runs no trial and keeps the recording.
     before = (log.read_text(), rrd.read_bytes())

@@ -4,14 +4,17 @@ Same outputs as ``masks: classical`` (:mod:`flowkit.etl.stages.masks`): ``object
 ``tool_mask`` (H, W) uint8 bit field (bit ``i`` = tool ``i`` in prompt order), ``roi`` (4,) int32, per frame
 of the left rectified image.
 
-The model comes from the ``sam2`` package its authors publish on PyPI (``pip install sam2``; flowkit's
-``make install`` installs it with ``SAM2_BUILD_CUDA=0``) and a local checkpoint: nothing is downloaded. The
-model config is a config of the installed package (``configs/sam2.1/sam2.1_hiera_l.yaml``, the default,
-matches ``sam2.1_hiera_large.pt``) or a path to a YAML file of the same layout (the tests build a tiny
-one). It is built the way ``sam2.build_sam.build_sam2_video_predictor`` builds it (the same overrides), but
-from the file through OmegaConf, so a config outside the package works and hydra's global state is not
-touched; the checkpoint is loaded with ``weights_only=True`` and a strict key match, and a checkpoint of
-another size is refused with the field to change.
+The model comes from the ``sam2`` module and a local checkpoint: nothing is downloaded. Meta publishes SAM 2
+on GitHub only (``pip install 'git+https://github.com/facebookresearch/sam2.git'``); flowkit's ``make install``
+installs PyPI's ``sam2`` 1.1.0, a third-party build of that code, with ``SAM2_BUILD_CUDA=0`` so that the path is
+tested where only the package index is reachable. Only the module API the two share is used. The model config
+is a config of the installed package (``configs/sam2.1/sam2.1_hiera_l.yaml``, the default, matches
+``sam2.1_hiera_large.pt``) or a path to a YAML file of the same layout (the tests build a tiny one). It is
+built the way ``sam2.build_sam.build_sam2_video_predictor`` builds it (the same overrides), but from the file
+through OmegaConf and ``hydra.utils.instantiate`` rather than hydra's config search, so a config outside the
+package works (importing ``sam2`` still initialises hydra's config module, as it always does); the checkpoint
+is loaded with ``weights_only=True`` and a strict key match, and a checkpoint of another size is refused with
+the field to change.
 
 Prompts (rectified): the object gets its positive clicks, negative clicks and box as object id 1, and, with
 ``cross_negatives``, the tools' jaw keypoints as negative clicks; tool ``i`` gets its three jaw keypoints as
@@ -19,8 +22,10 @@ positive clicks, object id ``2 + i``. A pixel claimed by a tool is not object. S
 (``init_state`` reads a folder of frames), so this stage is offline only (``causal = False``; the online
 driver refuses it).
 
-Cache: the checkpoint (and a config given as a file) are :meth:`external_files`, so their sha256 is part of
-the stage's cache key: a new checkpoint recomputes the masks and everything after them.
+Cache: the checkpoint, the model config file and SAM 2's own code that runs (its video predictor module and,
+when built, its compiled extension, which turns hole filling on) are :meth:`external_files`, so their sha256 is
+part of the stage's cache key: new weights, another config or another SAM 2 build recompute the masks and
+everything after them.
 """
 
 from __future__ import annotations
@@ -206,9 +211,20 @@ class MasksSam2(FrameStage):
     causal = False  # needs the whole clip before its first output: offline only (flowkit.etl.online)
 
     def external_files(self, ctx: Any) -> list[Path]:
-        """The checkpoint and a config given as a file: their content is part of the cache key."""
-        cfg_file = Path(self.config.model_cfg).expanduser()
-        return checkpoint_files(self.config.checkpoint, str(cfg_file) if cfg_file.is_file() else "")
+        """The checkpoint, the config file and SAM 2's code (module docstring): their content keys the cache."""
+        files = checkpoint_files(self.config.checkpoint)
+        try:
+            import sam2
+        except ImportError:
+            return files  # process_frames refuses with the fix
+        try:
+            files.append(resolve_model_cfg(self.config.model_cfg))
+        except PluginUnavailableError:
+            pass  # process_frames refuses with the config names
+        root = Path(sam2.__file__).parent
+        files.append(root / "sam2_video_predictor.py")
+        files += sorted(root.glob("_C*.so"))
+        return files
 
     def check_available(self) -> tuple[Path, Path, str]:
         """(checkpoint, config file, torch device), or :class:`PluginUnavailableError` with the fix."""

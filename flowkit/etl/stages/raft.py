@@ -121,6 +121,8 @@ def load_raft(stage: str, checkpoint: str, model: str, device: str) -> RaftFlow:
         state = load_state_dict(path, stage)
         net = getattr(optical_flow, model)(weights=None, progress=False)
         load_into(net, state, path, stage, model)
+        while len(_CACHE) >= 2:  # the disparity's and the tracker's models; an older one is dropped
+            _CACHE.pop(next(iter(_CACHE)))
         _CACHE[key] = RaftFlow(net.eval().to(dev), dev, model)
     return _CACHE[key]
 
@@ -227,6 +229,35 @@ def disparity_from_flows(flow_lr: np.ndarray, flow_rl: np.ndarray, cfg: RaftDisp
     return np.where(valid, d_l, np.nan).astype(np.float32), valid
 
 
+CROP_MIN_PX = 128
+"""Smallest matched crop side, pixels: RAFT's smallest input (a smaller crop is grown with image context)."""
+CROP_STEP_PX = 32
+"""Matched crop sides are multiples of this, pixels (fewer distinct shapes for torch)."""
+
+
+def grow_crop(crop: tuple[int, int, int, int], w: int, h: int, least_px: int | None = None,
+              step_px: int | None = None) -> tuple[int, int, int, int]:
+    """``crop`` (u0, v0, u1, v1) grown inside the ``w x h`` image to at least ``least_px`` per side (RAFT's
+    smallest input: image context instead of replicated edge pixels) and to a multiple of ``step_px`` (fewer
+    distinct input shapes, each of which costs torch a first call), centred on the crop where the image allows."""
+    least_px = CROP_MIN_PX if least_px is None else least_px
+    step_px = CROP_STEP_PX if step_px is None else step_px
+    u0, v0, u1, v1 = crop
+    if u1 <= u0 or v1 <= v0:
+        return crop
+
+    def grow(a: int, b: int, size: int) -> tuple[int, int]:
+        want = min(size, max(least_px, -(-(b - a) // step_px) * step_px))
+        extra = want - (b - a)
+        a = max(0, a - extra // 2)
+        b = min(size, a + want)
+        return max(0, b - want), b
+
+    u0, u1 = grow(u0, u1, w)
+    v0, v1 = grow(v0, v1, h)
+    return u0, v0, u1, v1
+
+
 def _right_crop(frame: Mapping[str, Any], box: tuple[int, int, int, int]) -> np.ndarray:
     x0, y0, x1, y1 = box
     region = getattr(frame, "right_region", None)
@@ -245,6 +276,13 @@ class RaftDisparityStage(FrameStage):
     optional_inputs = ("masks",)
     outputs = ("disparity_px", "valid")
     causal = True  # with batch_size 1 (module docstring)
+
+    def online_problem(self) -> str | None:
+        """``batch_size > 1`` reads frames ahead: not for the online driver."""
+        if self.config.batch_size > 1:
+            return (f"{self.name}.batch_size = {self.config.batch_size} reads frames ahead; "
+                    f"set --set {self.name}.batch_size=1 for online perception")
+        return None
 
     def external_files(self, ctx: Any) -> list[Path]:
         """The checkpoint: its sha256 is part of the cache key."""
@@ -292,7 +330,7 @@ class RaftDisparityStage(FrameStage):
                 else:
                     x0, y0 = min(b[0] for b in allb), min(b[1] for b in allb)
                     x1, y1 = max(b[2] for b in allb), max(b[3] for b in allb)
-                    crop = (0 if pad_left is None else max(0, x0 - pad_left), y0, x1, y1)
+                    crop = grow_crop((0 if pad_left is None else max(0, x0 - pad_left), y0, x1, y1), w, h)
             cx0, cy0, cx1, cy1 = crop
             outs = []
             if cx1 - cx0 >= 8 and cy1 - cy0 >= 8:
@@ -404,6 +442,13 @@ class TracksRaft(FrameStage):
     inputs = ("frames", "masks", "queries", "prompts")
     outputs = ("tracks_uv", "visible", "tool_kp_uv", "tool_kp_visible")
     causal = True  # with batch_size 1 (module docstring)
+
+    def online_problem(self) -> str | None:
+        """``batch_size > 1`` reads frames ahead: not for the online driver."""
+        if self.config.batch_size > 1:
+            return (f"{self.name}.batch_size = {self.config.batch_size} reads frames ahead; "
+                    f"set --set {self.name}.batch_size=1 for online perception")
+        return None
 
     def external_files(self, ctx: Any) -> list[Path]:
         """The checkpoint: its sha256 is part of the cache key."""

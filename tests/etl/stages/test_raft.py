@@ -179,6 +179,8 @@ def test_disparity_matches_only_the_mask_crop_and_invalidates_outside(monkeypatc
         return f
 
     fake = _patch(monkeypatch, fn)
+    monkeypatch.setattr(raft, "CROP_MIN_PX", 1)  # the exact crop (by default it grows to RAFT's 128 px: below)
+    monkeypatch.setattr(raft, "CROP_STEP_PX", 1)
     obj = np.zeros((H, W), np.uint8)
     obj[30:40, 50:60] = 1
     item = {**_pair(), "masks.object_mask": obj, "masks.tool_mask": np.zeros((H, W), np.uint8)}
@@ -190,6 +192,21 @@ def test_disparity_matches_only_the_mask_crop_and_invalidates_outside(monkeypatc
     expect[28:42, 48:62] = True
     np.testing.assert_array_equal(o["valid"], expect)
     np.testing.assert_array_equal(o["disparity_px"][expect], 2.0)
+    monkeypatch.setattr(raft, "CROP_MIN_PX", 128)  # default: the small crop is grown (here to the whole image)
+    monkeypatch.setattr(raft, "CROP_STEP_PX", 32)
+    fake.calls.clear()
+    (o,) = list(stage.process_frames(make_ctx(1), {}, iter([item])))
+    assert fake.calls == [(2, H, W, 3)]
+    np.testing.assert_array_equal(o["valid"], expect)  # still only the boxes' pixels
+
+
+def test_a_small_crop_grows_with_image_context_to_rafts_minimum():
+    from flowkit.etl.stages.raft import grow_crop
+
+    assert grow_crop((100, 50, 300, 200), 640, 480) == (88, 45, 312, 205)  # 200x150 -> 224x160, centred
+    assert grow_crop((600, 400, 640, 480), 640, 480) == (512, 352, 640, 480)  # at the corner: grows inwards
+    assert grow_crop((10, 20, 24, 49), 96, 72) == (0, 0, 96, 72)  # the image is smaller than 128 px
+    assert grow_crop((0, 0, 0, 0), 96, 72) == (0, 0, 0, 0)  # empty stays empty
 
 
 TRANSLATION = np.array([2.0, -1.0])  # px / frame
@@ -307,3 +324,24 @@ def test_the_checkpoint_hash_is_in_the_runners_cache_key(tmp_path):
     assert run() == "cached"
     _save("raft_small", ckpt, seed=2)  # other weights, same path
     assert run() == "computed"
+
+
+@pytest.mark.parametrize("stage", ["tracks2d", "disparity"])
+def test_batching_frames_ahead_is_refused_by_the_online_driver_naming_batch_size(stage, tmp_path):
+    """batch_size > 1 reads ahead: the online driver refuses the pipeline up front (not in the middle of a
+    rollout), naming the field and its value that fixes it; batch_size 1 builds."""
+    import json
+
+    from flowkit.errors import ConfigError
+    from flowkit.etl.online import OnlinePerception
+    from flowkit.testing.synthetic import SyntheticStereoSpec, write_frame_dir_episode
+
+    ep = write_frame_dir_episode(tmp_path / "ep", SyntheticStereoSpec(width=96, height=72, num_frames=1))
+    (ep / "prompts.json").write_text(json.dumps({"format": "flowkit.prompts", "version": 1, "frame": 0,
+                                                 "object": {"points": [[48, 36]]}, "tools": []}))
+    sets = (f"{stage}.impl=raft", f"{stage}.checkpoint=unused.pth")
+    with pytest.raises(ConfigError, match=rf"stage {stage} \(raft\) cannot run online as configured: "
+                                          rf"{stage}.batch_size = 2 reads frames ahead.*{stage}.batch_size=1"):
+        OnlinePerception.from_recording_meta(ep / "calibration.json", ep / "prompts.json", "default",
+                                             overrides=(*sets, f"{stage}.batch_size=2"))
+    OnlinePerception.from_recording_meta(ep / "calibration.json", ep / "prompts.json", "default", overrides=sets)
