@@ -64,10 +64,12 @@ def build_config(*, robot, task, checkpoint, policy, episodes, seed, viewpoint, 
     if pipeline != "default" and perception != "online":
         raise ConfigError(f"--pipeline {pipeline!r} is the online perception's pipeline; it needs --perception online "
                           f"(got --perception {perception})")
-    if pipeline != "default":
+    if perception == "online":
+        from flowkit.etl.online import online_plan
         from flowkit.etl.pipeline import load_pipeline
 
-        load_pipeline(pipeline, tuple(set_))  # an unknown name, a bad file or a bad --set fails here, before a rollout
+        # an unknown name, a bad file, a bad --set or a stage that cannot run live fails here, before a rollout
+        online_plan(load_pipeline(pipeline, tuple(set_)))
     try:
         w, h = (int(x) for x in resolution.lower().split("x"))
     except ValueError:

@@ -161,6 +161,47 @@ def _with_counts(pipeline: Pipeline, num_queries: int | None, num_points: int | 
     return dataclasses.replace(pipeline, stages=tuple(specs))
 
 
+def online_plan(pipeline: Pipeline) -> tuple[list[_Online], list[str]]:
+    """Which stages of ``pipeline`` run online (in pipeline order) and which are offline only (whole episode).
+
+    Raises :class:`ConfigError` naming the stage and the fix when the pipeline cannot give observations live
+    (a stage that refuses to run live, one configured to read ahead, or lift3d / pointclouds offline only), so a
+    caller (``flowkit deploy``) can check a pipeline before any rollout starts."""
+    online: list[_Online] = []
+    offline: list[str] = []
+    names = pipeline.stage_names
+    for i, spec in enumerate(pipeline.stages):
+        cls = spec.cls
+        reads = list(cls.inputs) + [n for n in cls.optional_inputs if n in names[:i]]
+        causal = (issubclass(cls, FrameStage) and getattr(cls, "causal", True)) or (
+            issubclass(cls, EpisodeStage) and hasattr(cls, "frame_core"))
+        if not causal and getattr(cls, "online_refusal", None):
+            # a stage that says why it cannot run live (egomotion: recorded): its reason and fix, not the
+            # generic "offline only" list of every stage downstream of it
+            raise ConfigError(f"{pipeline.source}: stage {spec.name} ({spec.impl}) cannot run online: "
+                              f"{cls.online_refusal} (docs/extraction.md, Offline and online)")
+        if not causal or any(n in offline for n in reads if n not in SPECIAL_INPUTS):
+            offline.append(spec.name)
+            continue
+        stage = spec.build()
+        problem = stage.online_problem()
+        if problem:  # causal as a class, not as configured (a learned stage batching frames ahead)
+            raise ConfigError(f"{pipeline.source}: stage {spec.name} ({spec.impl}) cannot run online as "
+                              f"configured: {problem} (docs/extraction.md, Offline and online)")
+        online.append(_Online(spec=spec, stage=stage, reads=reads))
+    for name in REQUIRED_ONLINE:
+        if name in offline:
+            spec = pipeline.stages[pipeline.index(name)]
+            raise ConfigError(
+                f"{pipeline.source}: stage {name} ({spec.impl}) cannot run online (it, or a stage it reads, "
+                f"needs the whole episode: offline only are {offline}); pick causal implementations, e.g. "
+                "masks: classical and tracks2d: lk (docs/extraction.md, Offline and online)")
+        if name not in names:
+            raise ConfigError(f"{pipeline.source}: OnlinePerception needs a {name} stage to build "
+                              f"observations; stages: {names}")
+    return online, offline
+
+
 class OnlinePerception:
     """P_{t-1}, P_t, Q_t (and the jaw state) from live stereo frames, one :meth:`step` per frame.
 
@@ -224,40 +265,8 @@ class OnlinePerception:
     # ------------------------------------------------------------------ plan
 
     def _plan(self) -> tuple[list[_Online], list[str]]:
-        """Which stages run online (in pipeline order) and which are offline only (whole episode)."""
-        online: list[_Online] = []
-        offline: list[str] = []
-        names = self.pipeline.stage_names
-        for i, spec in enumerate(self.pipeline.stages):
-            cls = spec.cls
-            reads = list(cls.inputs) + [n for n in cls.optional_inputs if n in names[:i]]
-            causal = (issubclass(cls, FrameStage) and getattr(cls, "causal", True)) or (
-                issubclass(cls, EpisodeStage) and hasattr(cls, "frame_core"))
-            if not causal and getattr(cls, "online_refusal", None):
-                # a stage that says why it cannot run live (egomotion: recorded): its reason and fix, not the
-                # generic "offline only" list of every stage downstream of it
-                raise ConfigError(f"{self.pipeline.source}: stage {spec.name} ({spec.impl}) cannot run online: "
-                                  f"{cls.online_refusal} (docs/extraction.md, Offline and online)")
-            if not causal or any(n in offline for n in reads if n not in SPECIAL_INPUTS):
-                offline.append(spec.name)
-                continue
-            stage = spec.build()
-            problem = stage.online_problem()
-            if problem:  # causal as a class, not as configured (a learned stage batching frames ahead)
-                raise ConfigError(f"{self.pipeline.source}: stage {spec.name} ({spec.impl}) cannot run online as "
-                                  f"configured: {problem} (docs/extraction.md, Offline and online)")
-            online.append(_Online(spec=spec, stage=stage, reads=reads))
-        for name in REQUIRED_ONLINE:
-            if name in offline:
-                spec = self.pipeline.stages[self.pipeline.index(name)]
-                raise ConfigError(
-                    f"{self.pipeline.source}: stage {name} ({spec.impl}) cannot run online (it, or a stage it reads, "
-                    f"needs the whole episode: offline only are {offline}); pick causal implementations, e.g. "
-                    "masks: classical and tracks2d: lk (docs/extraction.md, Offline and online)")
-            if name not in names:
-                raise ConfigError(f"{self.pipeline.source}: OnlinePerception needs a {name} stage to build "
-                                  f"observations; stages: {names}")
-        return online, offline
+        """Which stages run online (in pipeline order) and which are offline only (:func:`online_plan`)."""
+        return online_plan(self.pipeline)
 
     # ------------------------------------------------------------------ driving
 

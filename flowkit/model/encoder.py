@@ -96,7 +96,9 @@ def cloud_motion(
     src_centroid = _masked_centroid(src, torch.ones_like(src[..., 0], dtype=torch.bool) if src_real is None else src_real)
     src, src_real = _search_rows(src, src_real)
 
-    nearest = _kdtree_nearest(dst, dst_real) if dst.device.type == "cpu" and not dst.requires_grad else None
+    on_cpu = dst.device.type == "cpu" and not dst.requires_grad
+    nearest_np = _kdtree_nearest_np(dst, dst_real) if on_cpu else None
+    nearest = None if nearest_np is None else _kdtree_nearest(nearest_np)
 
     def match(shift: Tensor, rows: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """Matched offsets NN(p + shift) - p (B, n, 3) over ``rows`` (default: the searched rows) and the median
@@ -120,6 +122,9 @@ def cloud_motion(
         return offset if at_prev else -offset
     centroid = _masked_centroid(dst, torch.ones_like(dst[..., 0], dtype=torch.bool) if dst_real is None else dst_real)
     centroid = centroid - src_centroid
+    if nearest_np is not None and _ALIGNED_IN_NUMPY and src.dtype in (torch.float32, torch.float64):
+        best_off = _aligned_offsets_cpu(src, src_real, src_all, dst, centroid, nearest_np)
+        return best_off if at_prev else -best_off
     # Two starts, no shift and the centroid shift (right for a translation beyond the point spacing, but
     # moved when points enter or leave the cloud, and a needle's points slide along it); each refined
     # twice to the median matched offset; per sample the start whose matches fit best (median distance).
@@ -141,9 +146,10 @@ def cloud_motion(
     return best_off if at_prev else -best_off
 
 
-def _kdtree_nearest(dst: Tensor, dst_real: Tensor | None):
-    """On the CPU: a function (B, n, 3) points -> (distance, index) of their nearest real row of ``dst``, each
-    (B, n, 1), from one KD-tree per sample (scipy), the same answer as the dense distance matrix, far cheaper."""
+def _kdtree_nearest_np(dst: Tensor, dst_real: Tensor | None):
+    """On the CPU: a function (B, n, 3) numpy points -> (distance (B, n) float64, index (B, n) int64) of their
+    nearest real row of ``dst``, from one KD-tree per sample (scipy), the same answer as the dense distance
+    matrix, far cheaper. A point with a NaN coordinate gets distance NaN and index 0, as the dense path."""
     from scipy.spatial import cKDTree
 
     dst_np = dst.detach().numpy().astype(np.float64)
@@ -155,19 +161,86 @@ def _kdtree_nearest(dst: Tensor, dst_real: Tensor | None):
             rows = np.arange(dst_np.shape[1])  # no real point at all: every row, as the dense path's inf would give
         trees.append((cKDTree(dst_np[i, rows]), rows))
 
-    def nearest(pts: Tensor) -> tuple[Tensor, Tensor]:
-        p = pts.detach().numpy().astype(np.float64)
+    def nearest(pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        p = pts.astype(np.float64)
         d = np.empty(p.shape[:2])
         idx = np.empty(p.shape[:2], dtype=np.int64)
         for i, (tree, rows) in enumerate(trees):
             ok = np.isfinite(p[i]).all(axis=1)  # a NaN shift (no real point to match) stays NaN, as the dense path
             d[i], idx[i] = np.nan, 0
-            if ok.any():
+            if ok.all():
+                di, ii = tree.query(p[i])
+                d[i], idx[i] = di, rows[ii]
+            elif ok.any():
                 di, ii = tree.query(p[i][ok])
                 d[i][ok], idx[i][ok] = di, rows[ii]
+        return d, idx
+
+    return nearest
+
+
+def _kdtree_nearest(nearest_np):
+    """A :func:`_kdtree_nearest_np` function on tensors: (B, n, 3) points -> (distance, index), each (B, n, 1)."""
+
+    def nearest(pts: Tensor) -> tuple[Tensor, Tensor]:
+        d, idx = nearest_np(pts.detach().numpy())
         return (torch.from_numpy(d).to(pts.dtype)[..., None], torch.from_numpy(idx)[..., None])
 
     return nearest
+
+
+#: Run the ``align`` search of :func:`cloud_motion` on the CPU in numpy (:func:`_aligned_offsets_cpu`); False keeps the
+#: torch loop, the reference the tests compare it with.
+_ALIGNED_IN_NUMPY = True
+
+
+def _nanmedian_rows(x: np.ndarray) -> np.ndarray:
+    """``torch.nanmedian(x, dim=1, keepdim=True).values`` in numpy: (B, n, C) -> (B, 1, C), the lower of the two
+    middle non-NaN values (torch's rule, where numpy's ``nanmedian`` averages them), NaN where all are NaN."""
+    count = (~np.isnan(x)).sum(axis=1, keepdims=True)
+    pick = np.take_along_axis(np.sort(x, axis=1), np.maximum(count - 1, 0) // 2, axis=1)  # NaNs sort last
+    return np.where(count > 0, pick, np.nan).astype(x.dtype, copy=False)
+
+
+def _aligned_offsets_cpu(
+    src: Tensor, src_real: Tensor | None, src_all: Tensor, dst: Tensor, centroid: Tensor, nearest
+) -> Tensor:
+    """The ``align`` branch of :func:`cloud_motion` on the CPU, in numpy: the same two starts, refinements,
+    medians and choice, operation for operation in the input dtype (so the offsets are bitwise those of the
+    torch code, ``tests/model/test_inference_fast_path.py``), without ~15 numpy <-> torch round trips and
+    torch dispatches per KD-tree query.
+
+    Args:
+        src: (B, n, 3) searched rows; src_real: (B, n) bool or None; src_all: (B, N, 3) every row of the cloud.
+        dst: (B, m, 3) the other cloud's leading rows; centroid: (B, 3) the centroid shift start.
+        nearest: :func:`_kdtree_nearest_np` of ``dst``.
+
+    Returns:
+        (B, N, 3) offsets NN(p + s) - p at every row of ``src_all``.
+    """
+    s, d, s_all = src.detach().numpy(), dst.detach().numpy(), src_all.detach().numpy()
+    real = None if src_real is None else src_real.numpy()[..., None]  # (B, n, 1)
+    batch = np.arange(s.shape[0])[:, None]
+
+    def match(shift: np.ndarray, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        dist, idx = nearest(pts + shift)
+        return d[batch, idx] - pts, dist.astype(s.dtype)[..., None]
+
+    best_shift = best_fit = None
+    for shift in (np.zeros_like(s[:, :1]), centroid.detach().numpy()[:, None, :]):
+        for _ in range(2):
+            off, _ = match(shift, s)
+            shift = _nanmedian_rows(off if real is None else np.where(real, off, np.nan))
+        _, dist = match(shift, s)
+        fit = _nanmedian_rows(dist if real is None else np.where(real, dist, np.nan))
+        if best_shift is None:
+            best_shift, best_fit = shift, fit
+        else:
+            better = fit < best_fit
+            best_shift = np.where(better, shift, best_shift)
+            best_fit = np.where(better, fit, best_fit)
+    best_off, _ = match(best_shift, s_all)
+    return torch.from_numpy(best_off)
 
 
 #: Rows of a cloud the aligned cue's shift is estimated on: a cloud with more real rows than this is searched on

@@ -7,6 +7,7 @@ tensor code, so it runs on the CPU and under DDP unchanged.
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 
@@ -24,6 +25,14 @@ def farthest_point_sample(points: Tensor, m: int) -> Tensor:
     b, n, _ = points.shape
     if m > n:
         raise ValueError(f"farthest_point_sample: cannot pick {m} samples from {n} points")
+    if points.device.type == "cpu" and points.shape[-1] == 3 and points.dtype in (torch.float32, torch.float64):
+        return _farthest_point_sample_cpu(points, m)
+    return _farthest_point_sample_torch(points, m)
+
+
+def _farthest_point_sample_torch(points: Tensor, m: int) -> Tensor:
+    """The batched torch loop of :func:`farthest_point_sample` (any device; the reference of the CPU path)."""
+    b, n, _ = points.shape
     idx = torch.zeros(b, m, dtype=torch.long, device=points.device)
     dist = torch.full((b, n), float("inf"), dtype=points.dtype, device=points.device)
     farthest = torch.zeros(b, dtype=torch.long, device=points.device)
@@ -34,6 +43,39 @@ def farthest_point_sample(points: Tensor, m: int) -> Tensor:
         dist = torch.minimum(dist, ((points - centre) ** 2).sum(-1))
         farthest = dist.argmax(-1)
     return idx
+
+
+def _farthest_point_sample_cpu(points: Tensor, m: int) -> Tensor:
+    """:func:`farthest_point_sample` on the CPU: the same loop in numpy over one coordinate plane at a time.
+
+    Each of the ``m`` iterations is a handful of in-place numpy calls instead of ~8 torch dispatches (the torch
+    loop is dispatch-bound at these sizes: ~4x slower for 2 x 1024 -> 128 points). The squared distance is
+    summed in the torch loop's order, ``(dx^2 + dy^2) + dz^2`` in the input dtype, and ``argmax`` takes the
+    first maximum in both, so the indices are identical (``tests/model/test_inference_fast_path.py``).
+    """
+    p = points.detach().numpy()
+    b, n, _ = p.shape
+    px, py, pz = (np.ascontiguousarray(p[..., j]) for j in range(3))  # (B, N) each
+    flat = [a.reshape(-1) for a in (px, py, pz)]
+    offset = np.arange(b) * n
+    idx = np.zeros((b, m), dtype=np.int64)
+    dist = np.full((b, n), np.inf, dtype=p.dtype)
+    d2, t = np.empty_like(px), np.empty_like(px)
+    farthest = np.zeros(b, dtype=np.int64)
+    for i in range(m):
+        idx[:, i] = farthest
+        f = farthest + offset
+        np.subtract(px, flat[0][f][:, None], out=d2)
+        d2 *= d2
+        np.subtract(py, flat[1][f][:, None], out=t)
+        t *= t
+        d2 += t
+        np.subtract(pz, flat[2][f][:, None], out=t)
+        t *= t
+        d2 += t
+        np.minimum(dist, d2, out=dist)
+        farthest = dist.argmax(-1)
+    return torch.from_numpy(idx)
 
 
 def gather_points(x: Tensor, idx: Tensor) -> Tensor:

@@ -63,6 +63,8 @@ def test_model_rollout_runs_and_logs_through_the_cli(tiny_checkpoint, tmp_path):
     (["--controller", "tau_onn=0.3"], "did you mean 'tau_on'"),
     (["--pipeline", "moving_camera", "--perception", "true"], "needs --perception online"),
     (["--pipeline", "no_such_pipeline"], "no_such_pipeline"),
+    (["--set", "masks.impl=sam2"], "stage lift3d (stereo) cannot run online"),  # offline-only masks, before a rollout
+    (["--pipeline", "moving_camera", "--set", "egomotion.impl=recorded"], "egomotion (recorded) cannot run online"),
 ])
 def test_bad_input_exits_2_with_a_message(extra, message, tmp_path):
     args = ["deploy", "--task", "needle_pickup", "--policy", "oracle", "--out", str(tmp_path / "o")] + extra
