@@ -127,6 +127,77 @@ class DiTBlock(nn.Module):
         return x
 
 
+class FusedVelocity:
+    """``scale * v_theta(., tau_i, z_t)`` at the fixed flow times tau_i of one Euler integration (Eq. 9), for one z_t.
+
+    Everything that depends only on tau and z_t is computed once, before the first step, and folded into
+    per-step weights: the adaLN shift and ``1 + scale`` become the affine parameters of each layer norm (one
+    kernel instead of norm, multiply and add), the adaLN-Zero gates scale the rows of the output projections,
+    ``scale`` (the Euler step) scales the head, and ``in_proj``'s bias is added to z^q_t. A step is then ~25
+    tensor calls instead of ~90, the same function up to float32 rounding
+    (``tests/model/test_inference_fast_path.py`` compares it with :meth:`VelocityField.forward`). Build it with
+    :meth:`VelocityField.fused`.
+    """
+
+    def __init__(self, field: VelocityField, cond: Conditioning, kv: KVCache, tau: Tensor, scale: float):
+        b, k, c = cond.query_features.shape
+        self.b, self.k, self.c, self.horizon = b, k, c, field.horizon
+        self.num_heads = field.blocks[0].self_attn.h if len(field.blocks) else 1
+        self.eps = field.final_norm.eps
+        mod = field.time_modulation(tau)
+        self.w_in = field.in_proj.weight.t()
+        self.x0 = (cond.query_features + field.in_proj.bias).reshape(b * k, c)
+        self.query_mask = None if cond.query_key_mask is None else cond.query_key_mask[:, None, None, :]
+        self.token_mask = None if cond.token_key_mask is None else cond.token_key_mask[:, None, None, :]
+
+        def per_step(t: Tensor) -> tuple[Tensor, ...]:
+            return t.unbind(0)  # (T, ...) -> T views, sliced once here instead of in every step
+
+        def gated(layer: nn.Linear, gate: Tensor) -> tuple[tuple[Tensor, ...], tuple[Tensor, ...]]:
+            # gate * (x W^T + b) == x (gate[:, None] * W)^T + gate * b: the gate folded into the projection
+            return per_step(layer.weight[None] * gate[:, :, None]), per_step(layer.bias[None] * gate)
+
+        self.blocks = []
+        for blk, m, blk_kv in zip(field.blocks, mod.blocks, kv):
+            s1, b1, g1, s2, b2, g2, s3, b3, g3 = m.chunk(9, dim=-1)  # (T, C) each
+            self.blocks.append({
+                "ln": [(per_step(1 + sc), per_step(sh)) for sc, sh in ((s1, b1), (s2, b2), (s3, b3))],
+                "qkv": (blk.self_attn.qkv.weight, blk.self_attn.qkv.bias),
+                "self_out": gated(blk.self_attn.out, g1),
+                "q": (blk.cross_attn.q.weight, blk.cross_attn.q.bias),
+                "kv": blk_kv,
+                "cross_out": gated(blk.cross_attn.out, g2),
+                "fc1": (blk.mlp[0].weight, blk.mlp[0].bias),
+                "fc2": gated(blk.mlp[2], g3),
+            })
+        shift, sc = mod.final.chunk(2, dim=-1)
+        self.final_ln = (per_step(1 + sc), per_step(shift))
+        self.head = (field.head.weight * scale, field.head.bias * scale)
+
+    def __call__(self, y_tau: Tensor, i: int) -> Tensor:
+        """``scale * v_theta(y_tau, tau_i, z_t)``: y_tau (B, K, H, 4) standardized -> (B, K, H, 4)."""
+        b, k, c, nh, eps = self.b, self.k, self.c, self.num_heads, self.eps
+        x = torch.addmm(self.x0, y_tau.reshape(b * k, -1), self.w_in)  # (B*K, C)
+        for p in self.blocks:
+            (w1, b1), (w2, b2), (w3, b3) = p["ln"]
+            h = F.layer_norm(x, (c,), w1[i], b1[i], eps)
+            qkv = F.linear(h, *p["qkv"]).view(b, k, 3, nh, c // nh).permute(2, 0, 3, 1, 4)
+            a = F.scaled_dot_product_attention(qkv[0], qkv[1], qkv[2], attn_mask=self.query_mask)
+            wo, bo = p["self_out"]
+            x = x + F.linear(a.transpose(1, 2).reshape(b * k, c), wo[i], bo[i])
+            h = F.layer_norm(x, (c,), w2[i], b2[i], eps)
+            q = F.linear(h, *p["q"]).view(b, k, nh, c // nh).transpose(1, 2)
+            a = F.scaled_dot_product_attention(q, *p["kv"], attn_mask=self.token_mask)
+            wo, bo = p["cross_out"]
+            x = x + F.linear(a.transpose(1, 2).reshape(b * k, c), wo[i], bo[i])
+            h = F.layer_norm(x, (c,), w3[i], b3[i], eps)
+            wo, bo = p["fc2"]
+            x = x + F.linear(F.gelu(F.linear(h, *p["fc1"]), approximate="tanh"), wo[i], bo[i])
+        w, sh = self.final_ln
+        out = F.linear(F.layer_norm(x, (c,), w[i], sh[i], eps), *self.head)
+        return out.view(b, k, self.horizon, -1)
+
+
 class VelocityField(nn.Module):
     """v_theta(Y^tau, tau, z_t): standardized noisy horizon (B, K, H, 4) -> velocity (B, K, H, 4) (Eq. 8)."""
 
@@ -152,6 +223,11 @@ class VelocityField(nn.Module):
         """adaLN-Zero modulations of flow times tau (T,) for every block and the head."""
         t_emb = self.t_mlp(timestep_embedding(tau, self.in_proj.out_features).to(self.in_proj.weight.dtype))
         return TimeModulation([blk.ada(t_emb) for blk in self.blocks], self.final_ada(t_emb))
+
+    def fused(self, cond: Conditioning, kv: KVCache, tau: Tensor, scale: float = 1.0) -> FusedVelocity:
+        """``scale * v_theta`` at the flow times ``tau`` (T,) for ``cond`` and its cache ``kv`` (from
+        :meth:`key_values`), with every tau- and z_t-only term precomputed: see :class:`FusedVelocity`."""
+        return FusedVelocity(self, cond, kv, tau, scale)
 
     def forward(
         self,

@@ -122,7 +122,8 @@ def cloud_motion(
         return offset if at_prev else -offset
     centroid = _masked_centroid(dst, torch.ones_like(dst[..., 0], dtype=torch.bool) if dst_real is None else dst_real)
     centroid = centroid - src_centroid
-    if nearest_np is not None and _ALIGNED_IN_NUMPY and src.dtype in (torch.float32, torch.float64):
+    if (nearest_np is not None and _ALIGNED_IN_NUMPY and not src_all.requires_grad
+            and src.dtype in (torch.float32, torch.float64)):
         best_off = _aligned_offsets_cpu(src, src_real, src_all, dst, centroid, nearest_np)
         return best_off if at_prev else -best_off
     # Two starts, no shift and the centroid shift (right for a translation beyond the point spacing, but
@@ -221,17 +222,26 @@ def _aligned_offsets_cpu(
     s, d, s_all = src.detach().numpy(), dst.detach().numpy(), src_all.detach().numpy()
     real = None if src_real is None else src_real.numpy()[..., None]  # (B, n, 1)
     batch = np.arange(s.shape[0])[:, None]
+    # A refinement that has converged asks for the shift it was given, and both starts often converge to the
+    # same shift: a KD-tree answer is a function of the shift, so a repeated one is looked up, not recomputed.
+    seen: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
 
     def match(shift: np.ndarray, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         dist, idx = nearest(pts + shift)
         return d[batch, idx] - pts, dist.astype(s.dtype)[..., None]
 
+    def match_searched(shift: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        key = shift.tobytes()
+        if key not in seen:
+            seen[key] = match(shift, s)
+        return seen[key]
+
     best_shift = best_fit = None
     for shift in (np.zeros_like(s[:, :1]), centroid.detach().numpy()[:, None, :]):
         for _ in range(2):
-            off, _ = match(shift, s)
+            off, _ = match_searched(shift)
             shift = _nanmedian_rows(off if real is None else np.where(real, off, np.nan))
-        _, dist = match(shift, s)
+        _, dist = match_searched(shift)
         fit = _nanmedian_rows(dist if real is None else np.where(real, dist, np.nan))
         if best_shift is None:
             best_shift, best_fit = shift, fit

@@ -119,10 +119,11 @@ class ContactFlowGenerator(nn.Module):
             kv = self.velocity.key_values(cond)
         y = noise
         dt = 1.0 / steps
-        # The adaLN modulations depend on tau only: those of all steps in one batched call.
+        # Everything that depends on tau and z_t alone (adaLN modulations and gates, the cross-attention
+        # keys/values, z^q_t) is folded in once for all steps; each step evaluates dt * v_theta.
         taus = torch.tensor([i * dt for i in range(steps)], device=y.device, dtype=y.dtype)
-        mods = self.velocity.time_modulation(taus)
+        dt_velocity = self.velocity.fused(cond, kv, taus, scale=dt)
         for i in range(steps):
-            y = y + dt * self.velocity(y, None, cond, kv, mods.at(i))
+            y = y + dt_velocity(y, i)
         out = self.unstandardize(y)
         return out[..., :3], out[..., 3].clamp(0.0, 1.0)

@@ -2,10 +2,13 @@
 
 Farthest point sampling, ball query, grouping, shared MLPs with max pooling (set abstraction) and
 inverse-distance feature propagation back to every input point. No custom CUDA ops: everything is batched
-tensor code, so it runs on the CPU and under DDP unchanged.
+tensor code, so it runs on the CPU and under DDP unchanged (farthest point sampling, a loop, runs in numpy on
+the CPU, where it gives the same indices several times faster).
 """
 
 from __future__ import annotations
+
+import itertools
 
 import numpy as np
 import torch
@@ -22,7 +25,7 @@ def farthest_point_sample(points: Tensor, m: int) -> Tensor:
     Returns:
         (B, m) int64 indices into N. Deterministic: starts from point 0 of every cloud.
     """
-    b, n, _ = points.shape
+    n = points.shape[1]
     if m > n:
         raise ValueError(f"farthest_point_sample: cannot pick {m} samples from {n} points")
     if points.device.type == "cpu" and points.shape[-1] == 3 and points.dtype in (torch.float32, torch.float64):
@@ -55,35 +58,31 @@ def _farthest_point_sample_cpu(points: Tensor, m: int) -> Tensor:
     """
     p = points.detach().numpy()
     b, n, _ = p.shape
-    px, py, pz = (np.ascontiguousarray(p[..., j]) for j in range(3))  # (B, N) each
-    flat = [a.reshape(-1) for a in (px, py, pz)]
+    planes = np.ascontiguousarray(np.moveaxis(p, -1, 0))  # (3, B, N): x, y, z planes
+    flat = planes.reshape(3, b * n)
     offset = np.arange(b) * n
     idx = np.zeros((b, m), dtype=np.int64)
     dist = np.full((b, n), np.inf, dtype=p.dtype)
-    d2, t = np.empty_like(px), np.empty_like(px)
+    diff, d2 = np.empty_like(planes), np.empty_like(dist)
     farthest = np.zeros(b, dtype=np.int64)
     for i in range(m):
         idx[:, i] = farthest
-        f = farthest + offset
-        np.subtract(px, flat[0][f][:, None], out=d2)
-        d2 *= d2
-        np.subtract(py, flat[1][f][:, None], out=t)
-        t *= t
-        d2 += t
-        np.subtract(pz, flat[2][f][:, None], out=t)
-        t *= t
-        d2 += t
+        np.subtract(planes, flat[:, farthest + offset][:, :, None], out=diff)
+        diff *= diff
+        np.add(diff[0], diff[1], out=d2)
+        d2 += diff[2]
         np.minimum(dist, d2, out=dist)
         farthest = dist.argmax(-1)
     return torch.from_numpy(idx)
 
 
 def gather_points(x: Tensor, idx: Tensor) -> Tensor:
-    """``x[b, idx[b, ...]]``: x (B, N, C), idx (B, *S) -> (B, *S, C)."""
-    b = x.shape[0]
-    flat = idx.reshape(b, -1)
-    out = torch.gather(x, 1, flat.unsqueeze(-1).expand(-1, -1, x.shape[-1]))
-    return out.reshape(*idx.shape, x.shape[-1])
+    """``x[b, idx[b, ...]]``: x (B, N, C), idx (B, *S) with entries in [0, N) -> (B, *S, C)."""
+    b, n, c = x.shape
+    # Rows of the flattened (B * N, C) array: index_select copies whole rows, 5-15x faster on the CPU than
+    # torch.gather with an index expanded over C (the same values; the encoder gathers ~15 times per call).
+    flat = (idx.reshape(b, -1) + n * torch.arange(b, device=idx.device)[:, None]).reshape(-1)
+    return x.reshape(b * n, c).index_select(0, flat).reshape(*idx.shape, c)
 
 
 def ball_query(points: Tensor, centres: Tensor, radius: float, k: int) -> Tensor:
@@ -149,7 +148,7 @@ class SharedMLP(nn.Sequential):
 
     def __init__(self, dims: list[int]):
         layers: list[nn.Module] = []
-        for a, b in zip(dims[:-1], dims[1:]):
+        for a, b in itertools.pairwise(dims):
             layers += [nn.Linear(a, b), nn.LayerNorm(b), nn.GELU()]
         super().__init__(*layers)
 
