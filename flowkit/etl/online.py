@@ -21,8 +21,8 @@ How each kind of stage is driven (docs/extraction.md, "Offline and online"):
   hysteresis state). The offline ``process`` loops over frames with the same core.
 - any other EpisodeStage needs the whole episode (``splines``: smoothing over all frames; ``contact``:
   the offline contact filter) and is offline only, together with every stage that reads it. One that
-  cannot run live at all says why in an ``online_refusal`` class attribute (``egomotion: recorded``: its
-  poses are a file beside a recording) and the pipeline is refused with that reason and its fix.
+  cannot run live at all, or not as configured, says why in ``Stage.online_problem`` (``egomotion:
+  recorded``: its poses are a file beside a recording) and the pipeline is refused with that reason and fix.
 
 Frames: the images given to :meth:`OnlinePerception.step` are the raw (unrectified) left and right RGB
 frames of the calibration's size; they are rectified with the runner's remap (byte-identical). All 3D
@@ -175,19 +175,16 @@ def online_plan(pipeline: Pipeline) -> tuple[list[_Online], list[str]]:
         reads = list(cls.inputs) + [n for n in cls.optional_inputs if n in names[:i]]
         causal = (issubclass(cls, FrameStage) and getattr(cls, "causal", True)) or (
             issubclass(cls, EpisodeStage) and hasattr(cls, "frame_core"))
-        if not causal and getattr(cls, "online_refusal", None):
-            # a stage that says why it cannot run live (egomotion: recorded): its reason and fix, not the
+        stage = spec.build()
+        problem = stage.online_problem()
+        if problem:  # the stage's own reason and fix (egomotion: recorded; raft batching frames ahead), not the
             # generic "offline only" list of every stage downstream of it
-            raise ConfigError(f"{pipeline.source}: stage {spec.name} ({spec.impl}) cannot run online: "
-                              f"{cls.online_refusal} (docs/extraction.md, Offline and online)")
+            raise ConfigError(f"{pipeline.source}: stage {spec.name} ({spec.impl}) cannot run online"
+                              f"{' as configured' if causal else ''}: {problem} (docs/extraction.md, Offline and "
+                              "online)")
         if not causal or any(n in offline for n in reads if n not in SPECIAL_INPUTS):
             offline.append(spec.name)
             continue
-        stage = spec.build()
-        problem = stage.online_problem()
-        if problem:  # causal as a class, not as configured (a learned stage batching frames ahead)
-            raise ConfigError(f"{pipeline.source}: stage {spec.name} ({spec.impl}) cannot run online as "
-                              f"configured: {problem} (docs/extraction.md, Offline and online)")
         online.append(_Online(spec=spec, stage=stage, reads=reads))
     for name in REQUIRED_ONLINE:
         if name in offline:

@@ -134,8 +134,9 @@ class Stage(ABC):
         return []
 
     def online_problem(self) -> str | None:
-        """Why this configured stage cannot run frame by frame in the online driver although its class is
-        causal (e.g. ``batch_size > 1`` reads frames ahead), with the fix; None when it can. Default: None."""
+        """Why this configured stage cannot run in the online driver at all, with the fix (a live stream has no
+        recording beside it; ``batch_size > 1`` reads frames ahead); None otherwise. Whole-episode stages
+        that simply run offline return None: the driver leaves them out. Default: None."""
         return None
 
     def reads_frames(self) -> bool:

@@ -210,6 +210,19 @@ def _mirror(topic: str) -> str:
     return topic.replace("left", "right").replace("Left", "Right").replace("LEFT", "RIGHT")
 
 
+def select_image_topics(path: Path, topics: dict[str, str | None], *, left: str | None, right: str | None,
+                        image_type: str = "sensor_msgs/msg/Image") -> tuple[str, str]:
+    """The (left, right) image topics of a recording whose topics are ``{topic: schema}``: the ``Image`` and
+    ``CompressedImage`` topics, chosen by :func:`select_side_topics`; none is an :class:`InputError` listing
+    what the file has (``image_type`` names the Image type as the recording's ROS version spells it)."""
+    image_topics = sorted(t for t, s in topics.items() if s in (IMAGE_SCHEMA, COMPRESSED_IMAGE_SCHEMA))
+    if not image_topics:
+        present = ", ".join(f"{t} ({s or '?'})" for t, s in sorted(topics.items())) or "none"
+        raise InputError(f"{path}: no {image_type} or CompressedImage topics; topics present: {present}; "
+                         "record the stereo image topics")
+    return select_side_topics(image_topics, left=left, right=right, what="image", path=path, option="topic")
+
+
 def select_side_topics(
     candidates: list[str], *, left: str | None, right: str | None, what: str, path: Path, option: str
 ) -> tuple[str, str]:
@@ -337,17 +350,8 @@ class McapSource(StampedStereoSource):
         super().__init__(spec)
         path = spec.files[0]
         topics = list_topics(path)
-        image_topics = {t: s for t, s in topics.items() if s in (IMAGE_SCHEMA, COMPRESSED_IMAGE_SCHEMA)}
-        if not image_topics:
-            present = ", ".join(f"{t} ({s or '?'})" for t, s in sorted(topics.items())) or "none"
-            raise InputError(
-                f"{path}: no sensor_msgs/msg/Image or CompressedImage topics; topics present: "
-                f"{present}; record the stereo image topics"
-            )
-        self.left_topic, self.right_topic = select_side_topics(
-            sorted(image_topics), left=left_topic, right=right_topic, what="image", path=path, option="topic"
-        )
-        self._schemas = {t: image_topics[t] for t in (self.left_topic, self.right_topic)}
+        self.left_topic, self.right_topic = select_image_topics(path, topics, left=left_topic, right=right_topic)
+        self._schemas = {t: topics[t] for t in (self.left_topic, self.right_topic)}
 
         log_times: dict[str, list[int]] = {self.left_topic: [], self.right_topic: []}
         stamps: dict[str, list[int]] = {self.left_topic: [], self.right_topic: []}

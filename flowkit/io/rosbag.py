@@ -26,14 +26,13 @@ from flowkit.calib.ros import CameraInfoFields
 from flowkit.errors import InputError
 from flowkit.io.mcap import (
     CAMERA_INFO_SCHEMA,
-    COMPRESSED_IMAGE_SCHEMA,
-    IMAGE_SCHEMA,
     _camera_info_fields,
     _camera_info_for_image,
     _normalize_schema,
     _why,
     header_stamp_ns,
     ros_image_to_rgb,
+    select_image_topics,
     select_side_topics,
 )
 from flowkit.io.source import EpisodeSpec, register_source
@@ -180,16 +179,8 @@ class RosbagSource(StampedStereoSource):
         bag = _Bag(path, spec.kind)
         try:
             topics = bag.topics()
-            image_topics = sorted(t for t, s in topics.items() if s in (IMAGE_SCHEMA, COMPRESSED_IMAGE_SCHEMA))
-            if not image_topics:
-                present = ", ".join(f"{t} ({s})" for t, s in sorted(topics.items())) or "none"
-                raise InputError(
-                    f"{path}: no sensor_msgs/Image or CompressedImage topics; topics present: {present}; "
-                    f"record the stereo image topics"
-                )
-            self.left_topic, self.right_topic = select_side_topics(
-                image_topics, left=left_topic, right=right_topic, what="image", path=path, option="topic"
-            )
+            self.left_topic, self.right_topic = select_image_topics(path, topics, left=left_topic, right=right_topic,
+                                                                    image_type="sensor_msgs/Image")
             log_times: dict[str, list[int]] = {self.left_topic: [], self.right_topic: []}
             stamps: dict[str, list[int]] = {self.left_topic: [], self.right_topic: []}
             for topic, log_time, raw in bag.messages([self.left_topic, self.right_topic]):

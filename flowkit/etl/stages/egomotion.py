@@ -38,7 +38,7 @@ is a FrameStage whose generator holds the keyframes, the movers and the previous
 uses frames ``<= t`` only (no global refinement or smoothing), so the episode runner and the online driver
 run the same generator and give the same numbers (tests/etl/test_online_egomotion.py). ``egomotion:
 recorded`` is offline only: its CSV lies beside a recording, which a live stream does not have
-(:attr:`EgomotionRecorded.online_refusal`); the online driver refuses a pipeline with it.
+(:meth:`EgomotionRecorded.online_problem`); the online driver refuses a pipeline with it.
 
 Outputs per frame:
 
@@ -626,11 +626,14 @@ class EgomotionRecorded(EpisodeStage):
     config_cls = EgomotionRecordedConfig
     inputs = ()
     outputs = OUTPUTS
-    online_refusal = (
-        "egomotion: recorded reads the endoscope's poses from a CSV beside a recording (egomotion.path), and a "
-        "live stream has no recording; for flowkit deploy / OnlinePerception use egomotion: pnp (causal: the "
-        "motion from the images, frame by frame), e.g. --set egomotion.impl=pnp, or run flowkit extract offline")
-    """Why the online driver refuses this stage, and the fix (read by :class:`flowkit.etl.online.OnlinePerception`)."""
+
+    def online_problem(self) -> str | None:
+        """Always: the poses are a file beside a recording, which a live stream has not (the online driver
+        refuses the pipeline with this reason and fix)."""
+        return ("egomotion: recorded reads the endoscope's poses from a CSV beside a recording (egomotion.path), "
+                "and a live stream has no recording; for flowkit deploy / OnlinePerception use egomotion: pnp "
+                "(causal: the motion from the images, frame by frame), e.g. --set egomotion.impl=pnp, or run "
+                "flowkit extract offline")
 
     def external_files(self, ctx: Any) -> list[Path]:
         """The pose CSV: its content is part of the cache key (editing it recomputes the stage)."""

@@ -264,17 +264,9 @@ def _right_crop(frame: Mapping[str, Any], box: tuple[int, int, int, int]) -> np.
     return np.asarray(region(x0, y0, x1, y1) if region is not None else np.asarray(frame["right"])[y0:y1, x0:x1])
 
 
-@register_stage
-class RaftDisparityStage(FrameStage):
-    """``disparity: raft``: torchvision RAFT flow left->right and right->left, left-right checked."""
+class _RaftStage(FrameStage):
+    """What both RAFT stages share: causal with ``batch_size`` 1, the checkpoint in the cache key."""
 
-    name = "disparity"
-    impl = "raft"
-    version = "1"
-    config_cls = RaftDisparityConfig
-    inputs = ("frames",)
-    optional_inputs = ("masks",)
-    outputs = ("disparity_px", "valid")
     causal = True  # with batch_size 1 (module docstring)
 
     def online_problem(self) -> str | None:
@@ -287,6 +279,19 @@ class RaftDisparityStage(FrameStage):
     def external_files(self, ctx: Any) -> list[Path]:
         """The checkpoint: its sha256 is part of the cache key."""
         return checkpoint_files(self.config.checkpoint)
+
+
+@register_stage
+class RaftDisparityStage(_RaftStage):
+    """``disparity: raft``: torchvision RAFT flow left->right and right->left, left-right checked."""
+
+    name = "disparity"
+    impl = "raft"
+    version = "1"
+    config_cls = RaftDisparityConfig
+    inputs = ("frames",)
+    optional_inputs = ("masks",)
+    outputs = ("disparity_px", "valid")
 
     def process_frames(self, ctx: Any, inputs: Mapping[str, Arrays], frames: Iterator[Arrays]) -> Iterator[Arrays]:
         """Disparity of each rectified pair; loads the model first (refusals before the first frame)."""
@@ -432,7 +437,7 @@ def chain_points(uv: np.ndarray, visible: np.ndarray, flow_fw: np.ndarray, flow_
 
 
 @register_stage
-class TracksRaft(FrameStage):
+class TracksRaft(_RaftStage):
     """``tracks2d: raft``: chained RAFT flow, forward-backward check, tool-occlusion loss; same outputs as ``lk``."""
 
     name = "tracks2d"
@@ -441,18 +446,6 @@ class TracksRaft(FrameStage):
     config_cls = TracksRaftConfig
     inputs = ("frames", "masks", "queries", "prompts")
     outputs = ("tracks_uv", "visible", "tool_kp_uv", "tool_kp_visible")
-    causal = True  # with batch_size 1 (module docstring)
-
-    def online_problem(self) -> str | None:
-        """``batch_size > 1`` reads frames ahead: not for the online driver."""
-        if self.config.batch_size > 1:
-            return (f"{self.name}.batch_size = {self.config.batch_size} reads frames ahead; "
-                    f"set --set {self.name}.batch_size=1 for online perception")
-        return None
-
-    def external_files(self, ctx: Any) -> list[Path]:
-        """The checkpoint: its sha256 is part of the cache key."""
-        return checkpoint_files(self.config.checkpoint)
 
     def process_frames(self, ctx: Any, inputs: Mapping[str, Arrays], frames: Iterator[Arrays]) -> Iterator[Arrays]:
         """Track ``queries.queries_uv`` (K, 2) and the prompts' jaw keypoints; loads the model first."""
