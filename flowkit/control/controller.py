@@ -64,7 +64,7 @@ import numpy as np
 
 from flowkit.control.config import ControllerConfig
 from flowkit.control.fit import weighted_rigid_fit
-from flowkit.control.gating import assign_clusters_to_arms, clusters_of, grasp_point
+from flowkit.control.gating import assign_clusters_to_arms, clusters_of, grasp_point, merge_close_clusters
 from flowkit.control.orientation import grasp_tip_pose, needle_grasp_rotation, tissue_grasp_rotation
 from flowkit.errors import ConfigError, InputError
 
@@ -451,7 +451,8 @@ class ContactFlowController:
         nearer are that grasp's contact spreading as it rises; leaving them out before clustering also keeps them
         from chaining a new region to the held one). A cluster whose grasp point lies within
         ``support_radius_m + cluster_radius_m / 2`` of a held jaw (at t) is the rim of that held region and is
-        skipped too: two grasps need that much room.
+        skipped too: two grasps need that much room, and for the same reason clusters whose grasp points are nearer
+        each other than that are fragments of one region and merged (:func:`merge_close_clusters`).
         """
         cfg = self.cfg
         out = {a.name: self._idle(pred, a) for a in arms}
@@ -473,6 +474,9 @@ class ContactFlowController:
                         if float(np.min(np.linalg.norm(pred.queries_m[g] - mids, axis=1)))
                         > cfg.support_radius_m + 0.5 * cfg.cluster_radius_m]
                 clusters, g_idx = [clusters[i] for i in keep], [g_idx[i] for i in keep]
+            # Fragments of one region (queries sparser than r_c) are one grasp: the same room two grasps need.
+            clusters, g_idx = merge_close_clusters(clusters, g_idx, q_on, c_on,
+                                                   cfg.support_radius_m + 0.5 * cfg.cluster_radius_m)
             if not clusters:
                 continue
             # Proximity to each arm's port when every arm gives one (where an arm can reach from does not change

@@ -141,3 +141,39 @@ def clusters_of(candidates: np.ndarray, points: np.ndarray, radius: float, min_s
     labels = fixed_radius_clusters(np.asarray(points)[cand], radius)
     out = [cand[labels == k] for k in range(int(labels.max()) + 1)]
     return [c for c in out if c.size >= min_size]
+
+
+def merge_close_clusters(clusters: list[np.ndarray], grasp_idx: list[int], points: np.ndarray, contact: np.ndarray,
+                         min_separation: float) -> tuple[list[np.ndarray], list[int]]:
+    """Clusters whose grasp points are nearer than ``min_separation`` are one contact region: merge them.
+
+    Fixed-radius clustering splits one region when its queries are sparser than the radius (64 queries over a
+    70 x 60 mm sheet lie ~8 mm apart, beyond ``r_c`` = 6 mm), and two fragments of one lip would send two arms to the
+    same place. Greedy, in order of decreasing contact at the grasp point (ties: the earlier cluster): a cluster
+    whose grasp point lies within ``min_separation`` of a kept cluster's grasp point joins that cluster (its
+    queries are added; the kept grasp point stays).
+
+    Args:
+        clusters: (m_i,) query-index arrays.  grasp_idx: each cluster's grasp query (same order).
+        points: (K, 3) query positions at the onset step, metres.  contact: (K,) contact at the onset step.
+        min_separation: metres; two grasps closer than this are one.
+
+    Returns:
+        ``(clusters, grasp_idx)`` of the kept clusters, in their original order.
+    """
+    if len(clusters) < 2:
+        return list(clusters), list(grasp_idx)
+    pts = np.asarray(points, dtype=np.float64)
+    c = np.asarray(contact, dtype=np.float64)
+    order = sorted(range(len(clusters)), key=lambda i: (-c[grasp_idx[i]], i))
+    kept: list[int] = []
+    members: dict[int, list[np.ndarray]] = {}
+    for i in order:
+        near = [k for k in kept if np.linalg.norm(pts[grasp_idx[i]] - pts[grasp_idx[k]]) < min_separation]
+        if near:
+            members[near[0]].append(np.asarray(clusters[i], dtype=np.int64))
+        else:
+            kept.append(i)
+            members[i] = [np.asarray(clusters[i], dtype=np.int64)]
+    kept.sort()
+    return [np.unique(np.concatenate(members[k])) for k in kept], [int(grasp_idx[k]) for k in kept]

@@ -75,6 +75,9 @@ class DeployConfig:
             raise ConfigError(f"DeployConfig.model_samples = {self.model_samples!r}; give 1 to 64")
         if self.workers < 1:
             raise ConfigError(f"DeployConfig.workers = {self.workers!r}; give >= 1")
+        if self.num_queries < 1 or self.num_points < 1:
+            raise ConfigError(f"DeployConfig.num_queries = {self.num_queries!r}, num_points = {self.num_points!r}; "
+                              "give K >= 1 queries and N >= 1 cloud points")
         if self.horizon < self.controller.replan_steps:
             raise ConfigError(f"DeployConfig.horizon = {self.horizon} is shorter than controller.replan_steps = "
                               f"{self.controller.replan_steps}")

@@ -189,3 +189,42 @@ def test_release_confirmations_ride_over_one_low_prediction_and_release_on_the_s
     assert ctl1.step(_pred(q, low), [held]).decisions["psm1"].action == "release"
     with pytest.raises(ConfigError):
         ControllerConfig(release_confirmations=0)
+
+
+def test_two_fragments_of_one_region_send_one_arm_not_two():
+    # Queries sparser than r_c (6 mm): one contact region near x = +19 mm splits into two clusters 6.2 mm apart
+    # (bimanual_reveal seed 900001 sent both arms to the same lip this way); a region 38 mm away is a second grasp.
+    frag_a = np.array([[19.0, -12.6, 0.0], [19.0, -16.0, 0.0], [15.0, -12.6, 0.0]]) * MM
+    frag_b = np.array([[18.9, -6.4, 0.0], [18.9, -5.0, 0.0]]) * MM
+    far = np.array([[-19.0, -6.0, 0.0], [-19.0, 0.0, 0.0]]) * MM
+    q = np.vstack([frag_a, frag_b, far])
+    c = np.zeros((len(q), H))
+    c[[0, 3], 1:] = 0.9  # the two fragments' best queries, 6.2 mm apart
+    c[[1, 2, 4], 1:] = 0.6
+    ports = {"psm1": [0.11, -0.06, 0.14], "psm2": [-0.13, -0.06, 0.14]}
+    arms = [_arm("psm1", [0.03, 0.0, 0.02], port=ports["psm1"]), _arm("psm2", [-0.03, 0.0, 0.02], port=ports["psm2"])]
+    cfg = ControllerConfig(min_cluster_size=1)
+    chunk = ContactFlowController(cfg, ("psm1", "psm2")).step(_pred(q, c), arms)
+    d1, d2 = chunk.decisions["psm1"], chunk.decisions["psm2"]
+    assert d1.action == "approach" and d2.action == "idle"
+    assert d1.grasp_index in (0, 3)
+    assert {0, 3} <= set(d1.engaged.tolist())  # the merged fragment belongs to that grasp
+    # With the far region in contact too, the second arm takes it.
+    c[[5, 6], 1:] = 0.8
+    chunk = ContactFlowController(cfg, ("psm1", "psm2")).step(_pred(q, c), arms)
+    assert chunk.decisions["psm1"].grasp_index in (0, 3)
+    assert chunk.decisions["psm2"].action == "approach" and chunk.decisions["psm2"].grasp_index in (5, 6)
+
+
+def test_merge_close_clusters_by_hand():
+    from flowkit.control.gating import merge_close_clusters
+
+    pts = np.array([[0.0, 0, 0], [5.0, 0, 0], [20.0, 0, 0], [8.0, 0, 0]]) * MM
+    contact = np.array([0.6, 0.9, 0.7, 0.5])
+    clusters = [np.array([0]), np.array([1]), np.array([2]), np.array([3])]
+    out, g = merge_close_clusters(clusters, [0, 1, 2, 3], pts, contact, 9.5 * MM)
+    # 1 (contact 0.9) keeps its grasp point and absorbs 0 (5 mm) and 3 (3 mm); 2 is 15 mm away.
+    assert g == [1, 2]
+    assert [o.tolist() for o in out] == [[0, 1, 3], [2]]
+    out, g = merge_close_clusters(clusters, [0, 1, 2, 3], pts, contact, 2.0 * MM)
+    assert g == [0, 1, 2, 3]  # nothing within 2 mm
