@@ -236,17 +236,33 @@ class Split:
 
 
 def split_episodes(table: FrameTable, val_fraction: float, seed: int, *, min_cloud_points: int = 1) -> Split:
-    """Hold out ``round(val_fraction * E)`` whole episodes (at least 1 when E >= 2 and val_fraction > 0).
+    """Hold out whole episodes, per task: of each task's E episodes, ``round(val_fraction * E)`` (at least
+    1 when E >= 2 and val_fraction > 0, at most E - 1).
 
-    Frames with fewer than ``min_cloud_points`` real cloud points are dropped from both sides.
+    Stratified so that a multi-task dataset (``flowkit dataset merge``) holds out, for every task, exactly
+    the episodes a single-task dataset of that task holds out with the same ``seed``: each task's
+    episodes, in their order, are shuffled by a fresh ``np.random.default_rng(seed)`` (the draw depends
+    only on their number), so a single-task dataset's split is the one it always had. The task of an
+    episode is ``meta/flowkit/episode_*.json: task`` under ``table.root``; a table without those files
+    (or with an episode lacking its task) is split as one task. Frames with fewer than
+    ``min_cloud_points`` real cloud points are dropped from both sides.
     """
     eps = np.unique(table.episode)
-    perm = np.random.default_rng(seed).permutation(eps)
-    n_val = 0
-    if val_fraction > 0 and len(eps) >= 2:
-        n_val = min(len(eps) - 1, max(1, int(round(val_fraction * len(eps)))))
-    val_eps = np.sort(perm[:n_val])
-    train_eps = np.sort(perm[n_val:])
+    by_task: dict[str, list[int]] = {}
+    for e, task in zip(eps.tolist(), _episode_tasks(table.root, eps), strict=True):
+        by_task.setdefault(task, []).append(int(e))
+    val_list: list[int] = []
+    for task, task_eps in by_task.items():
+        perm = np.random.default_rng(seed).permutation(np.asarray(task_eps, dtype=np.int64))
+        n_val = 0
+        if val_fraction > 0 and len(task_eps) >= 2:
+            n_val = min(len(task_eps) - 1, max(1, round(val_fraction * len(task_eps))))
+        elif val_fraction > 0 and len(by_task) > 1:
+            log.warning("%s: task %r has only %d episode(s); none of it is held out", table.root, task,
+                        len(task_eps))
+        val_list += perm[:n_val].tolist()
+    val_eps = np.sort(np.asarray(val_list, dtype=np.int64))
+    train_eps = np.setdiff1d(eps, val_eps)
     ok = table.count >= min_cloud_points
     rows = np.arange(len(table))
     train_rows = rows[np.isin(table.episode, train_eps) & ok]
@@ -256,6 +272,23 @@ def split_episodes(table: FrameTable, val_fraction: float, seed: int, *, min_clo
             f"{table.root}: no training frames with >= {min_cloud_points} cloud points "
             f"({keys.POINTCLOUD_COUNT}); lower data.min_cloud_points or check the point clouds"
         )
-    if n_val == 0:
+    if len(val_eps) == 0:
         log.warning("%s: only %d episode(s); training without a validation split", table.root, len(eps))
     return Split(train_rows, val_rows, tuple(int(e) for e in train_eps), tuple(int(e) for e in val_eps))
+
+
+def _episode_tasks(root: Path, episodes: np.ndarray) -> list[str]:
+    """The task of each episode for :func:`split_episodes` (``meta/flowkit/episode_*.json: task``), or
+    one common task when any is unknown: never LeRobot's loader, which would try the hub for a missing
+    folder."""
+    from flowkit.dataset.meta import read_episode_metas
+
+    try:
+        metas = read_episode_metas(root)
+    except (InputError, OSError) as exc:
+        log.warning("%s: episode metadata unreadable (%s); splitting all episodes as one task", root, exc)
+        return [""] * len(episodes)
+    tasks = [metas.get(int(e), {}).get("task") for e in episodes]
+    if any(not isinstance(t, str) or not t for t in tasks):
+        return [""] * len(episodes)
+    return [str(t) for t in tasks]
