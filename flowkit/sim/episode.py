@@ -177,8 +177,13 @@ def run_episode(cfg: EpisodeConfig, driver=None) -> EpisodeData:
         frame_every = max(round(1.0 / (cfg.fps * dt)), 1)
 
         def physics_step() -> None:
+            before = {n: g.grasp for n, g in graspers.items()}
             for g in graspers.values():
                 g.sync()
+            for n, g in graspers.items():  # who already held the object when a grasp began (a handover's giver)
+                if g.grasp is not None and g.grasp is not before[n]:
+                    g.grasp.co_holders = tuple(m for m, o in graspers.items()
+                                               if m != n and o.holding == g.grasp.object_name)
             world.step()
 
         n_settle = round(cfg.settle_s / dt)

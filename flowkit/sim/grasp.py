@@ -72,6 +72,8 @@ class Grasp:
     anchored_nodes: list[int] = field(default_factory=list)
     arc_param: float | None = None
     """Rigid objects with a centreline: grasp position along it in [0, 1] (needle: tail 0, tip 1)."""
+    co_holders: tuple[str, ...] = ()
+    """Arms that held the same object when this grasp began (set by the episode loop): a handover's giver."""
 
 
 class Grasper:

@@ -67,3 +67,26 @@ def test_bimanual_reveal_success(tiny_camera):
 def test_bimanual_reveal_fails_without_closing(tiny_camera):
     d = run_episode(EpisodeConfig(task="bimanual_reveal", seed=0, camera=tiny_camera, fps=6.0, expert_mode="no_close"))
     assert not d.outcome.success and d.jaw_closed.shape[1] == 2
+
+
+def test_needle_handover_needs_the_needle_taken_from_the_giver(monkeypatch):
+    # A receiver that picks the needle up from the tissue itself (a learned policy did, seed 900002 in session 9)
+    # holds it in the receive region but made no handover: only a grasp that began while the giver held it counts.
+    from types import SimpleNamespace
+
+    import flowkit.sim.tasks.needle_handover as nh
+    from flowkit.sim.grasp import Grasp
+
+    monkeypatch.setattr(nh, "held_stably", lambda ctx, arm, fps: (True, ""))
+    s = 0.5 * (nh.RECEIVE_REGION[0] + nh.RECEIVE_REGION[1])
+
+    def ctx(co_holders):
+        taker = SimpleNamespace(holding="needle", grasp=Grasp(object_name="needle", grasp_point_world_m=np.zeros(3),
+                                                               arc_param=s, co_holders=co_holders))
+        giver = SimpleNamespace(holding=None, grasp=None)
+        return SimpleNamespace(active_arms=("psm1", "psm2"), graspers={"psm1": giver, "psm2": taker}, fps=15.0)
+
+    task = get_task("needle_handover")
+    assert task.check_success(ctx(("psm1",))).success
+    out = task.check_success(ctx(()))
+    assert not out.success and "without a handover" in out.reason

@@ -73,13 +73,17 @@ class NeedleHandover(NeedlePickup):
         yield Segment(duration_s=0.6, label="hold")
 
     def check_success(self, ctx: EpisodeContext) -> Outcome:
-        """Arm 2 alone holds the needle, in RECEIVE_REGION, stably."""
+        """Arm 2 alone holds the needle, in RECEIVE_REGION, stably, taken from arm 1: its grasp began while arm 1
+        held the needle (a needle picked up from the tissue by arm 2 is a pickup, not a handover)."""
         giver, taker = ctx.active_arms[0], ctx.active_arms[1]
         if ctx.graspers[giver].holding is not None:
             return Outcome(success=False, reason=f"{giver} still holds the needle")
         ok, why = held_stably(ctx, taker, ctx.fps)
         if not ok:
             return Outcome(success=False, reason=why)
+        if giver not in ctx.graspers[taker].grasp.co_holders:
+            return Outcome(success=False, reason=f"{taker} took the needle without a handover ({giver} did not hold "
+                                                 f"it when {taker} grasped)")
         s = ctx.graspers[taker].grasp.arc_param
         lo, hi = RECEIVE_REGION
         if not lo <= s <= hi:
