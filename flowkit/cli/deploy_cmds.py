@@ -31,7 +31,8 @@ def _number(text: str, what: str):
 
 def build_config(*, robot, task, checkpoint, policy, episodes, seed, viewpoint, robot_option, controller, out, save,
                  workers, perception, resolution, max_duration, set_, model_samples: int = 1,
-                 pipeline: str = "default") -> object:
+                 pipeline: str = "default", num_points: int | None = None,
+                 num_queries: int | None = None) -> object:
     """The :class:`DeployConfig` of the command's options (raises ConfigError naming the bad option)."""
     from dataclasses import fields
 
@@ -74,11 +75,20 @@ def build_config(*, robot, task, checkpoint, policy, episodes, seed, viewpoint, 
         w, h = (int(x) for x in resolution.lower().split("x"))
     except ValueError:
         raise ConfigError(f"--resolution {resolution!r}: give WIDTHxHEIGHT, e.g. 320x240") from None
+    if num_points is not None and perception != "true":
+        raise ConfigError(f"--num-points {num_points} sizes the true perception's cloud; online perception takes the "
+                          "pipeline's (--set pointclouds.num_points=N)")
+    if num_queries is not None and perception != "true":
+        raise ConfigError(f"--num-queries {num_queries} sizes the true perception's queries; online perception takes "
+                          "the pipeline's (--set queries.num_queries=K)")
+    sizes = {} if num_points is None else {"num_points": int(num_points)}
+    if num_queries is not None:
+        sizes["num_queries"] = int(num_queries)
     return DeployConfig(task=task, robot=robot, policy=policy, checkpoint=checkpoint, episodes=episodes, seed=seed,
                         viewpoint=viewpoint, robot_options=tuple(sorted(ropts.items())), out=out, save=save,
                         workers=workers, perception=perception, resolution=(w, h), controller=ccfg,
                         max_duration_s=max_duration, pipeline=pipeline, pipeline_overrides=tuple(set_),
-                        model_samples=model_samples)
+                        model_samples=model_samples, **sizes)
 
 
 def register(app: typer.Typer, friendly) -> None:
@@ -90,8 +100,8 @@ def register(app: typer.Typer, friendly) -> None:
     def deploy_cmd(
         robot: str = typer.Option("dvrk", help="dvrk or lapsurgie."),
         task: str = typer.Option(..., help="single_reveal, bimanual_reveal, needle_pickup or needle_handover."),
-        checkpoint: Optional[Path] = typer.Option(None, help="Run folder of `flowkit train` (--policy model)."),
-        policy: str = typer.Option("model", help="model (the trained generator) or oracle (true future contact flow)."),
+        checkpoint: Optional[Path] = typer.Option(None, help="Run folder of `flowkit train` (--policy model, dp3 or surgflow_idm)."),
+        policy: str = typer.Option("model", help="model (the trained generator), oracle (true future contact flow), dp3 (the DP3 baseline) or surgflow_idm (SurgFlow+IDM)."),
         episodes: int = typer.Option(10, help="Rollouts, seeds seed, seed+1, ..."),
         seed: int = typer.Option(EVAL_SEED, help="First seed (default: disjoint from recording seeds)."),
         viewpoint: str = typer.Option("default", help="Endoscope viewpoint: default, similar or extreme."),
@@ -106,6 +116,8 @@ def register(app: typer.Typer, friendly) -> None:
         pipeline: str = typer.Option("default", help="Online perception pipeline: a name in pipelines/ (e.g. moving_camera) or a YAML file."),
         set_: list[str] = typer.Option([], "--set", help="Perception pipeline override, e.g. --set disparity.num_disparities=96."),
         model_samples: int = typer.Option(1, "--model-samples", help="Generator samples per replanning, averaged (--policy model)."),
+        num_points: Optional[int] = typer.Option(None, "--num-points", help="N cloud points of --perception true (default 1024; a checkpoint's dataset N)."),
+        num_queries: Optional[int] = typer.Option(None, "--num-queries", help="K queries of --perception true (default 64; a checkpoint's dataset K)."),
     ) -> None:
         """Run a policy closed-loop in simulation and report task success (Wilson 95 % intervals)."""
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
@@ -118,7 +130,8 @@ def register(app: typer.Typer, friendly) -> None:
         cfg = build_config(robot=robot, task=task, checkpoint=checkpoint, policy=policy, episodes=episodes, seed=seed,
                            viewpoint=viewpoint, robot_option=robot_option, controller=controller, out=out, save=save,
                            workers=workers, perception=perception, resolution=resolution, max_duration=max_duration,
-                           set_=set_, model_samples=model_samples, pipeline=pipeline)
+                           set_=set_, model_samples=model_samples, pipeline=pipeline, num_points=num_points,
+                           num_queries=num_queries)
         con = cli_console()
         with Progress(TextColumn("[bold]deploy"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.description}"),
                       TimeElapsedColumn(), console=con, transient=False) as prog:

@@ -33,6 +33,8 @@ def register(app: typer.Typer, friendly) -> None:
                                                   "grasp-point error."),
         val_samples: int = typer.Option(500, "--val-samples", help="With --eval-only: validation frames per task."),
         k: int = typer.Option(5, "--k", help="With --eval-only: samples per frame (minADE@k)."),
+        generator: Optional[Path] = typer.Option(None, "--generator", help="With an idm preset (family: idm): "
+                                                 "the SurgFlow generator run the IDM pairs with at deploy."),
     ) -> None:
         """Train the flow-matching contact-flow generator (PointNet++ encoder, DiT velocity field).
 
@@ -45,6 +47,19 @@ def register(app: typer.Typer, friendly) -> None:
         if eval_only:
             _eval_only(dataset, checkpoint, recordings, val_samples, k, out, device, seed)
             return
+
+        from flowkit.train.baselines import BASELINE_TRAINERS, preset_family
+
+        family = preset_family(config)
+        if family in BASELINE_TRAINERS:  # `family: dp3` / `family: idm` in the YAML: a baseline (flowkit.train.*)
+            _train_baseline(family, dataset, config, generator=generator, out=out, device=device, steps=steps,
+                            seed=seed, overwrite=overwrite)
+            return
+        if generator is not None:
+            from flowkit.errors import ConfigError
+
+            raise ConfigError(f"--generator {generator}: only an IDM preset (family: idm, e.g. --config idm_cpu) "
+                              f"pairs with a generator; {config!r} is not one")
 
         from flowkit.train.config import load_preset
         from flowkit.train.trainer import train as run_train
@@ -77,6 +92,26 @@ def register(app: typer.Typer, friendly) -> None:
         if result.best is not None:
             c.print(f"best validation {result.best['metric']} {result.best['value']:.3f} at step {result.best['step']}: "
                     f"{result.run_dir / 'checkpoints' / 'best'}")
+
+
+def _train_baseline(family: str, dataset: Path, config: str, *, generator: Path | None, out: Path | None,
+                    device: str, steps: int | None, seed: int | None, overwrite: bool) -> None:
+    """Train baseline ``family`` (DP3, or the IDM, the one that takes ``--generator``) and print a summary."""
+    from flowkit.cli.console import cli_console
+    from flowkit.train.baselines import baseline_trainer
+
+    load_preset, train = baseline_trainer(family)
+    overrides: dict = {"dataset": str(dataset), "device": device, "overwrite": overwrite}
+    if generator is not None and family == "idm":  # DP3 pairs with no generator (--generator is ignored there)
+        overrides["generator"] = str(generator)
+    if out is not None:
+        overrides.update(output_dir=str(Path(out).parent), name=Path(out).name)
+    overrides.update({k: v for k, v in (("steps", steps), ("seed", seed)) if v is not None})
+    res = train(load_preset(config, **overrides))
+    n = max(1, len(res.losses) // 10)
+    cli_console().print(f"{family} run: {res.run_dir}  {len(res.losses)} steps, loss {sum(res.losses[:n]) / n:.4f} "
+                        f"-> {sum(res.losses[-n:]) / n:.4f}, {res.samples_per_s:.0f} samples/s; checkpoint: "
+                        f"{res.checkpoint}")
 
 
 def _eval_only(dataset: Path, checkpoint: Path | None, recordings: Path | None, val_samples: int, k: int,

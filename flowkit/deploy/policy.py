@@ -3,19 +3,21 @@
 A policy has ``reset()`` and ``predict(obs, state) -> ContactFlowPrediction`` (LeRobot's ``select_action`` split in
 two: the prediction here, the action from :class:`flowkit.control.ContactFlowController`). Registered by name:
 ``model`` (the trained generator, :meth:`flowkit.model.Predictor.from_checkpoint`) and ``oracle`` (the true future
-contact flow of the seed's scripted demonstration, :mod:`flowkit.deploy.oracle`).
+contact flow of the seed's scripted demonstration, :mod:`flowkit.deploy.oracle`). An *action policy*
+(:class:`ActionPolicy`, ``dp3``: :mod:`flowkit.deploy.dp3_policy`; ``surgflow_idm``: :mod:`flowkit.deploy.idm_policy`)
+has ``act`` instead of ``predict`` and commands the arms itself.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Protocol
 
 import numpy as np
 
-from flowkit.control.controller import ContactFlowPrediction
+from flowkit.control.controller import ContactFlowPrediction, ControlChunk
 from flowkit.errors import ConfigError, InputError
 
 
@@ -44,6 +46,8 @@ class RolloutState:
     """Arms holding the object now."""
     points_world_m: np.ndarray
     """(M, 3) true positions of the simulator's object points now."""
+    jaw_angle_rad: dict[str, float] = field(default_factory=dict)
+    """Arm name -> jaw opening angle now, radians (proprioception, read by action policies such as ``dp3``)."""
 
 
 class Policy(Protocol):
@@ -54,6 +58,17 @@ class Policy(Protocol):
     def reset(self) -> None: ...
 
     def predict(self, obs: Observation, state: RolloutState) -> ContactFlowPrediction: ...
+
+
+class ActionPolicy(Protocol):
+    """A policy that outputs the arms' motion itself (DP3): ``reset()`` then ``act`` at every replanning; the
+    rollout executes its chunk without the contact-flow controller. ``arms``: every arm of the robot, in order."""
+
+    name: str
+
+    def reset(self) -> None: ...
+
+    def act(self, obs: Observation, state: RolloutState, arms: list) -> ControlChunk: ...
 
 
 class ModelPolicy:
@@ -146,7 +161,7 @@ def available_policies() -> list[str]:
     return sorted(_POLICIES)
 
 
-def build_policy(name: str, cfg, seed: int) -> Policy:
+def build_policy(name: str, cfg, seed: int) -> Policy | ActionPolicy:
     """A fresh policy ``name`` for one rollout of ``seed``."""
     try:
         builder = _POLICIES[name]
@@ -183,3 +198,17 @@ def _model(cfg, seed: int) -> ModelPolicy:
         _PREDICTOR_CACHE[key] = Predictor.from_checkpoint(cfg.checkpoint)
     return ModelPolicy(_PREDICTOR_CACHE[key], object_kind=object_kind(cfg.task), seed=seed,
                        samples=cfg.model_samples)
+
+
+@register_policy("dp3")
+def _dp3(cfg, seed: int):
+    from flowkit.deploy.dp3_policy import build_dp3_policy
+
+    return build_dp3_policy(cfg, seed)
+
+
+@register_policy("surgflow_idm")
+def _surgflow_idm(cfg, seed: int):
+    from flowkit.deploy.idm_policy import build_idm_policy
+
+    return build_idm_policy(cfg, seed)

@@ -8,7 +8,8 @@ scene, the robot, the grasping, the recorded frames and the task's success rule 
 1. perceives: ``online`` runs the extraction's own stages frame by frame on every rendered stereo frame since the
    last replanning (:class:`flowkit.etl.online.OnlinePerception`); ``true`` reads the simulator's points;
 2. predicts Y_t with the policy (the generator, or the oracle's true future contact flow);
-3. asks :class:`flowkit.control.ContactFlowController` for a chunk (gating, Eqs. 10-11);
+3. asks :class:`flowkit.control.ContactFlowController` for a chunk (gating, Eqs. 10-11); an *action policy*
+   (``act`` instead of ``predict``: DP3, :mod:`flowkit.deploy.dp3_policy`) gives the chunk itself instead;
 4. maps the chunk's object-frame tip poses to the world (``T_world_obj = (I, origin)``) and executes them through
    each arm's IK (dVRK remote-centre IK, LapSurgie's port-constrained IK and imprecise controller), one segment
    per waypoint, clamping at the joint limits like a joint-space controller (SATURATE_MAX_POSITION_M); then
@@ -411,13 +412,19 @@ def _run_rollout(cfg: DeployConfig, seed: int, *, keep_steps: bool) -> RolloutRe
             obs = perception.observe(ctx)
             holding = sum(ctx.graspers[n].holding == obj_name for n in names)
             state = RolloutState(frames_elapsed=frames_now - last_frames, holding=holding,
-                                 points_world_m=np.asarray(ctx.object_history_world_m[-1], float))
+                                 points_world_m=np.asarray(ctx.object_history_world_m[-1], float),
+                                 jaw_angle_rad={n: float(arms[n].jaw_angle_rad) for n in arms})
             last_frames = frames_now
             t0 = time.perf_counter()
             try:
-                pred = policy.predict(obs, state)
-                t1 = time.perf_counter()
-                chunk = controller.step(pred, [_arm_observation(arms[n], obs.origin_world_m) for n in names])
+                if hasattr(policy, "act"):  # an action policy (DP3): its chunk is executed without the controller
+                    pred = None
+                    chunk = policy.act(obs, state, [_arm_observation(arms[n], obs.origin_world_m) for n in arms])
+                    t1 = time.perf_counter()
+                else:
+                    pred = policy.predict(obs, state)
+                    t1 = time.perf_counter()
+                    chunk = controller.step(pred, [_arm_observation(arms[n], obs.origin_world_m) for n in names])
             except Exception as e:  # noqa: BLE001  (a failed prediction or decision ends this rollout only)
                 info["failure"] = ("prediction", f"{type(e).__name__}: {e}")
                 return
@@ -455,8 +462,14 @@ def _run_rollout(cfg: DeployConfig, seed: int, *, keep_steps: bool) -> RolloutRe
                 if missed and not any(e.arm == n and e.kind == "missed" for e in info["events"][-3:]):
                     info["events"].append(RolloutEvent(t_sim, n, "missed"))
             if keep_steps:
+                if pred is None:  # an action policy predicts no contact flow: logged as zero flow and contact
+                    k = len(obs.queries_obj_m)
+                    flow_log, contact_log = np.zeros((k, 1, 3)), np.zeros((k, 1))
+                else:
+                    flow_log, contact_log = pred.flow_m, pred.contact
                 info["steps"].append(StepLog(
-                    frame=frames_now, origin_world_m=obs.origin_world_m, queries_obj_m=pred.queries_m, flow_obj_m=pred.flow_m, contact=pred.contact,
+                    frame=frames_now, origin_world_m=obs.origin_world_m, queries_obj_m=obs.queries_obj_m,
+                    flow_obj_m=flow_log, contact=contact_log,
                     decisions={n: d for n, d in chunk.decisions.items()},
                     commanded_world={n: np.stack(v) for n, v in commanded.items()},
                     reached_world={n: np.array(arms[n].tip_pose()) for n in names}))

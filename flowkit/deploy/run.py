@@ -67,7 +67,18 @@ def _config_record(cfg: DeployConfig) -> dict:
 
 def check_checkpoint(cfg: DeployConfig) -> None:
     """Refuse a checkpoint that cannot drive ``cfg.task``: not a checkpoint (a dataset, an empty folder), or K, H
-    or N that disagree with the task's perception and controller. Raises :class:`InputError` naming the fix."""
+    or N that disagree with the task's perception and controller. Raises :class:`InputError` naming the fix.
+    A ``dp3`` checkpoint is checked by :func:`flowkit.deploy.dp3_policy.check_dp3_checkpoint` (task, arms, N)."""
+    if cfg.policy == "dp3":
+        from flowkit.deploy.dp3_policy import check_dp3_checkpoint
+
+        check_dp3_checkpoint(cfg)
+        return
+    if cfg.policy == "surgflow_idm":  # the IDM run and the generator it records (flowkit.deploy.idm_policy)
+        from flowkit.deploy.idm_policy import check_idm_checkpoint
+
+        check_idm_checkpoint(cfg)
+        return
     if cfg.policy != "model":
         return
     if cfg.checkpoint is None:

@@ -139,6 +139,21 @@ register_method(Method(
     description="A generator trained without contact: grasp where the predicted flow is largest (Max Flow's rule "
                 "on its own flow), the same optimiser; no release criterion, so needle_handover is inapplicable."))
 register_method(Method(
+    name="dp3", label="DP3", policy="dp3", checkpoint="dp3",
+    train_hint="train it on the same demonstrations' recorded kinematics: `flowkit train DATASET --config dp3_cpu "
+               "--out runs/dp3` (a `flowkit sim dataset`, which writes observation.state and action)",
+    description="3D Diffusion Policy (Ze et al. 2024): a compact point-cloud encoder and the arms' state condition "
+                "a DDIM-sampled chunk of tip poses and jaw angles (flowkit.model.dp3); no contact flow, no "
+                "optimiser; no grasp-point rule (Table II)."))
+register_method(Method(
+    name="surgflow_idm", label="SurgFlow+IDM", policy="surgflow_idm", checkpoint="surgflow_idm",
+    train_hint="train an inverse dynamics model on the same demonstrations' recorded actions, paired with the "
+               "SurgFlow generator: `flowkit train DATASET --config idm_cpu --generator runs/surgflow --out "
+               "runs/idm` (a `flowkit sim dataset`, which writes observation.state and action)",
+    description="SurgFlow's predicted object flow and contact with an inverse dynamics model in place of the "
+                "contact-weighted optimiser (flowkit.model.idm): the IDM run records the generator it pairs with; "
+                "no grasp-point rule (Table II)."))
+register_method(Method(
     name="surgflow_no_aug", label="SurgFlow w/o aug.", policy="model", grasp_rule="surgflow",
     checkpoint="surgflow_no_aug",
     train_hint="train it without occlusion augmentation: a training YAML with `augment: {mask_prob: 0.0}`, "

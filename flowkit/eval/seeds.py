@@ -41,17 +41,24 @@ def training_seeds(checkpoint: str | Path) -> TrainingSeeds:
 
     from flowkit.dataset.meta import read_episode_metas
     from flowkit.model.checkpoint import CONFIG_FILE, resolve_checkpoint
+    from flowkit.train import dp3, idm
 
-    ckpt = resolve_checkpoint(checkpoint)
+    if (Path(checkpoint) / dp3.CHECKPOINT_FILE).is_file():  # a DP3 run folder: dp3.yaml records the dataset
+        ckpt, cfg_file = Path(checkpoint), Path(checkpoint) / dp3.CONFIG_FILE
+    elif (Path(checkpoint) / idm.CHECKPOINT_FILE).is_file():  # an IDM run folder: idm.yaml records the dataset
+        ckpt, cfg_file = Path(checkpoint), Path(checkpoint) / idm.CONFIG_FILE
+    else:
+        ckpt = resolve_checkpoint(checkpoint)
+        cfg_file = ckpt / CONFIG_FILE
     out = TrainingSeeds(checkpoint=str(ckpt))
     try:
-        cfg = yaml.safe_load((ckpt / CONFIG_FILE).read_text()) or {}
+        cfg = yaml.safe_load(cfg_file.read_text()) or {}
     except (OSError, yaml.YAMLError) as exc:
-        out.note = f"{ckpt / CONFIG_FILE} unreadable ({exc})"
+        out.note = f"{cfg_file} unreadable ({exc})"
         return out
     ds = cfg.get("dataset") if isinstance(cfg, dict) else None
     if not ds:
-        out.note = f"{ckpt / CONFIG_FILE} records no dataset"
+        out.note = f"{cfg_file} records no dataset"
         return out
     out.dataset = str(ds)
     metas = read_episode_metas(ds)

@@ -59,12 +59,14 @@ def test_model_rollout_runs_and_logs_through_the_cli(tiny_checkpoint, tmp_path):
     (["--robot", "ur5"], "unknown robot"),
     (["--task", "suturing"], "task"),
     (["--viewpoint", "top"], "viewpoint"),
-    (["--policy", "dp3"], "unknown policy"),
+    (["--policy", "dp4"], "unknown policy"),
     (["--controller", "tau_onn=0.3"], "did you mean 'tau_on'"),
     (["--pipeline", "moving_camera", "--perception", "true"], "needs --perception online"),
     (["--pipeline", "no_such_pipeline"], "no_such_pipeline"),
     (["--set", "masks.impl=sam2"], "stage lift3d (stereo) cannot run online"),  # offline-only masks, before a rollout
     (["--pipeline", "moving_camera", "--set", "egomotion.impl=recorded"], "egomotion (recorded) cannot run online"),
+    (["--num-queries", "128"], "sizes the true perception's queries"),  # online perception: the pipeline's K
+    (["--perception", "true", "--num-queries", "0"], "give K >= 1 queries"),
 ])
 def test_bad_input_exits_2_with_a_message(extra, message, tmp_path):
     args = ["deploy", "--task", "needle_pickup", "--policy", "oracle", "--out", str(tmp_path / "o")] + extra
@@ -80,7 +82,11 @@ def test_controller_overrides_build_a_consistent_config():
                        viewpoint="default", robot_option=[], controller=["tau_on=0.3"], out=None, save=None,
                        workers=1, perception="true", resolution="320x240", max_duration=None, set_=[])
     assert cfg.controller.tau_on == 0.3 and cfg.controller.tau_off == 0.3  # tau_off follows tau_on by default
-    assert cfg.pipeline == "default"
+    assert cfg.pipeline == "default" and cfg.num_queries == 64
+    cfg = build_config(robot="dvrk", task="needle_pickup", checkpoint=None, policy="oracle", episodes=1, seed=0,
+                       viewpoint="default", robot_option=[], controller=[], out=None, save=None, workers=1,
+                       perception="true", resolution="320x240", max_duration=None, set_=[], num_queries=128)
+    assert cfg.num_queries == 128  # the oracle's K (a model's K is checked against its dataset's)
     cfg = build_config(robot="dvrk", task="needle_pickup", checkpoint=None, policy="oracle", episodes=1, seed=0,
                        viewpoint="default", robot_option=[], controller=[], out=None, save=None, workers=1,
                        perception="online", resolution="320x240", max_duration=None, set_=[],

@@ -165,7 +165,12 @@ def test_lr_schedule_warmup_then_cosine():
 def test_presets_load_and_validate():
     names = available_presets()
     assert {"cpu_small", "paper"} <= set(names)
-    for n in names:
+    from flowkit.train.dp3 import preset_family
+
+    # baseline families (dp3, idm) have their own loaders: tests/model/test_dp3.py, tests/model/test_idm.py
+    generators = [n for n in names if preset_family(n) == "surgflow"]
+    assert "cpu_real" in generators and not {"dp3_cpu", "idm_cpu"} & set(generators)
+    for n in generators:
         cfg = load_preset(n, dataset="ds")
         assert cfg.dataset == "ds"
     assert load_preset("paper").model.width >= load_preset("cpu_small").model.width
