@@ -65,10 +65,17 @@ def _config_record(cfg: DeployConfig) -> dict:
     return json.loads(json.dumps(d, default=str))
 
 
+#: Policies driven by a generator checkpoint of ``flowkit train`` (``object_flow``: a generator trained without
+#: contact, flowkit/eval/object_flow.py), all checked the same way.
+GENERATOR_POLICIES = ("model", "object_flow")
+
+
 def check_checkpoint(cfg: DeployConfig) -> None:
     """Refuse a checkpoint that cannot drive ``cfg.task``: not a checkpoint (a dataset, an empty folder), or K, H
     or N that disagree with the task's perception and controller. Raises :class:`InputError` naming the fix.
-    A ``dp3`` checkpoint is checked by :func:`flowkit.deploy.dp3_policy.check_dp3_checkpoint` (task, arms, N)."""
+    A generator policy's (:data:`GENERATOR_POLICIES`) is checked here; a ``dp3`` checkpoint by
+    :func:`flowkit.deploy.dp3_policy.check_dp3_checkpoint` (task, arms, N), a ``surgflow_idm`` one by
+    :func:`flowkit.deploy.idm_policy.check_idm_checkpoint`."""
     if cfg.policy == "dp3":
         from flowkit.deploy.dp3_policy import check_dp3_checkpoint
 
@@ -79,10 +86,10 @@ def check_checkpoint(cfg: DeployConfig) -> None:
 
         check_idm_checkpoint(cfg)
         return
-    if cfg.policy != "model":
+    if cfg.policy not in GENERATOR_POLICIES:
         return
     if cfg.checkpoint is None:
-        raise InputError("--policy model needs --checkpoint runs/NAME (a run folder written by `flowkit train`)")
+        raise InputError(f"--policy {cfg.policy} needs --checkpoint runs/NAME (a run folder written by `flowkit train`)")
     path = Path(cfg.checkpoint)
     if not path.exists():
         raise InputError(f"{path}: no such checkpoint; pass a run folder of `flowkit train` (runs/NAME)")

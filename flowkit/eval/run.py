@@ -35,7 +35,6 @@ from flowkit.deploy.run import (
     DeploySummary,
     _json_default,
     _read_log,
-    check_checkpoint,
     deploy,
     summarize,
 )
@@ -196,8 +195,6 @@ def _success(cfg: EvalSuiteConfig, methods: list[Method], paths: dict[str, Path]
                 out = cell_dir(cfg, m.name, task, vp)
                 dcfg = _deploy_config(cfg, task=task, policy=m.policy, checkpoint=ckpt, viewpoint=vp, out=out,
                                       samples=cfg.model_samples)
-                if m.policy not in ("model", "dp3", "surgflow_idm") and ckpt is not None:  # deploy checks these
-                    check_checkpoint(replace(dcfg, policy="model"))
                 log(f"task success: {m.name} on {task} ({vp} view), {cfg.trials} trials")
 
                 def on_result(r, d, n, _m=m.name):

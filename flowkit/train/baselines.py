@@ -25,6 +25,7 @@ import yaml
 from flowkit.dataset import keys
 from flowkit.errors import ConfigError, InputError
 from flowkit.model.config import Config, _check
+from flowkit.train.config import preset_path, read_yaml_mapping
 
 log = logging.getLogger(__name__)
 
@@ -64,15 +65,6 @@ def baseline_trainer(family: str) -> tuple[Callable, Callable]:
     module, loader, trainer = BASELINE_TRAINERS[family]
     mod = importlib.import_module(module)
     return getattr(mod, loader), getattr(mod, trainer)
-
-
-def preset_path(name_or_path: str | Path) -> Path:
-    """A training preset's YAML: ``name_or_path`` itself when it is a YAML path or exists, else
-    ``pipelines/train/NAME.yaml``."""
-    from flowkit.train.config import PRESETS_DIR
-
-    p = Path(name_or_path)
-    return p if (p.suffix in (".yaml", ".yml") or p.exists()) else PRESETS_DIR / f"{name_or_path}.yaml"
 
 
 def preset_family(name_or_path: str | Path) -> str:
@@ -138,14 +130,7 @@ class BaselineTrainConfig(Config):
 def load_baseline_preset(config_cls, label: str, name_or_path: str | Path, overrides: dict):
     """``config_cls`` (a baseline's train config) from preset ``name_or_path`` with top-level ``overrides``."""
     path = preset_path(name_or_path)
-    try:
-        data = yaml.safe_load(path.read_text()) or {}
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: {label} training config not found") from None
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"{path}: not valid YAML ({exc})") from exc
-    if not isinstance(data, dict):
-        raise ConfigError(f"{path}: expected a mapping of {config_cls.__name__} fields at the top level")
+    data = read_yaml_mapping(path, fields_of=config_cls.__name__, not_found=f"{label} training config not found")
     data.update(overrides)
     return config_cls.from_dict(data, where=str(path))
 

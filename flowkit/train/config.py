@@ -117,6 +117,22 @@ class OptimConfig(Config):
         _check(0 <= self.ema_decay < 1, c, "ema_decay", self.ema_decay, "use [0, 1)")
 
 
+def read_yaml_mapping(path: Path, *, fields_of: str, not_found: str) -> dict:
+    """The top-level mapping of a training YAML file (the generator's or a baseline's preset).
+
+    Raises :class:`ConfigError` naming ``path``: ``not_found`` when it does not exist, the parser's message when it
+    is not YAML, and that it must map ``fields_of`` fields when its top level is not a mapping."""
+    try:
+        data = yaml.safe_load(Path(path).read_text()) or {}
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: {not_found}") from None
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{path}: not valid YAML ({exc})") from exc
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: expected a mapping of {fields_of} fields at the top level")
+    return data
+
+
 @dataclass(frozen=True, kw_only=True)
 class TrainConfig(Config):
     """One training run of the contact-flow generator: ``train(cfg)`` reads ``dataset`` and writes ``runs/NAME``."""
@@ -218,14 +234,8 @@ class TrainConfig(Config):
     def from_yaml(cls, path: str | Path, **overrides: object) -> TrainConfig:
         """Load a YAML preset/config file, then apply top-level ``overrides`` (e.g. ``dataset=...``)."""
         path = Path(path)
-        try:
-            data = yaml.safe_load(path.read_text()) or {}
-        except FileNotFoundError:
-            raise ConfigError(f"{path}: config file not found; presets: {available_presets()}") from None
-        except yaml.YAMLError as exc:
-            raise ConfigError(f"{path}: not valid YAML ({exc})") from exc
-        if not isinstance(data, dict):
-            raise ConfigError(f"{path}: expected a mapping of TrainConfig fields at the top level")
+        data = read_yaml_mapping(path, fields_of="TrainConfig",
+                                 not_found=f"config file not found; presets: {available_presets()}")
         data.update({k: v for k, v in overrides.items()})
         return cls.from_dict(data, where=str(path))
 
@@ -235,13 +245,17 @@ def available_presets() -> list[str]:
     return sorted(p.stem for p in PRESETS_DIR.glob("*.yaml"))
 
 
+def preset_path(name_or_path: str | Path) -> Path:
+    """A training preset's YAML: ``name_or_path`` itself when it is a YAML path or exists, else
+    ``pipelines/train/NAME.yaml`` (which may not exist)."""
+    p = Path(name_or_path)
+    return p if (p.suffix in (".yaml", ".yml") or p.exists()) else PRESETS_DIR / f"{name_or_path}.yaml"
+
+
 def load_preset(name_or_path: str | Path, **overrides: object) -> TrainConfig:
     """A preset by name (``cpu_small``) or a YAML file path, with top-level ``overrides`` applied."""
-    p = Path(name_or_path)
-    if p.suffix in (".yaml", ".yml") or p.exists():
-        return TrainConfig.from_yaml(p, **overrides)
-    path = PRESETS_DIR / f"{name_or_path}.yaml"
-    if not path.is_file():
+    path = preset_path(name_or_path)
+    if path != Path(name_or_path) and not path.is_file():
         raise ConfigError(f"unknown training preset {str(name_or_path)!r}; known presets: {available_presets()} "
                           f"(in {PRESETS_DIR}) or pass a YAML file")
     return TrainConfig.from_yaml(path, **overrides)

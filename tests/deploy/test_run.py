@@ -78,6 +78,11 @@ def test_a_dataset_or_an_empty_folder_is_not_a_checkpoint(tmp_path):
         check_checkpoint(DeployConfig(task="needle_pickup", checkpoint=tmp_path / "empty"))
     with pytest.raises(InputError, match="needs --checkpoint"):
         check_checkpoint(DeployConfig(task="needle_pickup"))
+    # object_flow drives a generator checkpoint too: the same checks (flowkit eval relied on them before deploy did)
+    with pytest.raises(InputError, match="dataset, not a checkpoint"):
+        check_checkpoint(DeployConfig(task="needle_pickup", policy="object_flow", checkpoint=ds))
+    with pytest.raises(InputError, match="--policy object_flow needs --checkpoint"):
+        check_checkpoint(DeployConfig(task="needle_pickup", policy="object_flow"))
 
 
 def test_a_rollout_that_breaks_is_recorded_as_a_failure_not_raised(monkeypatch):

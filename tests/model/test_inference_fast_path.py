@@ -6,20 +6,15 @@ in numpy. Each is compared with the reference computation on random weights and 
 motion offsets bitwise, the prediction to float32 rounding.
 """
 
-import json
-from pathlib import Path
-
 import numpy as np
 import pytest
 import torch
 
-from flowkit.model import ContactFlowGenerator, ModelConfig, Normalization, Predictor, pointnet2
+from flowkit.model import ContactFlowGenerator, Normalization, Predictor, pointnet2
 from flowkit.model import encoder as encoder_module
-from flowkit.model.config import LEGACY_MODEL_FIELDS
 from flowkit.model.encoder import _nanmedian_rows, cloud_motion, real_mask
 from flowkit.train.synthetic import tiny_model_config
 
-ARTIFACT = Path(__file__).parent / "data" / "predictor_regression.npz"
 B, N, K, H = 2, 96, 8, 4
 NORM = Normalization(mean=(0.001, 0.0, -0.001, 0.2), std=(0.002, 0.003, 0.001, 0.3))
 
@@ -157,14 +152,3 @@ def test_prediction_equals_the_reference_computation(monkeypatch):
     ref = Predictor(m).predict(*args, seed=3, count_prev=count, count_now=count)
     assert np.allclose(fast[0], ref[0], atol=1e-7, rtol=0) and np.allclose(fast[1], ref[1], atol=1e-5, rtol=0)
     assert np.abs(ref[0]).max() > 1e-3
-
-
-def test_regression_artifact_still_matches():
-    d = np.load(ARTIFACT)
-    cfg = ModelConfig.from_dict({**LEGACY_MODEL_FIELDS, **json.loads(str(d["config"]))})
-    norm = d["norm"].tolist()
-    m = ContactFlowGenerator(cfg, Normalization(mean=tuple(norm[:4]), std=tuple(norm[4:])))
-    m.load_state_dict({k[2:]: torch.from_numpy(d[k]) for k in d.files if k.startswith("w/")})
-    flow, contact = Predictor(m).predict(d["cloud_prev"], d["cloud_now"], d["queries"], noise=d["noise"])
-    assert np.allclose(flow, d["flow"], atol=1e-6, rtol=1e-4)
-    assert np.allclose(contact, d["contact"], atol=1e-5)

@@ -169,10 +169,8 @@ def _sample(field: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
 
 
 @dataclass(frozen=True, kw_only=True)
-class RaftDisparityConfig(StageConfig):
-    """RAFT optical flow on the rectified pair, with a left-right check (module docstring)."""
-
-    pixel_fields = ("roi_margin_px",)
+class _RaftModelConfig(StageConfig):
+    """The fields both RAFT stages give their model (weights, architecture, device, refinement steps)."""
 
     checkpoint: str = ""
     """Path of the torchvision RAFT weights (e.g. raft_small_C_T_V2-01064c6d.pth); its sha256 keys the cache."""
@@ -182,6 +180,14 @@ class RaftDisparityConfig(StageConfig):
     """Torch device: auto (CUDA when torch sees a GPU, else CPU), cpu, cuda or cuda:N."""
     num_flow_updates: int = 12
     """RAFT's recurrent refinement steps (torchvision's default 12); fewer is cheaper and coarser."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class RaftDisparityConfig(_RaftModelConfig):
+    """RAFT optical flow on the rectified pair, with a left-right check (module docstring)."""
+
+    pixel_fields = ("roi_margin_px",)
+
     batch_size: int = 1
     """Frames per model call (each is two pairs, left->right and right->left). 1 is causal (online); more reads
     ahead (offline runner only) and pays on a GPU."""
@@ -374,17 +380,9 @@ _LOSS_REASONS = ("forward_backward", "left_image", "tool_mask")
 
 
 @dataclass(frozen=True, kw_only=True)
-class TracksRaftConfig(StageConfig):
+class TracksRaftConfig(_RaftModelConfig):
     """Chained RAFT frame-to-frame flow with a forward-backward check (module docstring)."""
 
-    checkpoint: str = ""
-    """Path of the torchvision RAFT weights (e.g. raft_small_C_T_V2-01064c6d.pth); its sha256 keys the cache."""
-    model: str = "raft_small"
-    """Architecture the checkpoint was trained for: raft_small or raft_large."""
-    device: str = "auto"
-    """Torch device: auto (CUDA when torch sees a GPU, else CPU), cpu, cuda or cuda:N."""
-    num_flow_updates: int = 12
-    """RAFT's recurrent refinement steps (torchvision's default 12); fewer is cheaper and coarser."""
     batch_size: int = 1
     """Frame pairs per model call (each is two flows, forward and backward). 1 is causal (online); more reads
     ahead (offline runner only) and pays on a GPU."""
