@@ -31,8 +31,12 @@ fi
 
 # The CUDA build of torch that lerobot 0.4.4 resolves to is several GB from PyPI; a dropped connection must
 # not fail the install. pip resumes a partial download itself (--resume-retries, pip >= 25.1) and keeps
-# finished wheels in its cache, so each retry only fetches what is still missing.
-PIP_ATTEMPTS="${PIP_ATTEMPTS:-5}"
+# finished wheels in its cache, so each retry only fetches what is still missing. A resume can stall on the
+# same byte for minutes while the index is unreachable (seen in CI: rerun-sdk stuck at 73.1 of 98.8 MB over
+# 5 tries within 4 minutes), so the waits between tries grow to 2.5 minutes: about 10 minutes in all before
+# the install gives up, and nothing more on a good connection.
+PIP_ATTEMPTS="${PIP_ATTEMPTS:-7}"
+PIP_RETRY_WAIT_S="${PIP_RETRY_WAIT_S:-25}"
 pip_install() {
   local attempt=1 resume=()
   if "$VENV/bin/python" -m pip install --help 2>/dev/null | grep -q -- '--resume-retries'; then
@@ -46,8 +50,8 @@ pip_install() {
       echo "pip install $* failed $attempt times; check the network or the package index and re-run make" >&2
       return 1
     fi
-    echo "pip install $* failed (attempt $attempt of $PIP_ATTEMPTS); retrying in $((attempt * 20)) s" >&2
-    sleep $((attempt * 20))
+    echo "pip install $* failed (attempt $attempt of $PIP_ATTEMPTS); retrying in $((attempt * PIP_RETRY_WAIT_S)) s" >&2
+    sleep $((attempt * PIP_RETRY_WAIT_S))
     attempt=$((attempt + 1))
   done
 }
