@@ -31,7 +31,7 @@ def _number(text: str, what: str):
 
 def build_config(*, robot, task, checkpoint, policy, episodes, seed, viewpoint, robot_option, controller, out, save,
                  workers, perception, resolution, max_duration, set_, model_samples: int = 1,
-                 pipeline: str = "default", num_points: int | None = None,
+                 model_noise_scale: float = 1.0, pipeline: str = "default", num_points: int | None = None,
                  num_queries: int | None = None) -> object:
     """The :class:`DeployConfig` of the command's options (raises ConfigError naming the bad option)."""
     from dataclasses import fields
@@ -88,7 +88,7 @@ def build_config(*, robot, task, checkpoint, policy, episodes, seed, viewpoint, 
                         viewpoint=viewpoint, robot_options=tuple(sorted(ropts.items())), out=out, save=save,
                         workers=workers, perception=perception, resolution=(w, h), controller=ccfg,
                         max_duration_s=max_duration, pipeline=pipeline, pipeline_overrides=tuple(set_),
-                        model_samples=model_samples, **sizes)
+                        model_samples=model_samples, model_noise_scale=model_noise_scale, **sizes)
 
 
 def register(app: typer.Typer, friendly) -> None:
@@ -100,8 +100,8 @@ def register(app: typer.Typer, friendly) -> None:
     def deploy_cmd(
         robot: str = typer.Option("dvrk", help="dvrk or lapsurgie."),
         task: str = typer.Option(..., help="single_reveal, bimanual_reveal, needle_pickup or needle_handover."),
-        checkpoint: Optional[Path] = typer.Option(None, help="Run folder of `flowkit train` (--policy model, dp3 or surgflow_idm)."),
-        policy: str = typer.Option("model", help="model (the trained generator), oracle (true future contact flow), dp3 (the DP3 baseline) or surgflow_idm (SurgFlow+IDM)."),
+        checkpoint: Optional[Path] = typer.Option(None, help="Run folder of `flowkit train` (--policy model, object_flow, dp3, surgflow_idm or tool_flow)."),
+        policy: str = typer.Option("model", help="model (the trained generator), oracle (true future contact flow), dp3 (the DP3 baseline), surgflow_idm (SurgFlow+IDM), tool_flow (the Tool Flow baseline) or object_flow."),
         episodes: int = typer.Option(10, help="Rollouts, seeds seed, seed+1, ..."),
         seed: int = typer.Option(EVAL_SEED, help="First seed (default: disjoint from recording seeds)."),
         viewpoint: str = typer.Option("default", help="Endoscope viewpoint: default, similar or extreme."),
@@ -116,6 +116,7 @@ def register(app: typer.Typer, friendly) -> None:
         pipeline: str = typer.Option("default", help="Online perception pipeline: a name in pipelines/ (e.g. moving_camera) or a YAML file."),
         set_: list[str] = typer.Option([], "--set", help="Perception pipeline override, e.g. --set disparity.num_disparities=96."),
         model_samples: int = typer.Option(1, "--model-samples", help="Generator samples per replanning, averaged (--policy model)."),
+        model_noise_scale: float = typer.Option(1.0, "--model-noise-scale", help="Sampling temperature of the generator's starting noise (--policy model): 1 samples, 0 gives one deterministic prediction."),
         num_points: Optional[int] = typer.Option(None, "--num-points", help="N cloud points of --perception true (default 1024; a checkpoint's dataset N)."),
         num_queries: Optional[int] = typer.Option(None, "--num-queries", help="K queries of --perception true (default 64; a checkpoint's dataset K)."),
     ) -> None:
@@ -130,7 +131,8 @@ def register(app: typer.Typer, friendly) -> None:
         cfg = build_config(robot=robot, task=task, checkpoint=checkpoint, policy=policy, episodes=episodes, seed=seed,
                            viewpoint=viewpoint, robot_option=robot_option, controller=controller, out=out, save=save,
                            workers=workers, perception=perception, resolution=resolution, max_duration=max_duration,
-                           set_=set_, model_samples=model_samples, pipeline=pipeline, num_points=num_points,
+                           set_=set_, model_samples=model_samples, model_noise_scale=model_noise_scale,
+                           pipeline=pipeline, num_points=num_points,
                            num_queries=num_queries)
         con = cli_console()
         with Progress(TextColumn("[bold]deploy"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.description}"),

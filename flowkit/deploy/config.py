@@ -53,6 +53,9 @@ class DeployConfig:
     """N cloud points (true perception; online perception takes the pipeline's)."""
     model_samples: int = 1
     """Generator samples per replanning, averaged (``--policy model``; 1: a single sample)."""
+    model_noise_scale: float = 1.0
+    """Sampling temperature of the generator's starting noise (``--policy model``; 1: a sample of the learned
+    distribution, the paper's; 0: one deterministic prediction from the prior's mean)."""
     max_duration_s: float | None = None
     """Rollout time limit, simulated seconds (None: DEFAULT_MAX_DURATION_S of the task)."""
     progress: bool = True
@@ -73,6 +76,9 @@ class DeployConfig:
             raise ConfigError(f"DeployConfig.seed = {self.seed!r}; seeds are non-negative")
         if not 1 <= self.model_samples <= 64:
             raise ConfigError(f"DeployConfig.model_samples = {self.model_samples!r}; give 1 to 64")
+        if not (isinstance(self.model_noise_scale, (int, float)) and 0.0 <= self.model_noise_scale <= 2.0):
+            raise ConfigError(f"DeployConfig.model_noise_scale = {self.model_noise_scale!r}; give 0 to 2 (1: sample, "
+                              "0: deterministic)")
         if self.workers < 1:
             raise ConfigError(f"DeployConfig.workers = {self.workers!r}; give >= 1")
         if self.num_queries < 1 or self.num_points < 1:

@@ -4,8 +4,8 @@ A policy has ``reset()`` and ``predict(obs, state) -> ContactFlowPrediction`` (L
 two: the prediction here, the action from :class:`flowkit.control.ContactFlowController`). Registered by name:
 ``model`` (the trained generator, :meth:`flowkit.model.Predictor.from_checkpoint`) and ``oracle`` (the true future
 contact flow of the seed's scripted demonstration, :mod:`flowkit.deploy.oracle`). An *action policy*
-(:class:`ActionPolicy`, ``dp3``: :mod:`flowkit.deploy.dp3_policy`; ``surgflow_idm``: :mod:`flowkit.deploy.idm_policy`)
-has ``act`` instead of ``predict`` and commands the arms itself.
+(:class:`ActionPolicy`, ``dp3``: :mod:`flowkit.deploy.dp3_policy`; ``surgflow_idm``: :mod:`flowkit.deploy.idm_policy`;
+``tool_flow``: :mod:`flowkit.deploy.tool_flow_policy`) has ``act`` instead of ``predict`` and commands the arms itself.
 """
 
 from __future__ import annotations
@@ -77,13 +77,15 @@ class ModelPolicy:
     name = "model"
 
     def __init__(self, predictor, *, object_kind: str, seed: int = 0, euler_steps: int | None = None,
-                 samples: int = 1):
+                 samples: int = 1, noise_scale: float = 1.0):
         self.predictor = predictor
         self.object_kind = object_kind
         self.seed = int(seed)
         self.euler_steps = euler_steps
         self.samples = int(samples)
         """Generator samples per replanning, averaged (1: one sample, the paper's setting)."""
+        self.noise_scale = float(noise_scale)
+        """Sampling temperature (:meth:`flowkit.model.Predictor.predict`'s ``noise_scale``; 1: the paper's)."""
         self._calls = 0
 
     @property
@@ -102,7 +104,7 @@ class ModelPolicy:
         rep = (lambda a: a if k == 1 or a is None else np.repeat(np.asarray(a)[None], k, axis=0))
         flow, contact = self.predictor.predict(
             rep(obs.cloud_prev_obj_m), rep(obs.cloud_obj_m), obs.queries_obj_m, steps=self.euler_steps,
-            seed=self.seed * 100_003 + self._calls, count_prev=obs.cloud_prev_count, count_now=obs.cloud_count,
+            seed=self.seed * 100_003 + self._calls, noise_scale=self.noise_scale, count_prev=obs.cloud_prev_count, count_now=obs.cloud_count,
             query_visible=rep(f(obs.query_visible)), query_known=rep(f(obs.query_known)))
         if k > 1:  # the mean of k samples: a steadier contact for gating and release
             flow, contact = flow.mean(axis=0), contact.mean(axis=0)
@@ -195,9 +197,13 @@ def _model(cfg, seed: int) -> ModelPolicy:
         raise ConfigError("--policy model needs --checkpoint runs/NAME (a run folder of `flowkit train`)")
     key = str(Path(cfg.checkpoint).resolve())
     if key not in _PREDICTOR_CACHE:
+        if Path(cfg.checkpoint).exists():  # a Tool Flow generator is refused (flowkit.train.tool_flow)
+            from flowkit.train.tool_flow import require_generator_kind
+
+            require_generator_kind(cfg.checkpoint, "contact_flow", policy=cfg.policy)
         _PREDICTOR_CACHE[key] = Predictor.from_checkpoint(cfg.checkpoint)
     return ModelPolicy(_PREDICTOR_CACHE[key], object_kind=object_kind(cfg.task), seed=seed,
-                       samples=cfg.model_samples)
+                       samples=cfg.model_samples, noise_scale=cfg.model_noise_scale)
 
 
 @register_policy("dp3")
@@ -212,3 +218,10 @@ def _surgflow_idm(cfg, seed: int):
     from flowkit.deploy.idm_policy import build_idm_policy
 
     return build_idm_policy(cfg, seed)
+
+
+@register_policy("tool_flow")
+def _tool_flow(cfg, seed: int):
+    from flowkit.deploy.tool_flow_policy import build_tool_flow_policy
+
+    return build_tool_flow_policy(cfg, seed)

@@ -104,13 +104,7 @@ def get_method(name: str) -> Method:
 
 
 #: The paper's rows that flowkit does not implement yet: name -> what it is (issue 15). Shown in the report.
-PLANNED_METHODS: dict[str, str] = {
-    "dp3": "DP3, a point-cloud diffusion policy trained on the recorded kinematics (register a policy 'dp3')",
-    "tool_flow": "Tool Flow (ToolFlowNet), a generator of the tools' rigid motion (register a policy and a grasp "
-                 "rule 'tool_flow')",
-    "surgflow_idm": "SurgFlow+IDM, SurgFlow's object flow and contact with an inverse dynamics model in place of "
-                    "the optimiser (register a policy 'surgflow_idm')",
-}
+PLANNED_METHODS: dict[str, str] = {}
 
 _TRAIN = "train it with `flowkit train DATASET --out runs/NAME`"
 
@@ -153,6 +147,16 @@ register_method(Method(
     description="SurgFlow's predicted object flow and contact with an inverse dynamics model in place of the "
                 "contact-weighted optimiser (flowkit.model.idm): the IDM run records the generator it pairs with; "
                 "no grasp-point rule (Table II)."))
+register_method(Method(
+    name="tool_flow", label="Tool Flow", policy="tool_flow", checkpoint="tool_flow",
+    train_hint="train the generator on the tools' motion: `flowkit train DATASET --config tool_flow_cpu --out "
+               "runs/tool_flow` (any flowkit dataset: its observation.tool{i}.jaw_midpoint columns are the queries)",
+    description="ToolFlowNet's formulation (Seita et al. 2023): the generator, trained on the tools' jaw midpoints, "
+                "predicts each tool's motion and closure; decoded as a rigid motion (the midpoint's translation, the "
+                "grasp orientation from the object's geometry as SurgFlow's); the jaws close within 3 mm of the "
+                "cloud point nearest the predicted closing position and open when the predicted closure falls "
+                "(flowkit.deploy.tool_flow_policy). No grasp-point rule yet (Table II): the decision states do not "
+                "carry the tools' poses."))
 register_method(Method(
     name="surgflow_no_aug", label="SurgFlow w/o aug.", policy="model", grasp_rule="surgflow",
     checkpoint="surgflow_no_aug",

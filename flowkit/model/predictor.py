@@ -56,6 +56,7 @@ class Predictor:
         steps: int | None = None,
         seed: int | None = None,
         noise: np.ndarray | torch.Tensor | None = None,
+        noise_scale: float = 1.0,
         count_prev: int | np.ndarray | None = None,
         count_now: int | np.ndarray | None = None,
         query_visible: np.ndarray | None = None,
@@ -70,6 +71,10 @@ class Predictor:
             steps: Euler steps (default: the checkpoint's ``euler_steps``).
             seed: seeds the starting noise for reproducible samples (default: torch's global RNG).
             noise: (B?, K, H, 4) explicit starting noise, overrides ``seed``.
+            noise_scale: multiplies the drawn starting noise (``seed`` or torch's global RNG; not an explicit
+                ``noise``): the sampling temperature. 1 samples the learned distribution (Eq. 9 from N(0, I)); 0
+                integrates from the prior's mean, one deterministic prediction per input (the flow's image of
+                the noise's centre, a mode-seeking answer rather than a sample).
             count_prev, count_now: real points of each cloud, () or (B,) (rows beyond repeat them, as
                 ``observation.pointcloud_count``); None: every row is real.
             query_visible, query_known: (K,) or (B, K) in {0, 1} (``observation.query_visibility`` /
@@ -104,6 +109,10 @@ class Predictor:
         elif seed is not None:
             g = torch.Generator(device="cpu").manual_seed(int(seed))
             start = torch.randn(shape, generator=g)
+        if not (np.isfinite(noise_scale) and noise_scale >= 0.0):
+            raise InputError(f"predict: noise_scale must be a finite number >= 0, got {noise_scale!r}")
+        if noise is None and noise_scale != 1.0:
+            start = (torch.randn(shape) if start is None else start) * float(noise_scale)
         dev = self.device
         n = prev.shape[1]
         inputs: dict[str, torch.Tensor] = {}

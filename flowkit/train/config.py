@@ -20,6 +20,8 @@ from flowkit.resources import data_dir
 BEST_METRICS = frozenset({"", "ade_mm", "fde_mm", "grasp_error_median_mm", "grasp_error_mm", "val_loss", "contact_f1"})
 
 PRESETS_DIR = data_dir("pipelines") / "train"
+#: ``DataConfig.targets``: what the generator is trained to predict (``tool``: the Tool Flow baseline).
+TARGET_KINDS: tuple[str, ...] = ("contact_flow", "tool")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -32,12 +34,23 @@ class DataConfig(Config):
     """Validation evaluates at most this many frames (evenly spaced over the validation episodes)."""
     min_cloud_points: int = 8
     """Frames whose observation.pointcloud_count is below this are skipped (empty or degenerate clouds)."""
+    targets: Literal["contact_flow", "tool"] = "contact_flow"
+    """What the generator learns: ``contact_flow`` (SurgFlow: the object queries' contact flow) or ``tool`` (the
+    Tool Flow baseline: the queries are the tools' jaw midpoints, the targets their displacement and closure,
+    :func:`flowkit.train.tool_flow.load_tool_frame_table`). Recorded in every checkpoint's config.yaml, so a
+    deploy of one kind refuses the other."""
+    tools: tuple[str, ...] = ()
+    """``targets: tool`` only: the tools whose jaw midpoints are the K queries, in query order. Leave empty: the
+    trainer resolves them from the dataset and the saved config records them; a non-empty value must match."""
 
     def __post_init__(self) -> None:
         c = type(self).__name__
         _check(0.0 <= self.val_fraction < 1.0, c, "val_fraction", self.val_fraction, "use a value in [0, 1)")
         _check(self.max_val_samples >= 1, c, "max_val_samples", self.max_val_samples, "use >= 1")
         _check(self.min_cloud_points >= 1, c, "min_cloud_points", self.min_cloud_points, "use >= 1")
+        _check(self.targets in TARGET_KINDS, c, "targets", self.targets, f"use one of {list(TARGET_KINDS)}")
+        _check(self.targets == "tool" or not self.tools, c, "tools", self.tools,
+               "leave it empty unless targets: tool")
 
 
 @dataclass(frozen=True, kw_only=True)

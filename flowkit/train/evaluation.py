@@ -346,6 +346,11 @@ def evaluate_checkpoint(cfg: EvalConfig) -> EvalReport:
 
     ckpt = resolve_checkpoint(cfg.checkpoint)
     run = _run_config(ckpt)
+    if run.data.targets != "contact_flow":
+        raise ConfigError(
+            f"{ckpt}: a Tool Flow generator (config.yaml data.targets: {run.data.targets}); --eval-only scores the "
+            "object queries' contact flow, which it does not predict. Its validation metrics on the tools' jaw "
+            "midpoints are in the run's metrics.csv; its closed loop: flowkit deploy --policy tool_flow")
     changes = {"seed": cfg.seed, "device": cfg.device}
     if cfg.euler_steps:
         changes["eval_euler_steps"] = cfg.euler_steps

@@ -377,6 +377,41 @@ def select_grasp_points(
     return np.stack([pick(ranked[g]) for g in groups[:n_points]])
 
 
+#: Tool Flow's predicted closure above this is a closing jaw (the tool's "contact", paper Table II "Tool Flow").
+TOOL_CLOSURE_THRESHOLD = 0.5
+
+
+def tool_flow_grasp_point(tool_positions_m: np.ndarray, closure: np.ndarray, points_m: np.ndarray, *,
+                          threshold: float = TOOL_CLOSURE_THRESHOLD) -> tuple[int, np.ndarray] | None:
+    """Tool Flow's grasp point of one tool: the point of ``points_m`` nearest the tool's predicted position at the
+    first step whose predicted closure exceeds ``threshold`` (the jaw is predicted to close there).
+
+    Not one of :data:`GRASP_METHODS`: it reads a tool-flow prediction (the tool's own future positions), not the
+    object queries' contact flow that :func:`select_grasp_points` ranks.
+
+    Args:
+        tool_positions_m: (H, 3) predicted jaw-midpoint positions p_{t+h}, h = 1..H, metres, object frame.
+        closure: (H,) predicted closure of the tool in [0, 1].
+        points_m: (M, 3) candidate object points (the cloud P_t, or the object queries), same frame; non-finite
+            rows are never chosen.
+
+    Returns:
+        (j, point): the horizon index j (step t + j + 1) and the (3,) chosen point; None when the closure never
+        exceeds ``threshold`` within the horizon or no candidate is finite.
+    """
+    pos = np.asarray(tool_positions_m, np.float64).reshape(-1, 3)
+    c = np.nan_to_num(np.asarray(closure, np.float64).reshape(-1), nan=0.0)
+    if c.shape[0] != pos.shape[0]:
+        raise ValueError(f"tool_flow_grasp_point: {pos.shape[0]} positions but {c.shape[0]} closure values")
+    pts = np.asarray(points_m, np.float64).reshape(-1, 3)
+    pts = pts[np.isfinite(pts).all(axis=1)]
+    onset = np.flatnonzero(c > threshold)
+    if onset.size == 0 or len(pts) == 0:
+        return None
+    j = int(onset[0])
+    return j, pts[int(np.argmin(np.linalg.norm(pts - pos[j], axis=1)))].copy()
+
+
 def holm(pvalues: list[float] | np.ndarray) -> np.ndarray:
     """Holm's step-down adjusted p-values (family-wise error control), NaN entries left out and kept NaN."""
     p = np.asarray(pvalues, np.float64)

@@ -387,7 +387,12 @@ def _train(cfg: TrainConfig, dist: DistInfo) -> TrainResult:
     if cfg.num_threads > 0:
         torch.set_num_threads(cfg.num_threads)
     device = _device(cfg, dist)
-    table = load_frame_table(cfg.dataset, cfg.repo_id)
+    if cfg.data.targets == "tool":  # the Tool Flow baseline: the tools' jaw midpoints are the queries
+        from flowkit.train.tool_flow import load_tool_training_table
+
+        table, cfg = load_tool_training_table(cfg)  # cfg.data.tools resolved: config.yaml records them
+    else:
+        table = load_frame_table(cfg.dataset, cfg.repo_id)
     if table.horizon != cfg.model.horizon:
         raise ConfigError(
             f"{table.root}: contact_flow has horizon H={table.horizon} but model.horizon={cfg.model.horizon}; "

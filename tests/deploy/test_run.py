@@ -65,6 +65,8 @@ def test_config_refuses_unknown_task_viewpoint_and_perception():
         DeployConfig(task="needle_pickup", viewpoint="top")
     with pytest.raises(ConfigError, match="perception"):
         DeployConfig(task="needle_pickup", perception="gt")
+    with pytest.raises(ConfigError, match="model_noise_scale"):
+        DeployConfig(task="needle_pickup", model_noise_scale=-1.0)
 
 
 def test_a_dataset_or_an_empty_folder_is_not_a_checkpoint(tmp_path):

@@ -29,7 +29,7 @@ def test_tiny_eval_writes_a_complete_report_and_resumes(tiny_checkpoint, tmp_pat
     text = (out / "report.md").read_text()
     assert "## Table I. Task success on the dvrk (default view)" in text
     assert "| Oracle (true contact flow) | " in text and "/2 (" in text
-    assert "| SurgFlow w/o aug. | not run |" in text and "| Tool Flow | not implemented |" in text
+    assert "| SurgFlow w/o aug. | not run |" in text and "not implemented" not in text  # every row registered
     assert "needs a checkpoint" in text and "mask_prob: 0.0" in text  # how to train the missing one
     assert "| Object Flow (w/o contact) | " in text and "| Object Flow (w/o contact) | not run" not in text
     assert "## Table II. Grasp point accuracy on 2 decision states" in text  # needle_pickup: one grasp per seed
@@ -60,7 +60,7 @@ def test_tiny_eval_writes_a_complete_report_and_resumes(tiny_checkpoint, tmp_pat
 
 def test_bad_input_exits_2_with_a_message(tmp_path):
     base = ["eval", "--out", str(tmp_path / "r"), "--tasks", "needle_pickup"]
-    for extra, message in ((["--methods", "tool_flow"], "'tool_flow' is planned"), (["--robot", "ur5"], "unknown robot"),
+    for extra, message in ((["--methods", "tool_flw"], "unknown method 'tool_flw'"), (["--robot", "ur5"], "unknown robot"),
                            (["--checkpoint", "surgflow"], "give NAME=PATH"),
                            (["--checkpoint", f"surgflow={tmp_path / 'nope'}", "--methods", "surgflow"], "no such folder")):
         res = CliRunner().invoke(app, base + extra)

@@ -49,9 +49,8 @@ def test_registering_a_name_twice_or_a_method_that_does_nothing_raises():
 def test_unknown_and_planned_methods_are_named_in_the_error():
     with pytest.raises(ConfigError, match="unknown method 'dp4'"):
         get_method("dp4")
-    assert "tool_flow" in PLANNED_METHODS and "dp3" not in PLANNED_METHODS  # dp3: registered (flowkit.deploy.dp3_policy)
-    with pytest.raises(ConfigError, match="'tool_flow' is planned"):
-        get_method("tool_flow")
+    assert not PLANNED_METHODS  # every row of the paper is registered (tool_flow last: flowkit.deploy.tool_flow_policy)
+    assert get_method("tool_flow").policy == "tool_flow" and get_method("tool_flow").checkpoint == "tool_flow"
     with pytest.raises(ConfigError, match="unknown method"):
         EvalSuiteConfig(out=Path("o"), methods=("surgflw",))
 

@@ -74,7 +74,7 @@ def test_report_lays_out_tables_i_and_ii_with_wilson_intervals_and_disagreements
     assert "| Method | Single Reveal | Needle Pickup | Needle Handover |" in text
     # Wilson 95 % of 8/10, by hand: centre 0.7167, half-width 0.2266 -> 49-94 %
     assert "| SurgFlow | 8/10 (49–94 %) | 8/10 (49–94 %) | 2/3 (21–94 %; 3 of 4 trials picked up) |" in text
-    assert "| Tool Flow | not implemented |" in text and "| DP3 |" not in text  # DP3 registered, not run here
+    assert "not implemented" not in text and "| DP3 |" not in text  # every row registered; DP3 not run here
     # needle_pickup's Random errors 3 and 10: median 6.5, IQR 4.75-8.25; Δ 4.0 over all; p_Holm 1/16
     assert "| Random | 6.0 [5.0–7.0] | 6.5 [4.8–8.2] | 6.0 [4.0–8.0] | 4.0 [" in text and "| 0.062 |" in text
     assert "| SurgFlow | 2.0 [1.5–2.5] |" in text and text.index("| Random |") < text.index("| SurgFlow | 2.0")

@@ -71,6 +71,20 @@ def test_seed_controls_the_sample(model, inputs):
     assert not np.array_equal(p.predict(*inputs, seed=1)[0], p.predict(*inputs, seed=2)[0])
 
 
+def test_noise_scale_is_the_sampling_temperature(model, inputs):
+    p = Predictor(model)
+    zero = p.predict(*inputs, noise=np.zeros((K, H, 4), np.float32))
+    for seed in (1, 2):  # 0: integrate from the prior's mean, whatever the seed
+        a = p.predict(*inputs, seed=seed, noise_scale=0.0)
+        assert np.array_equal(a[0], zero[0]) and np.array_equal(a[1], zero[1])
+    half = p.predict(*inputs, seed=1, noise_scale=0.5)[0]
+    g = torch.Generator().manual_seed(1)
+    assert np.array_equal(half, p.predict(*inputs, noise=0.5 * torch.randn((1, K, H, 4), generator=g))[0])
+    assert np.array_equal(p.predict(*inputs, seed=1, noise_scale=1.0)[0], p.predict(*inputs, seed=1)[0])
+    with pytest.raises(InputError, match="noise_scale must be a finite number >= 0"):
+        p.predict(*inputs, seed=1, noise_scale=-0.1)
+
+
 def test_predictor_reproduces_the_regression_artifact():
     d = np.load(DATA)
     # written before motion_cue/query_state existed: loads with the behaviour it was made with
