@@ -16,7 +16,8 @@ def _names(items: list[str] | None) -> tuple[str, ...]:
 
 
 def build_config(*, suite, robot, tasks, methods, trials, seed, viewpoints, checkpoint, methods_file, out,
-                 perception, resolution, max_duration, controller, decision_seeds, workers, save_rollouts=0) -> object:
+                 perception, resolution, max_duration, controller, decision_seeds, workers, save_rollouts=0,
+                 decision_lead_frames: int = 8) -> object:
     """The :class:`EvalSuiteConfig` of the command's options (raises ConfigError naming the bad option)."""
     from flowkit.cli.deploy_cmds import build_config as deploy_config
     from flowkit.eval.config import EvalSuiteConfig, read_methods_file
@@ -33,7 +34,7 @@ def build_config(*, suite, robot, tasks, methods, trials, seed, viewpoints, chec
                       perception=perception, resolution=resolution, max_duration=max_duration, set_=[])
     return EvalSuiteConfig(out=out, suite=suite, robot=robot, tasks=_names(tasks), methods=_names(methods),
                            viewpoints=_names(viewpoints), checkpoints=tuple(sorted(ckpts.items())), trials=trials,
-                           decision_seeds=decision_seeds, seed=seed,
+                           decision_seeds=decision_seeds, decision_lead_frames=decision_lead_frames, seed=seed,
                            perception=perception, resolution=d.resolution, max_duration_s=max_duration,
                            controller=d.controller, workers=workers, save_rollouts=save_rollouts)
 
@@ -58,6 +59,8 @@ def register(app: typer.Typer, friendly) -> None:
         methods_file: Annotated[Path | None, typer.Option("--methods-file", help="YAML/JSON {checkpoints: {NAME: PATH}}.")] = None,
         decision_seeds: Annotated[int, typer.Option("--decision-seeds", help="Seeds per task whose demonstrations give "
             "the decision states of grasp-point accuracy (0: none).")] = 10,
+        decision_lead_frames: Annotated[int, typer.Option("--decision-lead-frames", help="A decision state is this many "
+            "frames before the grasp onset (0: the onset, where the grasping jaw already sits on the grasp point).")] = 8,
         perception: Annotated[str, typer.Option(help="online (the extraction's stages) or true (simulator points).")] = "online",
         resolution: Annotated[str, typer.Option(help="Endoscope resolution per eye, WIDTHxHEIGHT.")] = "320x240",
         max_duration: Annotated[float | None, typer.Option(help="Rollout time limit, simulated seconds.")] = None,
@@ -75,7 +78,7 @@ def register(app: typer.Typer, friendly) -> None:
                            viewpoints=viewpoints, checkpoint=checkpoint, methods_file=methods_file, out=out,
                            perception=perception, resolution=resolution, max_duration=max_duration,
                            controller=controller, decision_seeds=decision_seeds, workers=workers,
-                           save_rollouts=save_rollouts)
+                           save_rollouts=save_rollouts, decision_lead_frames=decision_lead_frames)
         con = cli_console()
         result, path = evaluate(cfg, log=lambda s: con.print(s, highlight=False, markup=False))
         for m, why in result.not_run.items():

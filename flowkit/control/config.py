@@ -75,6 +75,11 @@ class ControllerConfig:
     """After opening, the tip backs off this far along its own -z (out of the object), metres."""
     retreat_duration_s: float = 0.5
     """Duration of the retreat after release, seconds."""
+    release_window_steps: int = 0
+    """Horizon steps over which a HOLDING arm's grasped region must stay below ``tau_off`` to release: its support
+    is the region's queries whose contact reaches ``tau_off`` at some step of ``c_{t+1..t+w}``. 0 (default): the
+    chunk about to run (``replan_steps``). A larger window (up to H) keeps a grasp whose contact the model predicts
+    to return within the window, at the cost of a later release when the prediction really falls after a delay."""
     step_duration_s: float = 1.0 / 15.0
     """Duration of one horizon step, seconds: 1 / fps of the training data (15 fps)."""
     replan_steps: int = 4
@@ -119,6 +124,10 @@ class ControllerConfig:
             _positive(name, getattr(self, name))
         for name in ("approach_standoff_m", "release_retreat_m"):
             _nonneg(name, getattr(self, name))
+        if not (isinstance(self.release_window_steps, int) and not isinstance(self.release_window_steps, bool)
+                and self.release_window_steps >= 0):
+            raise ConfigError(f"ControllerConfig.release_window_steps must be an integer >= 0 (0: replan_steps), got "
+                              f"{self.release_window_steps!r}")
         for name in ("min_cluster_size", "replan_steps"):
             v = getattr(self, name)
             if not (isinstance(v, int) and not isinstance(v, bool) and v >= 1):

@@ -31,7 +31,8 @@ Per-arm state machine
     is ``p_cmd = p_t + du``, ``R_cmd = dR R_t``, each relative to the pose at ``t`` (not chained).
     Weights that are all zero at a step: that waypoint repeats the previous one (hold).
 ``RELEASE``:
-    When the arm has no support set (the max next-step contact near its jaw fell below ``tau_off``) at
+    When the arm has no support set (the max contact near its jaw over the chunk, or over
+    ``release_window_steps``, fell below ``tau_off``) at
     ``release_confirmations`` consecutive replannings (default 1: at once; until then it holds still), the
     chunk is ``[dwell, jaw "open"] -> [retreat by release_retreat_m along the tip's -z]`` and the arm is
     FREE again.
@@ -353,7 +354,8 @@ class ContactFlowController:
         q = pred.queries_m
         # Over the chunk about to run: an arm releases when its region's contact stays below tau_off for the whole
         # chunk, not when it has not yet risen at the first step (a grasp just closed: Eq. 4 rises by alpha a frame).
-        window = pred.contact[:, : max(1, min(cfg.replan_steps, pred.horizon))].max(axis=1)
+        steps = cfg.release_window_steps or cfg.replan_steps
+        window = pred.contact[:, : max(1, min(steps, pred.horizon))].max(axis=1)
         above = np.flatnonzero(pred.valid & (window >= cfg.tau_off))
         if above.size == 0:
             return out

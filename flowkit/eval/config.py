@@ -51,6 +51,11 @@ class EvalSuiteConfig:
     """Closed-loop trials per method x task x viewpoint (seeds ``seed, seed + 1, ...``)."""
     decision_seeds: int = 10
     """Evaluation seeds per task whose demonstrations give the decision states of grasp-point accuracy."""
+    decision_lead_frames: int = 8
+    """A decision state is this many frames before the grasp onset (clamped to frame 1), for every method: the
+    moment the grasp is ahead within the horizon but has not begun. At the onset itself the grasping jaw already
+    sits on the grasp point, so a method that reads the tools (Tool Flow, whose queries are the jaw midpoints) is
+    told the answer (0.1 mm from the truth on needle_pickup); 8 = H / 2 at the paper's H = 16 and 15 fps."""
     seed: int = EVAL_SEED
     """First evaluation seed (refused when it overlaps a checkpoint's training seeds)."""
     perception: str = "online"
@@ -99,6 +104,9 @@ class EvalSuiteConfig:
                 raise ConfigError(f"EvalSuiteConfig.{name} = {getattr(self, name)!r}; give >= 1")
         if self.save_rollouts < 0:
             raise ConfigError(f"EvalSuiteConfig.save_rollouts = {self.save_rollouts!r}; give >= 0 (0: no recordings)")
+        if not (isinstance(self.decision_lead_frames, int) and self.decision_lead_frames >= 0):
+            raise ConfigError(f"EvalSuiteConfig.decision_lead_frames = {self.decision_lead_frames!r}; give an integer "
+                              ">= 0 (0: the grasp onset itself)")
         if self.decision_seeds < 0:
             raise ConfigError(f"EvalSuiteConfig.decision_seeds = {self.decision_seeds!r}; give >= 0 (0: no Table II)")
         if self.seed < 0:

@@ -4,8 +4,9 @@ A :class:`Method` says what it needs and how it acts:
 
 - ``policy``: a policy registered with :func:`flowkit.deploy.policy.register_policy`, run closed loop for task
   success (Tables I and III), or None;
-- ``grasp_rule``: a grasp-selection rule of :func:`flowkit.train.metrics.select_grasp_points` applied at decision
-  states (Table II), or None;
+- ``grasp_rule``: a grasp-selection rule of :data:`flowkit.eval.grasp.GRASP_RULES` applied at decision states
+  (Table II): one of :func:`flowkit.train.metrics.select_grasp_points` on a contact-flow prediction, or
+  ``tool_flow`` on a Tool Flow prediction (:func:`flowkit.eval.grasp.tool_flow_selection`); or None;
 - ``checkpoint``: the name of the checkpoint it needs (``--checkpoint NAME=PATH`` or a methods file); both its
   policy and its grasp rule read that checkpoint's prediction. None: no learned model (oracle, random).
 
@@ -21,6 +22,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from flowkit.errors import ConfigError
+from flowkit.eval.grasp import GRASP_RULES
 
 
 class MissingCheckpointError(ConfigError):
@@ -38,7 +40,8 @@ class Method:
     policy: str | None = None
     """Registered deploy policy for task success, or None (no closed-loop rows)."""
     grasp_rule: str | None = None
-    """``select_grasp_points`` method (``surgflow``, ``max_flow``, ``random``) for grasp-point accuracy, or None."""
+    """Grasp rule for grasp-point accuracy (:data:`~flowkit.eval.grasp.GRASP_RULES`: ``surgflow``, ``random``,
+    ``max_flow``, ``tool_flow``), or None."""
     checkpoint: str | None = None
     """Name of the checkpoint it needs (``--checkpoint NAME=PATH``), or None."""
     train_hint: str = ""
@@ -52,6 +55,8 @@ class Method:
             raise ConfigError(f"Method.name = {self.name!r}; use letters, digits and '_'")
         if self.policy is None and self.grasp_rule is None:
             raise ConfigError(f"Method {self.name!r}: give a policy, a grasp_rule or both")
+        if self.grasp_rule is not None and self.grasp_rule not in GRASP_RULES:
+            raise ConfigError(f"Method {self.name!r}: grasp_rule = {self.grasp_rule!r}; use one of {list(GRASP_RULES)}")
         if self.checkpoint is not None and not self.train_hint:
             raise ConfigError(f"Method {self.name!r} needs checkpoint {self.checkpoint!r}: give train_hint "
                               "(how to train it)")
@@ -148,15 +153,17 @@ register_method(Method(
                 "contact-weighted optimiser (flowkit.model.idm): the IDM run records the generator it pairs with; "
                 "no grasp-point rule (Table II)."))
 register_method(Method(
-    name="tool_flow", label="Tool Flow", policy="tool_flow", checkpoint="tool_flow",
+    name="tool_flow", label="Tool Flow", policy="tool_flow", grasp_rule="tool_flow", checkpoint="tool_flow",
     train_hint="train the generator on the tools' motion: `flowkit train DATASET --config tool_flow_cpu --out "
                "runs/tool_flow` (any flowkit dataset: its observation.tool{i}.jaw_midpoint columns are the queries)",
     description="ToolFlowNet's formulation (Seita et al. 2023): the generator, trained on the tools' jaw midpoints, "
                 "predicts each tool's motion and closure; decoded as a rigid motion (the midpoint's translation, the "
                 "grasp orientation from the object's geometry as SurgFlow's); the jaws close within 3 mm of the "
                 "cloud point nearest the predicted closing position and open when the predicted closure falls "
-                "(flowkit.deploy.tool_flow_policy). No grasp-point rule yet (Table II): the decision states do not "
-                "carry the tools' poses."))
+                "(flowkit.deploy.tool_flow_policy). Grasp point (Table II): its generator on the jaw midpoints at the "
+                "decision frame; the object query nearest the grasping arm's predicted position at its first "
+                "predicted closing step, or at its closest approach when no closing is predicted within H (both "
+                "arms for bimanual_reveal; flowkit.eval.grasp.tool_flow_selection)."))
 register_method(Method(
     name="surgflow_no_aug", label="SurgFlow w/o aug.", policy="model", grasp_rule="surgflow",
     checkpoint="surgflow_no_aug",

@@ -211,6 +211,28 @@ def recordings(result) -> list[str]:
     return lines
 
 
+def tool_flow_notes(result) -> list[str]:
+    """Markdown lines on how each Tool Flow method's grasp points were chosen (the ``tool_flow`` detail of the
+    decision states, :func:`flowkit.eval.grasp.tool_flow_selection`): on how many states no closing was predicted
+    within the horizon (the closest-approach fallback), and how far the grasping jaw already was from the true
+    grasp point at the decision frame, which Tool Flow reads as its query; [] without a Tool Flow method."""
+    from flowkit.train.metrics import TOOL_CLOSURE_THRESHOLD, median_iqr
+
+    lines = []
+    for m in result.grasp_methods:
+        recs = [s["tool_flow"][m] for s in result.grasp_states if m in s.get("tool_flow", {})]
+        if not recs:
+            continue
+        fallback = sum(1 for r in recs if not all(r.get("closing", [])))
+        jaw = median_iqr([r["jaw_to_truth_mm"] for r in recs if r.get("jaw_to_truth_mm") is not None])
+        lines += ["", (f"{_label(m)}: on {fallback} of {len(recs)} decision states a tool's predicted closure never "
+                       f"exceeded {TOOL_CLOSURE_THRESHOLD} within the horizon, and its grasp point is the query nearest its closest "
+                       "predicted approach. At the decision frame (the grasp onset) the grasping jaw's midpoint, "
+                       f"Tool Flow's query, was {_fmt(jaw[0])} mm [IQR {_fmt(jaw[1])}–{_fmt(jaw[2])}] from the true "
+                       "grasp point (Euclidean).")]
+    return lines
+
+
 def write_report(result, out: Path) -> Path:
     """Write ``out/report.md`` and its PNG figures; returns the report's path."""
     out = Path(out)
@@ -258,6 +280,7 @@ def write_report(result, out: Path) -> Path:
         if few:
             lines += ["", (f"Fewer than the paper's 10 decision states for {', '.join(few)}: the statistics are "
                           "indicative only (raise --decision-seeds).")]
+        lines += tool_flow_notes(result)
     else:
         lines.append("No decision state: " + ("; ".join(result.grasp_notes) or "no grasp method was run") + ".")
     for note in result.grasp_notes:

@@ -8,9 +8,10 @@
   trials of each cell run first with deploy's ``save``, recorded to ``OUT/rollouts/<method>/<task>_<viewpoint>/
   first_trials.rrd``, inside the cell's deploy folder (:func:`recording_path`); finished trials are never re-run to record them (the cell's ``recording_note`` says so).
 - **Grasp-point accuracy** (Table II): the decision states of the first ``cfg.decision_seeds`` evaluation seeds per
-  task (:mod:`flowkit.eval.grasp`), each grasp method's error at each, cached in ``OUT/grasp.jsonl`` (a rerun skips
-  finished states), summarised by :func:`flowkit.train.metrics.grasp_point_summary` (median [IQR], paired
-  one-sided Wilcoxon with Holm correction, bootstrap 95 % interval of the median improvement of SurgFlow).
+  task (:mod:`flowkit.eval.grasp`), each grasp method's error at each (Tool Flow from its own generator on the
+  tools' jaw midpoints at the same states), cached in ``OUT/grasp.jsonl`` (a rerun skips finished states),
+  summarised by :func:`flowkit.train.metrics.grasp_point_summary` (median [IQR], paired one-sided Wilcoxon with
+  Holm correction, bootstrap 95 % interval of the median improvement of SurgFlow).
 - Methods whose checkpoint is missing are not run and say so; evaluation seeds that overlap a checkpoint's
   training seeds are refused (:mod:`flowkit.eval.seeds`).
 
@@ -83,7 +84,8 @@ class EvalResult:
     grasp_methods: list[str]
     grasp_states: list[dict]
     """One per decision state: task, seed, arm, frame, ``errors_mm`` {method: error} and, when the grasp log has
-    them, :func:`flowkit.eval.grasp.state_points`'s ``queries_obj_mm``, ``truth_obj_mm``, ``points_obj_mm``."""
+    them, :func:`flowkit.eval.grasp.state_points`'s ``queries_obj_mm``, ``truth_obj_mm``, ``points_obj_mm``, and
+    ``tool_flow`` {method: :func:`flowkit.eval.grasp.tool_flow_selection`'s detail} for Tool Flow methods."""
     grasp_summary: dict | None
     """:func:`grasp_point_summary` of the paired errors (None without SurgFlow or without states)."""
     grasp_notes: list[str]
@@ -216,7 +218,14 @@ def _grasp(cfg: EvalSuiteConfig, methods: list[Method], paths: dict[str, Path], 
            ) -> tuple[list[str], list[dict], list[str]]:
     from flowkit.deploy.policy import RolloutState, build_policy
     from flowkit.deploy.run import expected_sizes
-    from flowkit.eval.grasp import grasp_log_fields, method_grasp_selection, sim_decision_states, state_points
+    from flowkit.eval.grasp import (
+        TOOL_FLOW_RULE,
+        grasp_log_fields,
+        method_grasp_selection,
+        sim_decision_states,
+        state_points,
+        tool_flow_predictions,
+    )
 
     gm = [m for m in methods if m.grasp_rule is not None]
     if not gm or cfg.decision_seeds == 0:
@@ -226,7 +235,9 @@ def _grasp(cfg: EvalSuiteConfig, methods: list[Method], paths: dict[str, Path], 
 
     def key(task, seed, m: Method) -> str:
         ck = str(Path(paths[m.checkpoint]).resolve()) if m.checkpoint else ""
-        return f"{task}|{seed}|{m.name}|{m.grasp_rule}|{ck}|{cfg.top_k}|{cfg.grasp_samples}"
+        # States at the onset itself (lead 0, the definition before decision_lead_frames) keep their old keys.
+        lead = f"|lead{cfg.decision_lead_frames}" if cfg.decision_lead_frames else ""
+        return f"{task}|{seed}|{m.name}|{m.grasp_rule}|{ck}|{cfg.top_k}|{cfg.grasp_samples}{lead}"
 
     done: dict[str, dict] = {}
     for r in _read_log(logf):
@@ -242,23 +253,30 @@ def _grasp(cfg: EvalSuiteConfig, methods: list[Method], paths: dict[str, Path], 
             todo = [m for m in gm if key(task, seed, m) not in done]
             if todo:
                 log(f"grasp accuracy: {task} seed {seed} ({', '.join(m.name for m in todo)})")
-                sds, note = sim_decision_states(base, seed)
-                preds: dict[str, list] = {}
+                sds, note = sim_decision_states(base, seed, lead_frames=cfg.decision_lead_frames)
+                # One prediction per (checkpoint, kind of generator) and state: the contact-flow generator on the
+                # object queries (SurgFlow, Max Flow, ...), or Tool Flow's on the tools' jaw midpoints.
+                preds: dict[tuple[str, bool], list] = {}
                 for m in todo:
                     per_state = []
+                    tool = m.grasp_rule == TOOL_FLOW_RULE
                     for i, ds in enumerate(sds):
                         pred = None
                         if m.checkpoint is not None:
-                            if m.checkpoint not in preds:
+                            pk = (m.checkpoint, tool)
+                            if pk not in preds:
                                 pcfg = replace(base, checkpoint=paths[m.checkpoint])
-                                pol = build_policy("model", pcfg, seed)
-                                pol.reset()
-                                preds[m.checkpoint] = [pol.predict(s.observation, RolloutState(
-                                    frames_elapsed=0, holding=0, points_world_m=s.points_world_m)) for s in sds]
-                            pred = preds[m.checkpoint][i]
+                                if tool:
+                                    preds[pk] = tool_flow_predictions(pcfg, sds, seed)
+                                else:
+                                    pol = build_policy("model", pcfg, seed)
+                                    pol.reset()
+                                    preds[pk] = [pol.predict(s.observation, RolloutState(
+                                        frames_elapsed=0, holding=0, points_world_m=s.points_world_m)) for s in sds]
+                            pred = preds[pk][i]
                         sel = method_grasp_selection(m.grasp_rule, ds, pred, seed=cfg.seed, top_k=cfg.top_k)
                         per_state.append({"arm": ds.state.arm, "frame": ds.state.frame, "error_mm": sel.error_mm,
-                                          **grasp_log_fields(ds, sel)})
+                                          **grasp_log_fields(ds, sel), **sel.detail})
                     rec = {"key": key(task, seed, m), "task": task, "seed": seed, "method": m.name,
                            "checkpoint": str(paths.get(m.checkpoint, "")) if m.checkpoint else "",
                            "states": per_state, "note": note}
@@ -270,9 +288,10 @@ def _grasp(cfg: EvalSuiteConfig, methods: list[Method], paths: dict[str, Path], 
                 notes.append(f"{task}: {first['note']}")
             for i, s in enumerate(first["states"]):
                 per = {m.name: done[key(task, seed, m)]["states"][i] for m in gm}
+                tool = {name: r["tool_flow"] for name, r in per.items() if r.get("tool_flow") is not None}
                 states.append({"task": task, "seed": seed, "arm": s["arm"], "frame": s["frame"],
                                "errors_mm": {name: _nan(r["error_mm"]) for name, r in per.items()},
-                               **state_points(per)})
+                               **state_points(per), **({"tool_flow": tool} if tool else {})})
     return [m.name for m in gm], states, notes
 
 

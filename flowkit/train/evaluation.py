@@ -287,22 +287,35 @@ def grasp_selections(state: DecisionState, queries_m: np.ndarray, flow_m: np.nda
     """Each method's grasp points at one decision state and their error: ``{method: (points_obj_m, error_mm)}``.
 
     ``points_obj_m``: (n, 3) metres, object frame (n <= 2 for :data:`TWO_CONTACT_TASKS`, 0 rows when no query is
-    usable, then the error is NaN); the error is the nearest proposal's, along the arc for needles
-    (:func:`arc_distance_m`), Euclidean for tissue."""
-    n = 2 if state.task in TWO_CONTACT_TASKS else 1
+    usable, then the error is NaN); the error is :func:`grasp_point_error_mm` (the nearest proposal's, along the arc
+    for needles, Euclidean for tissue)."""
+    n = grasp_proposals(state.task)
     out = {}
     for method in GRASP_METHODS:
         rng = np.random.default_rng([seed, state.episode, state.frame, zlib.crc32(state.arm.encode())])
         pts = select_grasp_points(method, queries_m, flow_m, contact, n_points=n, rng=rng, top_k=top_k)
-        if len(pts) == 0:
-            out[method] = (pts, math.nan)
-            continue
-        if state.needle_circle is not None:
-            d = [arc_distance_m(p, state.grasp_point_m, *state.needle_circle) for p in pts]
-        else:
-            d = [float(np.linalg.norm(p - state.grasp_point_m)) for p in pts]
-        out[method] = (pts, 1000.0 * min(d))
+        out[method] = (pts, grasp_point_error_mm(state, pts))
     return out
+
+
+def grasp_proposals(task: str) -> int:
+    """How many grasp points every rule proposes at a decision state of ``task``: 2 for
+    :data:`TWO_CONTACT_TASKS` (bimanual_reveal: one per contact), else 1."""
+    return 2 if task in TWO_CONTACT_TASKS else 1
+
+
+def grasp_point_error_mm(state: DecisionState, points_obj_m: np.ndarray) -> float:
+    """The error (mm) of a rule's proposals at ``state``: the nearest proposal's distance to the simulator's grasp
+    point, along the needle arc (:func:`arc_distance_m`) when ``state.needle_circle`` is set, else Euclidean;
+    NaN for no proposal. ``points_obj_m``: (n, 3) metres, object frame."""
+    pts = np.asarray(points_obj_m, np.float64).reshape(-1, 3)
+    if len(pts) == 0:
+        return math.nan
+    if state.needle_circle is not None:
+        d = [arc_distance_m(p, state.grasp_point_m, *state.needle_circle) for p in pts]
+    else:
+        d = [float(np.linalg.norm(p - state.grasp_point_m)) for p in pts]
+    return 1000.0 * min(d)
 
 
 def grasp_errors(state: DecisionState, queries_m: np.ndarray, flow_m: np.ndarray, contact: np.ndarray, *,

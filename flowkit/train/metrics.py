@@ -412,6 +412,39 @@ def tool_flow_grasp_point(tool_positions_m: np.ndarray, closure: np.ndarray, poi
     return j, pts[int(np.argmin(np.linalg.norm(pts - pos[j], axis=1)))].copy()
 
 
+def tool_flow_decision_grasp_point(tool_positions_m: np.ndarray, closure: np.ndarray, points_m: np.ndarray, *,
+                                   threshold: float = TOOL_CLOSURE_THRESHOLD) -> tuple[int, np.ndarray, bool] | None:
+    """Tool Flow's grasp point of one tool at a decision state (Table II): defined whenever a candidate exists, so
+    every method is scored on the same states.
+
+    - The tool's closure is predicted to exceed ``threshold`` within the horizon: :func:`tool_flow_grasp_point`
+      (the candidate nearest its predicted position at the first such step); ``closing`` is True.
+    - It is not (the rule has no closing step): the tool's closest approach, the candidate nearest the predicted
+      trajectory, at the first step whose predicted position is nearest any candidate (the paper's "the nearest
+      object point once a tool comes within a distance threshold", with the threshold relaxed until the predicted
+      tool comes within it); ``closing`` is False.
+
+    Args: as :func:`tool_flow_grasp_point`; non-finite predicted positions are never the closest approach.
+
+    Returns:
+        (j, point, closing): the horizon index j (step t + j + 1), the (3,) chosen point and whether a closing was
+        predicted; None only when no candidate (or no predicted position) is finite.
+    """
+    found = tool_flow_grasp_point(tool_positions_m, closure, points_m, threshold=threshold)
+    if found is not None:
+        return found[0], found[1], True
+    pos = np.asarray(tool_positions_m, np.float64).reshape(-1, 3)
+    pts = np.asarray(points_m, np.float64).reshape(-1, 3)
+    pts = pts[np.isfinite(pts).all(axis=1)]
+    ok = np.isfinite(pos).all(axis=1)
+    if len(pts) == 0 or not ok.any():
+        return None
+    d = np.linalg.norm(pos[:, None] - pts[None], axis=-1)  # (H, M)
+    d[~ok] = np.inf
+    j, i = np.unravel_index(int(np.argmin(d)), d.shape)  # row-major: the first step at the minimum
+    return int(j), pts[int(i)].copy(), False
+
+
 def holm(pvalues: list[float] | np.ndarray) -> np.ndarray:
     """Holm's step-down adjusted p-values (family-wise error control), NaN entries left out and kept NaN."""
     p = np.asarray(pvalues, np.float64)

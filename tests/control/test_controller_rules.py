@@ -191,6 +191,24 @@ def test_release_confirmations_ride_over_one_low_prediction_and_release_on_the_s
         ControllerConfig(release_confirmations=0)
 
 
+def test_a_release_window_keeps_a_grasp_whose_contact_returns_within_it():
+    q = _line(-2, 5)
+    c_grasp = np.zeros((5, H))
+    c_grasp[:, 1:] = 0.9
+    port = [0.11, -0.06, 0.14]
+    late = np.zeros((5, H))
+    late[:, 5] = 0.9  # contact low over the chunk (replan_steps = 4), back at step 6 of 6
+    for window, action in ((0, "release"), (5, "release"), (6, "track")):
+        ctl = ContactFlowController(ControllerConfig(release_window_steps=window), ("psm1",))
+        chunk = ctl.step(_pred(q, c_grasp), [_arm("psm1", [0.0, 0.0, 0.03], port=port)])
+        held = _arm("psm1", None, closed=True, port=port, T=chunk.waypoints["psm1"][-1].T_obj_tip)
+        assert ctl.step(_pred(q, late), [held]).decisions["psm1"].action == action, window
+    # Still holding (window 6): a prediction low over the whole horizon releases.
+    assert ctl.step(_pred(q, np.zeros((5, H))), [held]).decisions["psm1"].action == "release"
+    with pytest.raises(ConfigError, match="release_window_steps"):
+        ControllerConfig(release_window_steps=-1)
+
+
 def test_two_fragments_of_one_region_send_one_arm_not_two():
     # Queries sparser than r_c (6 mm): one contact region near x = +19 mm splits into two clusters 6.2 mm apart
     # (bimanual_reveal seed 900001 sent both arms to the same lip this way); a region 38 mm away is a second grasp.

@@ -90,8 +90,9 @@ def test_strip_figure_draws_every_state_with_points(tmp_path):
 
 def test_old_grasp_log_records_load_and_the_strip_skips_them(tmp_path):
     cfg = EvalSuiteConfig(out=tmp_path, tasks=("needle_pickup",), methods=("random",), trials=1, decision_seeds=1,
-                          perception="true")
-    # A grasp.jsonl written before the log kept points: the state has only arm, frame and error.
+                          perception="true", decision_lead_frames=0)
+    # A grasp.jsonl written before the log kept points (and before decision states led the onset): the state has
+    # only arm, frame and error.
     key = f"needle_pickup|{cfg.seed}|random|random||{cfg.top_k}|{cfg.grasp_samples}"
     old = {"key": key, "task": "needle_pickup", "seed": cfg.seed, "method": "random", "checkpoint": "",
            "states": [{"arm": "psm1", "frame": 42, "error_mm": 7.5}], "note": ""}
