@@ -273,6 +273,10 @@ def evaluate(model: ContactFlowGenerator, table: FrameTable, rows: np.ndarray, c
     """
     flows, contacts, loss = sample_validation(model, table, rows, cfg, device, samples=samples)
     out = validation_metrics(flows, contacts, *validation_targets(table, rows))
+    if cfg.data.targets == "tool":
+        # The grasp point is an object query; a Tool Flow run's queries are the jaw midpoints (one per tool), so
+        # its "grasp" errors would compare tools, not grasp points: not reported (flowkit eval's Table II has them).
+        out = {k: v for k, v in out.items() if "grasp" not in k}
     out["val_loss"] = loss
     return out
 

@@ -109,6 +109,7 @@ def test_a_tool_run_records_its_kind_and_each_side_refuses_the_other(tool_ds, tm
     cfg = tiny_train_config(tool_ds, tmp_path, model=tiny_model_config(horizon=H), steps=3, eval_every=3,
                             checkpoint_every=3, data=DataConfig(val_fraction=0.5, targets="tool"))
     res = train(cfg)
+    assert "ade_mm" in res.val_metrics and not any("grasp" in k for k in res.val_metrics)  # no tool-vs-tool "grasp"
     saved = yaml.safe_load((res.checkpoint / "config.yaml").read_text())
     assert saved["data"]["targets"] == "tool" and saved["data"]["tools"] == ["tool0", "tool1"]
     kind = read_generator_kind(res.run_dir)
