@@ -227,7 +227,8 @@ def tool_flow_notes(result) -> list[str]:
         jaw = median_iqr([r["jaw_to_truth_mm"] for r in recs if r.get("jaw_to_truth_mm") is not None])
         lines += ["", (f"{_label(m)}: on {fallback} of {len(recs)} decision states a tool's predicted closure never "
                        f"exceeded {TOOL_CLOSURE_THRESHOLD} within the horizon, and its grasp point is the query nearest its closest "
-                       "predicted approach. At the decision frame (the grasp onset) the grasping jaw's midpoint, "
+                       "predicted approach. At the decision frame (`decision_lead_frames` = "
+                       f"{result.config.decision_lead_frames} before the grasp onset) the grasping jaw's midpoint, "
                        f"Tool Flow's query, was {_fmt(jaw[0])} mm [IQR {_fmt(jaw[1])}–{_fmt(jaw[2])}] from the true "
                        "grasp point (Euclidean).")]
     return lines
