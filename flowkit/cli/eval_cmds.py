@@ -17,7 +17,7 @@ def _names(items: list[str] | None) -> tuple[str, ...]:
 
 def build_config(*, suite, robot, tasks, methods, trials, seed, viewpoints, checkpoint, methods_file, out,
                  perception, resolution, max_duration, controller, decision_seeds, workers, save_rollouts=0,
-                 decision_lead_frames: int = 8) -> object:
+                 decision_lead_frames: int = 16) -> object:
     """The :class:`EvalSuiteConfig` of the command's options (raises ConfigError naming the bad option)."""
     from flowkit.cli.deploy_cmds import build_config as deploy_config
     from flowkit.eval.config import EvalSuiteConfig, read_methods_file
@@ -60,7 +60,8 @@ def register(app: typer.Typer, friendly) -> None:
         decision_seeds: Annotated[int, typer.Option("--decision-seeds", help="Seeds per task whose demonstrations give "
             "the decision states of grasp-point accuracy (0: none).")] = 10,
         decision_lead_frames: Annotated[int, typer.Option("--decision-lead-frames", help="A decision state is this many "
-            "frames before the grasp onset (0: the onset, where the grasping jaw already sits on the grasp point).")] = 8,
+            "frames before the grasp onset (default 16 = H: the earliest state whose horizon holds the grasp; 0: the onset, "
+            "where the grasping jaw already sits on the grasp point).")] = 16,
         perception: Annotated[str, typer.Option(help="online (the extraction's stages) or true (simulator points).")] = "online",
         resolution: Annotated[str, typer.Option(help="Endoscope resolution per eye, WIDTHxHEIGHT.")] = "320x240",
         max_duration: Annotated[float | None, typer.Option(help="Rollout time limit, simulated seconds.")] = None,

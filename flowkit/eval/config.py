@@ -51,11 +51,13 @@ class EvalSuiteConfig:
     """Closed-loop trials per method x task x viewpoint (seeds ``seed, seed + 1, ...``)."""
     decision_seeds: int = 10
     """Evaluation seeds per task whose demonstrations give the decision states of grasp-point accuracy."""
-    decision_lead_frames: int = 8
-    """A decision state is this many frames before the grasp onset (clamped to frame 1), for every method: the
-    moment the grasp is ahead within the horizon but has not begun. At the onset itself the grasping jaw already
-    sits on the grasp point, so a method that reads the tools (Tool Flow, whose queries are the jaw midpoints) is
-    told the answer (0.1 mm from the truth on needle_pickup); 8 = H / 2 at the paper's H = 16 and 15 fps."""
+    decision_lead_frames: int = 16
+    """A decision state is this many frames before the grasp onset (clamped to frame 1), for every method. Default
+    16 = H (the paper's and the presets' horizon): the earliest state whose predicted horizon holds the grasp. At the
+    onset itself the grasping jaw already sits on the grasp point, so a method that reads the tools (Tool Flow, whose
+    queries are the jaw midpoints) is told the answer (0.1 mm from the truth on needle_pickup); 8 frames before it
+    the scripted expert's jaw hovers right above the grasp point (0.1-0.2 mm off in the horizontal plane, 17-21 mm
+    above), which still tells it; 16 frames before, it is 9-16 mm away sideways, still approaching."""
     seed: int = EVAL_SEED
     """First evaluation seed (refused when it overlaps a checkpoint's training seeds)."""
     perception: str = "online"

@@ -1,6 +1,6 @@
 """Grasp-point accuracy at decision states drawn in simulation from the evaluation seeds (Table II).
 
-A decision state is ``lead_frames`` (``flowkit eval``: ``decision_lead_frames``, default 8) before the onset of an
+A decision state is ``lead_frames`` (``flowkit eval``: ``decision_lead_frames``, default 16 = H) before the onset of an
 arm's first true grasp in the scripted demonstration of an evaluation seed
 (:func:`flowkit.train.evaluation.grasp_onsets`: one per arm for bimanual_reveal, the receiver's for
 needle_handover): the grasp is ahead within the horizon but has not begun, so no method is shown the jaw on it. Its observation P_{t-1}, P_t, Q_t is built by the deploy's true perception

@@ -57,7 +57,7 @@ def test_tool_flow_gets_a_table_ii_row_on_the_same_decision_states(tiny_checkpoi
         assert d["arms"] == ["psm1"] and len(d["steps"]) == len(d["closing"]) == 1 and 0 <= d["steps"][0] < 4
         # its point is one of the state's valid object queries (the candidates of every rule) ...
         assert min(np.linalg.norm(np.subtract(s["queries_obj_mm"], s["points_obj_mm"][0]), axis=1)) < 0.11
-        # ... and its query was psm1's jaw midpoint, 8 frames before the onset (--decision-lead-frames): not yet on it
+        # ... and its query was psm1's jaw midpoint, 16 frames before the onset (--decision-lead-frames): not on it
         assert d["jaw_to_truth_mm"] > 5.0
     errs = [s["error_mm"] for s in grasp["tool_flow"]["states"]]
     assert all(math.isfinite(e) for e in errs)
