@@ -183,16 +183,29 @@ class ToolFlowPolicy:
         """
         jaws = dict(state.jaw_angle_rad)
         q = self.queries_of(arms, jaws)
-        k = len(q)
-        flow, closure = self.predictor.predict(
-            obs.cloud_prev_obj_m, obs.cloud_obj_m, q.astype(np.float32), seed=self.seed * 100_003 + self._calls,
-            count_prev=obs.cloud_prev_count, count_now=obs.cloud_count, query_visible=np.ones(k, np.float32),
-            query_known=np.ones(k, np.float32))
+        flow, closure = self.predict_tools(obs, q, seed=self.seed * 100_003 + self._calls)
         self._calls += 1
-        if not (np.isfinite(flow).all() and np.isfinite(closure).all()):
-            raise InputError("tool_flow prediction holds NaN or inf; the checkpoint is unusable here")
         n = int(obs.cloud_count) if obs.cloud_count is not None else len(obs.cloud_obj_m)
         return self.chunk_of(q, flow, closure, np.asarray(obs.cloud_obj_m, np.float64)[: max(1, n)], arms, jaws)
+
+    def predict_tools(self, obs, queries_m: np.ndarray, *, seed: int, samples: int = 1,
+                      noise_scale: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+        """The generator on the tools' jaw midpoints ``queries_m`` (K, 3) with the clouds of ``obs``, every query
+        visible and known: flow (K, H, 3) metres and closure (K, H), float64, the mean of ``samples`` samples drawn
+        from ``seed``. Raises :class:`InputError` for a non-finite prediction."""
+        k, q = int(samples), np.asarray(queries_m, np.float32)
+        rep = (lambda a: a if k == 1 else np.repeat(np.asarray(a)[None], k, axis=0))
+        ones = np.ones(len(q), np.float32)
+        flow, closure = self.predictor.predict(
+            rep(np.asarray(obs.cloud_prev_obj_m, np.float32)), rep(np.asarray(obs.cloud_obj_m, np.float32)), q,
+            seed=seed, noise_scale=noise_scale, count_prev=obs.cloud_prev_count, count_now=obs.cloud_count,
+            query_visible=rep(ones), query_known=rep(ones))
+        if k > 1:
+            flow, closure = np.asarray(flow).mean(axis=0), np.asarray(closure).mean(axis=0)
+        flow, closure = np.asarray(flow, np.float64), np.asarray(closure, np.float64)
+        if not (np.isfinite(flow).all() and np.isfinite(closure).all()):
+            raise InputError("Tool Flow prediction holds NaN or inf; the checkpoint is unusable here")
+        return flow, closure
 
     def chunk_of(self, queries_m: np.ndarray, flow_m: np.ndarray, closure: np.ndarray, cloud_m: np.ndarray,
                  arms: Sequence[ArmObservation], jaw_angle_rad: dict) -> ControlChunk:

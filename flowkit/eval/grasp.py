@@ -196,34 +196,24 @@ class ToolFlowPrediction:
         return np.asarray(self.queries_obj_m, np.float64)[i] + np.asarray(self.flow_m, np.float64)[i]
 
 
-def predict_tool_flow(predictor, tools_to_arms: list[str], ds: SimDecisionState, *, samples: int, seed: int,
+def predict_tool_flow(policy, ds: SimDecisionState, *, samples: int, seed: int,
                       noise_scale: float = 1.0) -> ToolFlowPrediction:
-    """The Tool Flow generator ``predictor`` (a :class:`flowkit.model.Predictor` of a ``data.targets: tool``
-    checkpoint) at one decision state: queries = the jaw midpoints of ``tools_to_arms`` at the decision frame
-    (``ds.tool_midpoints_obj_m``), all visible and known, with the state's P_{t-1}, P_t and their counts; the mean of
-    ``samples`` samples drawn from ``seed`` (as :class:`flowkit.deploy.policy.ModelPolicy` predicts SurgFlow's).
-    Raises :class:`InputError` for a missing or non-finite midpoint or a non-finite prediction."""
-    missing = [a for a in tools_to_arms if a not in ds.tool_midpoints_obj_m]
+    """The Tool Flow generator of ``policy`` (a :class:`flowkit.deploy.tool_flow_policy.ToolFlowPolicy`) at one
+    decision state: queries = the jaw midpoints of its tools' arms at the decision frame
+    (``ds.tool_midpoints_obj_m``), with the state's P_{t-1}, P_t (:meth:`ToolFlowPolicy.predict_tools`: the mean of
+    ``samples`` samples drawn from ``seed``, as SurgFlow's is predicted). Raises :class:`InputError` for a missing or
+    non-finite midpoint or a non-finite prediction."""
+    arms = list(policy.tools_to_arms)
+    missing = [a for a in arms if a not in ds.tool_midpoints_obj_m]
     if missing:
         raise InputError(f"Tool Flow: the decision state ({ds.state.task}, seed {ds.state.episode}) has no jaw "
                          f"midpoint of arms {missing} (it has {sorted(ds.tool_midpoints_obj_m)})")
-    q = np.stack([np.asarray(ds.tool_midpoints_obj_m[a], np.float64).reshape(3) for a in tools_to_arms])
+    q = np.stack([np.asarray(ds.tool_midpoints_obj_m[a], np.float64).reshape(3) for a in arms])
     if not np.isfinite(q).all():
-        raise InputError(f"Tool Flow: a jaw midpoint of arms {tools_to_arms} is not finite at the decision state "
+        raise InputError(f"Tool Flow: a jaw midpoint of arms {arms} is not finite at the decision state "
                          f"({ds.state.task}, seed {ds.state.episode}, frame {ds.state.frame})")
-    obs, k = ds.observation, int(samples)
-    rep = (lambda a: a if k == 1 else np.repeat(np.asarray(a)[None], k, axis=0))
-    ones = np.ones(len(q), np.float32)
-    flow, closure = predictor.predict(
-        rep(np.asarray(obs.cloud_prev_obj_m, np.float32)), rep(np.asarray(obs.cloud_obj_m, np.float32)),
-        q.astype(np.float32), seed=seed, noise_scale=noise_scale, count_prev=obs.cloud_prev_count,
-        count_now=obs.cloud_count, query_visible=rep(ones), query_known=rep(ones))
-    if k > 1:
-        flow, closure = np.asarray(flow).mean(axis=0), np.asarray(closure).mean(axis=0)
-    flow, closure = np.asarray(flow, np.float64), np.asarray(closure, np.float64)
-    if not (np.isfinite(flow).all() and np.isfinite(closure).all()):
-        raise InputError("Tool Flow prediction holds NaN or inf; the checkpoint is unusable here")
-    return ToolFlowPrediction(tools_to_arms=list(tools_to_arms), queries_obj_m=q, flow_m=flow, closure=closure)
+    flow, closure = policy.predict_tools(ds.observation, q, seed=seed, samples=samples, noise_scale=noise_scale)
+    return ToolFlowPrediction(tools_to_arms=arms, queries_obj_m=q, flow_m=flow, closure=closure)
 
 
 def tool_flow_predictions(deploy_cfg, states: list[SimDecisionState], seed: int) -> list[ToolFlowPrediction]:
@@ -236,8 +226,8 @@ def tool_flow_predictions(deploy_cfg, states: list[SimDecisionState], seed: int)
     from flowkit.deploy.policy import build_policy
 
     pol = build_policy("tool_flow", replace(deploy_cfg, policy="tool_flow"), seed)
-    return [predict_tool_flow(pol.predictor, pol.tools_to_arms, s, samples=deploy_cfg.model_samples,
-                              seed=seed * 100_003 + i, noise_scale=deploy_cfg.model_noise_scale)
+    return [predict_tool_flow(pol, s, samples=deploy_cfg.model_samples, seed=seed * 100_003 + i,
+                              noise_scale=deploy_cfg.model_noise_scale)
             for i, s in enumerate(states)]
 
 

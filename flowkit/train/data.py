@@ -187,9 +187,10 @@ def _check_shapes(arrays: dict[str, np.ndarray], info: Path) -> None:
             raise InputError(f"{info}: {key} must be {shape[1:]} per frame, got {arrays[key].shape[1:]}")
 
 
-def load_frame_table(root: str | Path, repo_id: str = "") -> FrameTable:
-    """Open the dataset through lerobot and read the training columns into a :class:`FrameTable`."""
-    ds = open_lerobot(root, repo_id)
+def load_frame_table(root: str | Path, repo_id: str = "", *, dataset=None) -> FrameTable:
+    """Open the dataset through lerobot and read the training columns into a :class:`FrameTable`; ``dataset``: the
+    :func:`open_lerobot` of ``root`` when the caller already holds it (it reads more columns of the same rows)."""
+    ds = open_lerobot(root, repo_id) if dataset is None else dataset
     optional = [k for k in OPTIONAL_FEATURES if k in ds.meta.features]
     cols = [*REQUIRED_FEATURES, *optional, "index", "episode_index"]
     arrays = ds.hf_dataset.select_columns(cols).with_format("numpy")[:]

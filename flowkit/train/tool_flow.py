@@ -102,8 +102,8 @@ def load_tool_frame_table(root: str | Path, repo_id: str = "", *, horizon: int |
         ``known`` (F, K) ``jaw_valid`` at t, ``contact_valid`` None (equal to ``valid``).
     """
     k = dataset_tools(root)
-    base = load_frame_table(root, repo_id)  # clouds, counts, episodes and lerobot's P_{t-1} rows
     ds = open_lerobot(root, repo_id)
+    base = load_frame_table(root, repo_id, dataset=ds)  # clouds, counts, episodes and lerobot's P_{t-1} rows
     info = Path(root) / "meta" / "info.json"
     if horizon is None:
         horizon = int(ds.meta.features[keys.CONTACT_FLOW]["shape"][1])

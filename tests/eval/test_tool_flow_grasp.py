@@ -166,7 +166,10 @@ def test_the_generator_is_run_on_the_jaw_midpoints_in_the_checkpoints_tool_order
     mids = {"psm1": np.array([1.0, 2.0, 3.0]) * MM, "psm2": np.array([-4.0, 5.0, 6.0]) * MM}
     ds = _state("needle_handover", "psm2", [0, 0, 0], q, tools=mids)
     stub = _StubPredictor()
-    pred = predict_tool_flow(stub, ["psm2", "psm1"], ds, samples=3, seed=7, noise_scale=0.5)
+    from flowkit.deploy.tool_flow_policy import ToolFlowPolicy
+
+    pol = (lambda arms: ToolFlowPolicy(predictor=stub, tools_to_arms=arms, object_kind="needle"))
+    pred = predict_tool_flow(pol(["psm2", "psm1"]), ds, samples=3, seed=7, noise_scale=0.5)
     call = stub.calls[0]
     np.testing.assert_allclose(call["q"], np.stack([mids["psm2"], mids["psm1"]]), atol=1e-7)
     assert call["prev"].shape == (3, 4, 3) and call["seed"] == 7 and call["noise_scale"] == 0.5  # 3 samples
@@ -174,7 +177,7 @@ def test_the_generator_is_run_on_the_jaw_midpoints_in_the_checkpoints_tool_order
     np.testing.assert_allclose(pred.closure, 0.3, atol=1e-6)  # the mean of 0.2, 0.3, 0.4
     np.testing.assert_allclose(pred.positions_obj_m("psm1")[-1], mids["psm1"] + [2 * MM, 0, 0], atol=1e-7)
     with pytest.raises(Exception, match=r"no jaw midpoint of arms \['psm3'\]"):
-        predict_tool_flow(stub, ["psm3"], ds, samples=1, seed=0)
+        predict_tool_flow(pol(["psm3"]), ds, samples=1, seed=0)
 
 
 def test_a_decision_state_leads_the_onset_and_keeps_the_grasped_material_point():
