@@ -40,6 +40,9 @@ def register(app: typer.Typer, friendly) -> None:
             "and translation, period 8 s); true poses in gt/camera_pose_world.npy. off: a still endoscope."),
         max_frames: int | None = typer.Option(None, help="Stop each episode after this many frames (a quick "
                                                  "preview); default: the whole expert script."),
+        final_rest_s: float = typer.Option(0.0, help="Seconds of motionless rest recorded after the expert's "
+                                           "script, so a generator sees the goal state with a whole horizon "
+                                           "of no motion (docs/sim.md)."),
     ) -> None:
         """Record scripted-expert stereo demonstrations with ground truth in gt/, with a progress bar per episode."""
         from flowkit.cli.console import cli_console
@@ -52,7 +55,8 @@ def register(app: typer.Typer, friendly) -> None:
         cfg = RecordConfig(task=task, robot=robot, episodes=episodes, out=out, seed=seed,
                            resolution=_resolution(resolution), format=format, workers=workers,
                            viewpoint=viewpoint, expert_mode=expert_mode,
-                           camera_motion=CameraMotion.parse(camera_motion), max_frames=max_frames)
+                           camera_motion=CameraMotion.parse(camera_motion), max_frames=max_frames,
+                           final_rest_s=final_rest_s)
         with rich_record_progress(cli_console()) as bars:
             results = record(cfg, progress=bars)
         table = Table(title=f"flowkit sim record: {task} on {robot}")

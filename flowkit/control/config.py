@@ -91,6 +91,13 @@ class ControllerConfig:
     (flow noise of e mm on a support of r mm turns the tool by about e / r rad, every replanning), and under a
     learned, noisy flow those turns random-walk the wrist into its limits; the translation is unaffected. The
     loop still corrects a real rotation over the next replannings (a proportional gain below one)."""
+    follow_check_m: float = 0.01
+    """Plausibility check of a grasp (log only, the commands are unchanged): once a HOLDING arm's jaw midpoint has
+    moved this far since its first tracking step, the grasped queries' centroid must have moved at least
+    ``follow_min_ratio`` of that, or the decision says ``object_follows = False`` (the perception lost the grasped
+    object, or the grasp slipped: a rigid grasp carries its object). 0 disables the check."""
+    follow_min_ratio: float = 0.3
+    """See ``follow_check_m``: in (0, 1]."""
     collinear_ratio: float = 0.05
     """A fit cluster whose weighted spread has 2nd/1st singular value below this counts as collinear
     (a needle segment): the rotation about its line is unobservable and the fit falls back (see
@@ -122,7 +129,9 @@ class ControllerConfig:
             "tangent_radius_m",
         ):
             _positive(name, getattr(self, name))
-        for name in ("approach_standoff_m", "release_retreat_m"):
+        if not (isinstance(self.follow_min_ratio, (int, float)) and 0.0 < self.follow_min_ratio <= 1.0):
+            raise ConfigError(f"ControllerConfig.follow_min_ratio must be in (0, 1], got {self.follow_min_ratio!r}")
+        for name in ("approach_standoff_m", "release_retreat_m", "follow_check_m"):
             _nonneg(name, getattr(self, name))
         if not (isinstance(self.release_window_steps, int) and not isinstance(self.release_window_steps, bool)
                 and self.release_window_steps >= 0):

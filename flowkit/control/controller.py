@@ -50,6 +50,10 @@ Decisions
 - Degenerate supports (collinear needle segments, single points) use the fit's documented fallback
   (:mod:`flowkit.control.fit`); ``rank_deficient`` is recorded in the :class:`ArmDecision`.
 - The controller's own state is authoritative: ``ArmObservation.jaw_closed`` is recorded, not obeyed.
+- A grasp that the perception does not show is flagged, not acted on: a HOLDING arm's decision carries how far
+  its jaw and its grasped queries moved since its first tracking step, and ``object_follows = False`` once the jaw
+  has moved ``follow_check_m`` and the queries less than ``follow_min_ratio`` of it (a rigid grasp carries its
+  object; a perception that lost it keeps the queries where they were).
 - A prediction holding NaN or inf raises :class:`flowkit.errors.InputError` naming the field (the rollout
   records it as a failure); every waypoint the controller emits is finite.
 
@@ -58,6 +62,7 @@ Horizon index convention: ``flow_m[:, j]`` and ``contact[:, j]`` are step ``t + 
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -231,6 +236,13 @@ class ArmDecision:
     the grasp point at the onset); while holding, the arm's support never leaves them (Sec. III-D: an arm releases
     when *that grasping cluster*'s contact falls, not when another grasp's contact reaches its neighbourhood)."""
     jaw_closed_observed: bool = False
+    jaw_moved_m: float | None = None
+    """Track: how far the jaw midpoint has moved since the grasp's first tracking step, metres."""
+    object_moved_m: float | None = None
+    """Track: how far the grasped queries' centroid (the valid ones) has moved over the same time, metres."""
+    object_follows: bool = True
+    """Track: False when the jaw has moved ``follow_check_m`` and the grasped queries less than ``follow_min_ratio``
+    of it (``ControllerConfig.follow_check_m``): the perceived object does not follow the jaw that holds it."""
 
 
 @dataclass(frozen=True, kw_only=True, eq=False)
@@ -253,6 +265,9 @@ class _ArmState:
     """Query indices of the cluster this arm grasped (fixed at gating; its support never leaves it)."""
     low_replans: int = 0
     """Consecutive replannings at which this HOLDING arm's support was empty (``release_confirmations``)."""
+    follow_ref: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+    """(jaw midpoint, grasped queries' positions, their validity) at the grasp's first tracking step, object frame
+    (the follow check, ``ControllerConfig.follow_check_m``); None before it."""
 
 
 class ContactFlowController:
@@ -324,6 +339,7 @@ class ContactFlowController:
                 st.low_replans = 0
                 claimed[sup] = True
                 waypoints[n], decisions[n] = self._track(pred, obs[n], sup)
+                decisions[n] = self._follow_check(pred, obs[n], st, decisions[n])
 
         free = [n for n in self.arm_names if self._state[n].mode == "free" and n not in decisions]
         held_mids = [obs[n].jaw_midpoint_m for n in holding if self._state[n].mode == "holding"]
@@ -332,6 +348,7 @@ class ContactFlowController:
             self._state[n].mode = dec.mode_after
             if dec.action == "approach":
                 self._state[n].grasp_cluster = np.asarray(dec.engaged, dtype=np.int64)
+                self._state[n].follow_ref = None
 
         for n, wps in waypoints.items():  # invariant, not input validation
             for w in wps:
@@ -379,6 +396,23 @@ class ContactFlowController:
             if best is not None and (len(arms) == 1 or best_d <= min(cfg.support_radius_m, cfg.hold_radius_m)):
                 out[a.name] = best
         return out
+
+    def _follow_check(self, pred: ContactFlowPrediction, arm: ArmObservation, st: _ArmState,
+                      dec: ArmDecision) -> ArmDecision:
+        """``dec`` with the follow check's fields (``ControllerConfig.follow_check_m``): the jaw's and the grasped
+        queries' displacement since the grasp's first tracking step, over the queries valid at both times."""
+        idx = st.grasp_cluster if st.grasp_cluster is not None and st.grasp_cluster.size else dec.support
+        if st.follow_ref is None:
+            st.follow_ref = (arm.jaw_midpoint_m.copy(), pred.queries_m[idx].copy(), pred.valid[idx].copy())
+            return dataclasses.replace(dec, jaw_moved_m=0.0, object_moved_m=0.0)
+        jaw0, q0, v0 = st.follow_ref
+        both = v0 & pred.valid[idx]
+        jaw_moved = float(np.linalg.norm(arm.jaw_midpoint_m - jaw0))
+        obj_moved = (float(np.linalg.norm(pred.queries_m[idx][both].mean(0) - q0[both].mean(0))) if both.any()
+                     else 0.0)  # every grasped query lost since: nothing of the object is seen to follow
+        follows = not (self.cfg.follow_check_m > 0 and jaw_moved >= self.cfg.follow_check_m
+                       and obj_moved < self.cfg.follow_min_ratio * jaw_moved)
+        return dataclasses.replace(dec, jaw_moved_m=jaw_moved, object_moved_m=obj_moved, object_follows=follows)
 
     def _track(self, pred: ContactFlowPrediction, arm: ArmObservation, sup: np.ndarray) -> tuple[list[Waypoint], ArmDecision]:
         """Eq. (10)-(11) for h = 1..replan_steps over the support ``sup``; zero weights hold the pose."""

@@ -34,8 +34,8 @@ from flowkit.deploy.policy import Observation, RolloutState, build_policy
 from flowkit.geometry.fps import farthest_point_sampling
 
 #: Failure reasons of a rollout, in the order they are tested.
-FAILURE_REASONS = ("unreachable", "prediction", "grasp missed", "slip", "early release", "unstable", "timeout",
-                   "error")
+FAILURE_REASONS = ("unreachable", "prediction", "grasp missed", "slip", "object lost", "early release", "unstable",
+                   "timeout", "error")
 
 
 @dataclass
@@ -44,7 +44,7 @@ class RolloutEvent:
 
     t_s: float
     arm: str
-    kind: str  # "close", "open", "grasped", "missed", "slipped", "released", "saturated"
+    kind: str  # "close", "open", "grasped", "missed", "slipped", "released", "saturated", "object lost"
     detail: str = ""
 
 
@@ -60,6 +60,7 @@ class StepLog:
     decisions: dict
     commanded_world: dict  # arm -> (n, 4, 4) T_world_tip targets
     reached_world: dict = field(default_factory=dict)  # arm -> (4, 4) tip pose when the chunk ended
+    query_valid: np.ndarray | None = None  # (K,) bool: the perception's valid queries (None: not recorded)
 
 
 @dataclass
@@ -405,6 +406,7 @@ def _run_rollout(cfg: DeployConfig, seed: int, *, keep_steps: bool) -> RolloutRe
         holding_prev = {n: False for n in names}
         jaw_cmd = {n: None for n in names}
         sat_prev = {n: 0 for n in names}
+        lost_logged: dict[str, bool] = {}
         while t_sim < cfg.duration_s:
             if t_sim > 0 and ctx.task.check_success(ctx).success:
                 return
@@ -432,6 +434,14 @@ def _run_rollout(cfg: DeployConfig, seed: int, *, keep_steps: bool) -> RolloutRe
             info["lat"]["predict"].append(1000 * (t1 - t0))
             info["lat"]["control"].append(1000 * (t2 - t1))
             info["replans"] += 1
+            for n, d in chunk.decisions.items():  # the follow check (ControllerConfig.follow_check_m), once a grasp
+                if not getattr(d, "object_follows", True) and not lost_logged.get(n):
+                    lost_logged[n] = True
+                    info["events"].append(RolloutEvent(
+                        t_sim, n, "object lost", f"the jaw moved {1000 * d.jaw_moved_m:.1f} mm since the grasp, the "
+                        f"perceived grasped queries {1000 * d.object_moved_m:.1f} mm"))
+                elif getattr(d, "action", "") == "approach":
+                    lost_logged[n] = False
             segs = _segments(chunk, arms, obs.origin_world_m)
             if not segs or sum(s.duration_s for s in segs) <= 0:
                 segs = [Segment(duration_s=cfg.controller.replan_steps * dt_frame, label="hold")]
@@ -472,7 +482,8 @@ def _run_rollout(cfg: DeployConfig, seed: int, *, keep_steps: bool) -> RolloutRe
                     flow_obj_m=flow_log, contact=contact_log,
                     decisions={n: d for n, d in chunk.decisions.items()},
                     commanded_world={n: np.stack(v) for n, v in commanded.items()},
-                    reached_world={n: np.array(arms[n].tip_pose()) for n in names}))
+                    reached_world={n: np.array(arms[n].tip_pose()) for n in names},
+                    query_valid=np.asarray(obs.query_valid, bool).copy()))
 
     # Frames are rendered for the online perception (its input) and for a model on true perception (the true
     # visibility the truth dataset holds); the oracle's true perception needs none.
@@ -502,6 +513,9 @@ def _classify(outcome_reason: str, info: dict) -> tuple[str, str]:
     kinds = [e.kind for e in info["events"]]
     if "slipped" in kinds:
         return "slip", outcome_reason
+    if "object lost" in kinds:  # the perceived grasped object stayed behind its jaw (ControllerConfig.follow_check_m)
+        lost = next(e for e in info["events"] if e.kind == "object lost")
+        return "object lost", f"{outcome_reason}; {lost.arm} at {lost.t_s:.1f} s: {lost.detail}"
     if "released" in kinds:
         return "early release", outcome_reason
     if "missed" in kinds and "grasped" not in kinds:

@@ -50,6 +50,11 @@ class EpisodeConfig:
     """Simulated time before recording starts (soft bodies drape)."""
     expert_mode: str = "success"
     """'success', or a scripted failure: 'no_close' (never closes the jaw), 'wrong_region' (handover)."""
+    final_rest_s: float = 0.0
+    """Simulated seconds the scene rests (no motion, jaws as they are) after the expert's script, recorded as
+    frames labelled ``rest``. A generator of horizon H learns the goal state, "nothing moves from here", only from
+    frames whose whole horizon lies inside the recording: the tasks' own final holds (0.6-0.7 s) are shorter than
+    H = 16 frames at 15 fps (1.07 s). Not applied to a ``driver`` (closed-loop rollouts)."""
     max_frames: int | None = None
     """Stop recording after this many frames (tests); None: the whole expert script."""
     center_world_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
@@ -76,6 +81,8 @@ class EpisodeConfig:
             raise ConfigError(f"EpisodeConfig.seed = {self.seed!r}; seeds are non-negative integers")
         if not all(isinstance(kv, tuple) and len(kv) == 2 and isinstance(kv[0], str) for kv in self.robot_options):
             raise ConfigError(f"EpisodeConfig.robot_options = {self.robot_options!r}; give (field name, value) pairs")
+        if not 0.0 <= self.final_rest_s <= 30.0:
+            raise ConfigError(f"EpisodeConfig.final_rest_s = {self.final_rest_s!r}; give simulated seconds in [0, 30]")
         if self.max_frames is not None and self.max_frames < 1:
             raise ConfigError(f"EpisodeConfig.max_frames = {self.max_frames!r}; give >= 1 or None")
 
@@ -202,7 +209,7 @@ def run_episode(cfg: EpisodeConfig, driver=None) -> EpisodeData:
             ctx.object_history_world_m.append(rec.last_points)
             if cfg.max_frames is not None and rec.count >= cfg.max_frames:
                 raise _StopRecording
-            for seg in (task.expert(ctx) if driver is None else driver(ctx)):
+            for seg in (_with_rest(task.expert(ctx), cfg.final_rest_s) if driver is None else driver(ctx)):
                 for n, cmd in seg.jaw.items():
                     arms[n].open() if cmd == "open" else arms[n].close()
                 starts = {n: np.array(arms[n].tip_pose()) for n in seg.targets}
@@ -235,6 +242,15 @@ def run_episode(cfg: EpisodeConfig, driver=None) -> EpisodeData:
 
 class _StopRecording(Exception):
     pass
+
+
+def _with_rest(segments, rest_s: float):
+    """The expert's ``segments``, then a motionless ``rest`` segment of ``rest_s`` seconds (none when 0)."""
+    from flowkit.sim.tasks.base import Segment
+
+    yield from segments
+    if rest_s > 0:
+        yield Segment(duration_s=rest_s, label="rest")
 
 
 def _render_left_seg(rig: StereoRig, lighting: Lighting, client_id: int) -> np.ndarray:

@@ -64,6 +64,8 @@ class RecordConfig:
     """Scripted expert behaviour ('success' or a deliberate failure, see EpisodeConfig)."""
     max_frames: int | None = None
     """Cap on frames per episode (tests)."""
+    final_rest_s: float = 0.0
+    """Seconds of motionless rest recorded after the expert's script (``EpisodeConfig.final_rest_s``)."""
     save_depth: bool = True
     """Store ``depth_left_m`` (float16) in ``gt/masks.npz``."""
     camera_motion: CameraMotion | None = None
@@ -92,6 +94,7 @@ class RecordConfig:
             camera=StereoCameraConfig(width=w, height=h, baseline_m=self.baseline_m),
             viewpoint=self.viewpoint, randomize_camera=self.randomize_camera, fps=self.fps,
             expert_mode=self.expert_mode, max_frames=self.max_frames, record_depth=True,
+            final_rest_s=self.final_rest_s,
             camera_motion=self.camera_motion,
         )
 
@@ -335,6 +338,7 @@ def write_episode(data: EpisodeData, folder: Path, *, fmt: str = "mp4", save_dep
         "image_size": [cfg.camera.width, cfg.camera.height], "baseline_m": cfg.camera.baseline_m,
         "arms": list(data.arm_names), "active_arms": list(data.active_arms), "files": files,
         "generator": "flowkit.sim", "expert_mode": cfg.expert_mode,
+        "final_rest_s": cfg.final_rest_s,
         **({"camera_motion": dataclasses.asdict(cfg.camera_motion)} if cfg.camera_motion is not None else {}),
     })
     _write_json(folder / "prompts.json", annotate_prompts(data, seed=cfg.seed))

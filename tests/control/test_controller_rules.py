@@ -246,3 +246,36 @@ def test_merge_close_clusters_by_hand():
     assert [o.tolist() for o in out] == [[0, 1, 3], [2]]
     out, g = merge_close_clusters(clusters, [0, 1, 2, 3], pts, contact, 2.0 * MM)
     assert g == [0, 1, 2, 3]  # nothing within 2 mm
+
+
+def test_the_follow_check_flags_a_grasped_object_that_stays_behind_its_jaw():
+    # A grasp on a 5-query line; then the jaw is carried 12 mm up. Queries carried with it: follows. Queries left
+    # where they were (a perception that lost the lifted needle): object_follows is False, with both distances.
+    q = _line(-2, 5)
+    c = np.zeros((5, H))
+    c[:, 1:] = 0.9
+    port = [0.11, -0.06, 0.14]
+    lift = np.array([0.0, 0.0, 0.012])
+    for carried, follows in ((True, True), (False, False)):
+        ctl = ContactFlowController(ControllerConfig(release_window_steps=H), ("psm1",))
+        chunk = ctl.step(_pred(q, c), [_arm("psm1", [0.0, 0.0, 0.03], port=port)])
+        T = chunk.waypoints["psm1"][-1].T_obj_tip
+        first = ctl.step(_pred(q, c), [_arm("psm1", None, closed=True, port=port, T=T)]).decisions["psm1"]
+        assert first.action == "track" and first.jaw_moved_m == 0.0 and first.object_follows
+        T_up = T.copy()
+        T_up[:3, 3] += lift
+        d = ctl.step(_pred(q + lift if carried else q, c),
+                     [_arm("psm1", None, closed=True, port=port, T=T_up)]).decisions["psm1"]
+        assert d.action == "track" and d.jaw_moved_m == pytest.approx(0.012)
+        assert d.object_moved_m == pytest.approx(0.012 if carried else 0.0, abs=1e-9)
+        assert d.object_follows is follows
+    # Below follow_check_m nothing is judged; 0 disables the check.
+    ctl = ContactFlowController(ControllerConfig(release_window_steps=H, follow_check_m=0.0), ("psm1",))
+    chunk = ctl.step(_pred(q, c), [_arm("psm1", [0.0, 0.0, 0.03], port=port)])
+    T = chunk.waypoints["psm1"][-1].T_obj_tip
+    ctl.step(_pred(q, c), [_arm("psm1", None, closed=True, port=port, T=T)])
+    T_up = T.copy()
+    T_up[:3, 3] += lift
+    assert ctl.step(_pred(q, c), [_arm("psm1", None, closed=True, port=port, T=T_up)]).decisions["psm1"].object_follows
+    with pytest.raises(ConfigError, match="follow_min_ratio"):
+        ControllerConfig(follow_min_ratio=0.0)

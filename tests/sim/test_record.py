@@ -153,3 +153,26 @@ def test_record_reports_progress_with_increasing_counts(tmp_path, recorded):
     same = results[0].path / "gt" / "tracks_world_m.npy"
     np.testing.assert_array_equal(np.load(same), np.load(results0[0].path / "gt" / "tracks_world_m.npy"))
     assert (results[0].path / "prompts.json").read_text() == (results0[0].path / "prompts.json").read_text()
+
+
+def test_final_rest_appends_motionless_frames_and_keeps_the_outcome():
+    """``final_rest_s`` adds round(rest * fps) frames labelled ``rest`` after the expert's script, in which the held
+    needle does not move, and the episode before them is the same (tracks and outcome)."""
+    from dataclasses import replace
+
+    from flowkit.sim.camera import StereoCameraConfig
+    from flowkit.sim.episode import EpisodeConfig, run_episode
+
+    cfg = EpisodeConfig(task="needle_pickup", seed=3, camera=StereoCameraConfig(width=64, height=48), fps=5.0,
+                        render_frames=False)
+    plain = run_episode(cfg)
+    rested = run_episode(replace(cfg, final_rest_s=1.2))
+    n = plain.num_frames
+    assert rested.num_frames == n + 6  # 1.2 s at 5 fps
+    assert rested.phases[:n] == plain.phases and rested.phases[n:] == ["rest"] * 6
+    assert np.array_equal(rested.tracks_world_m[:n], plain.tracks_world_m)
+    drift_m = np.linalg.norm(rested.tracks_world_m[n:] - rested.tracks_world_m[n - 1], axis=-1).max()
+    assert drift_m < 2e-4
+    assert plain.outcome.success and rested.outcome.success
+    with pytest.raises(ConfigError, match="final_rest_s"):
+        EpisodeConfig(task="needle_pickup", final_rest_s=-1.0)

@@ -275,5 +275,32 @@ class Lift3dStereo(EpisodeStage):
                 f"episode {ctx.episode}: {never.size} of {K} queries never have valid depth (queries {never.tolist()[:10]}"
                 f"{'...' if never.size > 10 else ''})"
             )
-        meta = {"visible_fraction": float(vis.mean()), "origin_world_m": origin.tolist()}
+        lost_from = all_lost_from(vis)
+        if lost_from is not None:
+            warnings.append(
+                f"episode {ctx.episode}: every query is lost from frame {lost_from} to the end ({T - lost_from} of {T} "
+                "frames): the object's tracks end there, so its flow after that frame is unsupervised and its contact "
+                "is computed on positions held from before. A lifted thin needle is the known case (docs/extraction.md, "
+                "\"Known limitations\"); check the tracks2d and masks stages on this episode in rerun")
+        meta = {"visible_fraction": float(vis.mean()), "origin_world_m": origin.tolist(), "all_lost_from": lost_from}
         return {"queries_obj_m": out, "visibility": vis, "origin_world_m": origin}, StageOutput(meta=meta, warnings=warnings)
+
+
+#: :func:`all_lost_from` reports a tail of lost frames only from this many frames and this share of the episode.
+ALL_LOST_MIN_FRAMES = 5
+ALL_LOST_MIN_SHARE = 0.1
+
+
+def all_lost_from(visibility: np.ndarray) -> int | None:
+    """The first frame of the tail in which no query is visible, or None when there is none worth a warning.
+
+    ``visibility``: (T, K) bool. A tail counts when it is at least ``ALL_LOST_MIN_FRAMES`` frames and
+    ``ALL_LOST_MIN_SHARE`` of the episode long (a last frame or two without tracks is an ordinary occlusion).
+    """
+    any_vis = np.asarray(visibility, dtype=bool).any(axis=1)
+    T = len(any_vis)
+    if T == 0 or not any_vis.any():
+        return None
+    start = int(np.flatnonzero(any_vis)[-1]) + 1
+    n = T - start
+    return start if n >= ALL_LOST_MIN_FRAMES and n >= ALL_LOST_MIN_SHARE * T else None

@@ -112,3 +112,27 @@ def test_origin_leaves_out_frame0_depth_outliers_by_the_queries_rule():
     # with the band off the patch drags the origin ~15 mm back
     off, _ = Lift3dStereo(Lift3dStereoConfig(depth_outlier_mads=0)).process(ctx, inputs)
     assert off["origin_world_m"][2] > Z + 0.01
+
+
+def test_queries_lost_to_the_end_are_warned_about_with_the_frame():
+    from flowkit.etl.stages.lift3d import all_lost_from
+
+    vis = np.ones((40, 3), bool)
+    vis[30:] = False
+    vis[10:14, :] = False  # an occlusion in the middle is no tail
+    assert all_lost_from(vis) == 30
+    vis[36:38, 0] = True
+    assert all_lost_from(vis) is None  # 2 frames: too short to be more than an occlusion
+    assert all_lost_from(np.zeros((5, 2), bool)) is None and all_lost_from(np.ones((5, 2), bool)) is None
+    # Through the stage: tracks lost from frame 6 of 10 on.
+    tracks = np.tile(np.array([[40.0, 25.0], [30.0, 22.0]]), (10, 1, 1))
+    tracks[6:] = np.nan
+    ctx = make_ctx(10, episode="ep_tail")
+    arrays, out = Lift3dStereo().process(ctx, plane_inputs(10, tracks))
+    assert not arrays["visibility"][6:].any() and arrays["visibility"][:6].all()
+    assert out.meta["all_lost_from"] is None  # 4 frames < ALL_LOST_MIN_FRAMES
+    tracks = np.tile(np.array([[40.0, 25.0], [30.0, 22.0]]), (12, 1, 1))
+    tracks[6:] = np.nan
+    arrays, out = Lift3dStereo().process(make_ctx(12, episode="ep_tail"), plane_inputs(12, tracks))
+    assert out.meta["all_lost_from"] == 6
+    assert any("ep_tail: every query is lost from frame 6 to the end (6 of 12" in w for w in out.warnings)
