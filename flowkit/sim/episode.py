@@ -209,7 +209,7 @@ def run_episode(cfg: EpisodeConfig, driver=None) -> EpisodeData:
             ctx.object_history_world_m.append(rec.last_points)
             if cfg.max_frames is not None and rec.count >= cfg.max_frames:
                 raise _StopRecording
-            for seg in (_with_rest(task.expert(ctx), cfg.final_rest_s) if driver is None else driver(ctx)):
+            for seg in (expert_segments(task, ctx, cfg.final_rest_s) if driver is None else driver(ctx)):
                 for n, cmd in seg.jaw.items():
                     arms[n].open() if cmd == "open" else arms[n].close()
                 starts = {n: np.array(arms[n].tip_pose()) for n in seg.targets}
@@ -244,11 +244,12 @@ class _StopRecording(Exception):
     pass
 
 
-def _with_rest(segments, rest_s: float):
-    """The expert's ``segments``, then a motionless ``rest`` segment of ``rest_s`` seconds (none when 0)."""
+def expert_segments(task, ctx, rest_s: float = 0.0):
+    """The scripted expert's segments of ``task`` in episode ``ctx``, then a motionless ``rest`` segment of ``rest_s``
+    seconds (none when 0; ``EpisodeConfig.final_rest_s``). Every driver that plays the expert goes through this."""
     from flowkit.sim.tasks.base import Segment
 
-    yield from segments
+    yield from task.expert(ctx)
     if rest_s > 0:
         yield Segment(duration_s=rest_s, label="rest")
 

@@ -208,15 +208,16 @@ def _drain(queue, counter: _EpisodeCounter) -> None:
             return
 
 
-def _reporting_expert(task_name: str, report: Callable[[int], None]):
+def _reporting_expert(task_name: str, report: Callable[[int], None], rest_s: float = 0.0):
     """The task's scripted expert as a ``run_episode`` driver that reports the frames recorded so far before
     each motion segment (the same segments in the same order: the episode is unchanged)."""
+    from flowkit.sim.episode import expert_segments
     from flowkit.sim.tasks.base import get_task
 
     task = get_task(task_name)
 
     def driver(ctx):
-        for seg in task.expert(ctx):
+        for seg in expert_segments(task, ctx, rest_s):
             report(len(ctx.object_history_world_m))
             yield seg
         report(len(ctx.object_history_world_m))
@@ -230,7 +231,7 @@ def _record_one(cfg: RecordConfig, seed: int, report=None) -> EpisodeResult:
     say = report if report is not None else (lambda *args: None)
     say(seed, "simulating", 0, cfg.max_frames, name)
     driver = None if report is None else _reporting_expert(
-        cfg.task, lambda frames: say(seed, "simulating", frames, cfg.max_frames, name))
+        cfg.task, lambda frames: say(seed, "simulating", frames, cfg.max_frames, name), cfg.final_rest_s)
     data = run_episode(cfg.episode_config(seed), driver=driver)
     say(seed, "writing", data.num_frames, cfg.max_frames, name)
     path = write_episode(data, cfg.out / name, fmt=cfg.format, save_depth=cfg.save_depth)

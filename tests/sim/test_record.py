@@ -176,3 +176,20 @@ def test_final_rest_appends_motionless_frames_and_keeps_the_outcome():
     assert plain.outcome.success and rested.outcome.success
     with pytest.raises(ConfigError, match="final_rest_s"):
         EpisodeConfig(task="needle_pickup", final_rest_s=-1.0)
+
+
+def test_record_with_a_progress_bar_records_the_rest_too(tmp_path):
+    """``flowkit sim record`` plays the expert through its reporting driver: the rest is recorded there as well."""
+    from flowkit.sim.camera import StereoCameraConfig
+    from flowkit.sim.episode import EpisodeConfig, run_episode
+
+    events = []
+    res = record(RecordConfig(task="needle_pickup", episodes=1, seed=3, out=tmp_path, resolution=(64, 48), fps=5.0,
+                              final_rest_s=1.2), progress=events.append)
+    plain = run_episode(EpisodeConfig(task="needle_pickup", seed=3, camera=StereoCameraConfig(width=64, height=48),
+                                      fps=5.0, render_frames=False))
+    meta = json.loads((res[0].path / "meta.json").read_text())
+    assert res[0].num_frames == meta["num_frames"] == plain.num_frames + 6 and meta["final_rest_s"] == 1.2
+    phases = json.loads((res[0].path / "gt" / "phases.json").read_text())["phases"]
+    assert phases[-6:] == ["rest"] * 6 and res[0].success
+    assert any(e.stage == "simulating" for e in events)
