@@ -34,12 +34,12 @@ stages:
   lift3d:
     impl: stereo
     config: {}
-  splines:
-    impl: bspline
-    config: {}
   tools:
     impl: stereo
     config: {d_closure_mm: 4.0}
+  splines:
+    impl: bspline
+    config: {}
   contact:
     impl: filtered       # paper Eqs. 3-4
     config: {d_prox_mm: 5.0, lambda_mm: 2.0, alpha: 0.3, gamma: 0.8}

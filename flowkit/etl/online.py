@@ -242,6 +242,12 @@ class OnlinePerception:
         self.num_tools = len(getattr(prompts, "tools", ()) or ())
         q = self.pipeline.stages[self.pipeline.index("queries")].config if "queries" in self.pipeline.stage_names else None
         self.num_queries: int | None = int(q.num_queries) if q is not None and hasattr(q, "num_queries") else None
+        # The jaw carry of the splines stage (carry_radius_mm > 0), run frame by frame on lift3d and tools.
+        sp = self.pipeline.stages[self.pipeline.index("splines")].config if "splines" in self.pipeline.stage_names else None
+        self.carry_radius_m = float(getattr(sp, "carry_radius_mm", 0.0) or 0.0) * 1e-3
+        if self.carry_radius_m > 0 and "tools" not in [o.spec.name for o in self.online_stages]:
+            raise ConfigError(f"{self.pipeline.source}: splines.carry_radius_mm > 0 needs the tools stage online "
+                              "(a causal tools stage before splines), or set splines.carry_radius_mm=0")
         self.reset()
 
     @classmethod
@@ -280,6 +286,7 @@ class OnlinePerception:
         self._per_frame_names: dict[str, list[str]] = {}
         self._prev_cloud: np.ndarray | None = None
         self._q_last: np.ndarray | None = None
+        self._carry = None  # flowkit.geometry.carry.JawCarry, made at frame 0 (carry_radius_m > 0)
         self._failed: str | None = None
         self.frame_outputs: dict[str, np.ndarray] = {}
         """The last step's per-frame stage outputs, ``"<slot>.<array>"`` -> array, exactly as the offline
@@ -401,6 +408,13 @@ class OnlinePerception:
             closed = np.asarray(frame["tools.jaw_closed"], dtype=bool).reshape(-1)
         else:
             jaw, closed = np.full((A, 3), np.nan, np.float32), np.zeros(A, dtype=bool)
+        if self.carry_radius_m > 0:  # the splines stage's jaw carry, causal: a lost query held by a closed jaw
+            from flowkit.geometry.carry import JawCarry
+
+            if self._carry is None:
+                self._carry = JawCarry(k_real, jaw.shape[0], radius_m=self.carry_radius_m)
+            pos, carried = self._carry.step(q, seen, jaw, closed)
+            self._q_last[:k_real][carried] = pos[carried]
         return OnlineObservation(
             frame_index=t,
             cloud_obj_m=cloud,

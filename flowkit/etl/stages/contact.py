@@ -173,6 +173,8 @@ class ContactFiltered(EpisodeStage):
         if cfg.positions == "smooth":
             q = np.asarray(inputs["splines"]["queries_smooth_m"], dtype=np.float64)
             cov = np.asarray(inputs["splines"]["coverage"], dtype=bool)
+            if "carried" in inputs["splines"]:  # carried by the jaw that holds it: the spline has its position
+                vis = vis | np.asarray(inputs["splines"]["carried"], dtype=bool)
             vis = vis & cov
         else:
             q = np.asarray(inputs["lift3d"]["queries_obj_m"], dtype=np.float64)

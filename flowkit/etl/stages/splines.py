@@ -35,7 +35,7 @@ from typing import Any
 import numpy as np
 from scipy.interpolate import make_splrep
 
-from flowkit.errors import ConfigError
+from flowkit.errors import ConfigError, StageError
 from flowkit.etl.registry import register_stage
 from flowkit.etl.stage import Arrays, EpisodeStage, StageConfig, StageOutput
 from flowkit.geometry.rigid import rigid_fit
@@ -228,10 +228,18 @@ class SplinesBsplineConfig(StageConfig):
     """Fewest visible queries (at both frames) behind a predicted position."""
     neighbors: int = 8
     """Neighbours of the local rigid motion when the object-wide one does not fit."""
+    carry_radius_mm: float = 0.0
+    """> 0: before fitting, a query that is not visible follows the closed jaw that holds it: one whose last seen
+    position lay within this radius of a closed jaw's midpoint (``tools``, which must then come before
+    ``splines``) moves with that jaw while it stays closed (:class:`flowkit.geometry.carry.JawCarry`: translation
+    only, vetoed while the visible queries stay put beside a moving jaw). Those frames are ``carried``. 0 (default):
+    off. The online driver carries the same way (docs/extraction.md, "splines")."""
 
     def __post_init__(self) -> None:
         if not self.noise_mm >= 0:
             raise ConfigError(f"SplinesBsplineConfig.noise_mm must be >= 0 (mm), got {self.noise_mm!r}")
+        if not self.carry_radius_mm >= 0:
+            raise ConfigError(f"SplinesBsplineConfig.carry_radius_mm must be >= 0 (mm; 0: off), got {self.carry_radius_mm!r}")
         if self.max_gap_frames < 0:
             raise ConfigError(f"SplinesBsplineConfig.max_gap_frames must be >= 0, got {self.max_gap_frames!r}")
         if not self.rigid_tol_mm > 0:
@@ -253,10 +261,11 @@ class SplinesBspline(EpisodeStage):
 
     name = "splines"
     impl = "bspline"
-    version = "3"
+    version = "4"  # 4: the jaw carry (carry_radius_mm) and its ``carried`` output
     config_cls = SplinesBsplineConfig
     inputs = ("lift3d",)
-    outputs = ("queries_smooth_m", "coverage")
+    optional_inputs = ("tools",)
+    outputs = ("queries_smooth_m", "coverage", "carried")
 
     def process(self, ctx: Any, inputs: Mapping[str, Arrays]) -> tuple[Arrays, StageOutput]:
         """Smooth ``lift3d.queries_obj_m`` (T, K, 3) where ``lift3d.visibility`` (T, K) holds."""
@@ -264,12 +273,26 @@ class SplinesBspline(EpisodeStage):
         q = np.asarray(inputs["lift3d"]["queries_obj_m"], dtype=np.float64)
         vis = np.asarray(inputs["lift3d"]["visibility"], dtype=bool)
         T, K = vis.shape
+        carried = np.zeros((T, K), dtype=bool)
+        if cfg.carry_radius_mm > 0:
+            if "tools" not in inputs:
+                raise StageError(
+                    f"splines.carry_radius_mm = {cfg.carry_radius_mm} needs the tools stage before splines in the "
+                    "pipeline (move 'tools' above 'splines'), or set carry_radius_mm: 0",
+                    episode=ctx.episode, stage=self.name)
+            from flowkit.geometry.carry import carry_with_jaws
+
+            pos, carried = carry_with_jaws(
+                q, vis, np.asarray(inputs["tools"]["jaw_midpoint_obj_m"], dtype=np.float64),
+                np.asarray(inputs["tools"]["jaw_closed"], dtype=bool), radius_m=cfg.carry_radius_mm * 1e-3)
+            q = np.where(carried[..., None], pos, q)
         pred = np.zeros((T, K), dtype=bool)
         if cfg.predict_occluded:
             q, pred = predict_occluded(
-                q, vis, min_support=cfg.min_support, rigid_tol_m=cfg.rigid_tol_mm * 1e-3, neighbors=cfg.neighbors
+                q, vis | carried, min_support=cfg.min_support, rigid_tol_m=cfg.rigid_tol_mm * 1e-3,
+                neighbors=cfg.neighbors
             )
-        use = vis | pred
+        use = vis | carried | pred
         out = np.full((T, K, 3), np.nan, dtype=np.float32)
         cov = np.zeros((T, K), dtype=bool)
         for k in range(K):
@@ -285,6 +308,7 @@ class SplinesBspline(EpisodeStage):
                 f"episode {ctx.episode}: no query trajectory has {cfg.min_samples} valid frames without a gap "
                 f"longer than {cfg.max_gap_frames}; there is no flow to learn from (check tracks2d and lift3d)"
             )
-        return {"queries_smooth_m": out, "coverage": cov}, StageOutput(
-            meta={"coverage_fraction": float(cov.mean()), "predicted_fraction": float(pred.mean())}, warnings=warnings
+        return {"queries_smooth_m": out, "coverage": cov, "carried": carried}, StageOutput(
+            meta={"coverage_fraction": float(cov.mean()), "predicted_fraction": float(pred.mean()),
+                  "carried_fraction": float(carried.mean())}, warnings=warnings
         )

@@ -172,3 +172,32 @@ def test_predicted_samples_extend_coverage_but_not_visibility():
     assert on["coverage"][:, 0].all()
     np.testing.assert_allclose(on["queries_smooth_m"][:, 0], q[:, 0], atol=0.05 * MM)
     assert out.meta["predicted_fraction"] == pytest.approx(18 / (T * K))
+
+
+def test_the_jaw_carry_covers_a_lifted_query_and_says_so():
+    # Two queries seen for 10 frames, then lost while a closed jaw 1 mm from query 0 lifts 1 mm a frame; query 1 is
+    # 30 mm away. With carry_radius_mm = 6 the spline covers query 0 up with the jaw; off, it ends at frame 9.
+    from flowkit.errors import StageError
+
+    T = 24
+    q = np.zeros((T, 2, 3))
+    q[:, 1, 0] = 0.03
+    vis = np.zeros((T, 2), bool)
+    vis[:10] = True
+    q[10:] = np.nan
+    jaw = np.zeros((T, 1, 3))
+    jaw[:, 0, 0] = 0.001
+    jaw[10:, 0, 2] = 0.001 * np.arange(1, T - 9)
+    closed = np.zeros((T, 1), bool)
+    closed[8:] = True
+    inputs = {"lift3d": {"queries_obj_m": q.astype(np.float32), "visibility": vis},
+              "tools": {"jaw_midpoint_obj_m": jaw, "jaw_closed": closed}}
+    off, _ = SplinesBspline(SplinesBsplineConfig()).process(make_ctx(T), inputs)
+    assert not off["coverage"][10:].any() and not off["carried"].any()
+    on, out = SplinesBspline(SplinesBsplineConfig(carry_radius_mm=6.0)).process(make_ctx(T), inputs)
+    assert on["carried"][10:, 0].all() and not on["carried"][:, 1].any() and not on["carried"][:10].any()
+    assert on["coverage"][:, 0].all() and not on["coverage"][10:, 1].any()
+    np.testing.assert_allclose(on["queries_smooth_m"][15:20, 0, 2], 0.001 * np.arange(6, 11), atol=3e-4)
+    assert out.meta["carried_fraction"] == pytest.approx(14 / 48)
+    with pytest.raises(StageError, match="carry_radius_mm.*tools stage before splines"):
+        SplinesBspline(SplinesBsplineConfig(carry_radius_mm=6.0)).process(make_ctx(T), {"lift3d": inputs["lift3d"]})
