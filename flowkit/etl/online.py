@@ -287,6 +287,7 @@ class OnlinePerception:
         self._prev_cloud: np.ndarray | None = None
         self._q_last: np.ndarray | None = None
         self._carry = None  # flowkit.geometry.carry.JawCarry, made at frame 0 (carry_radius_m > 0)
+        self._proprio: tuple[np.ndarray, np.ndarray] | None = None
         self._failed: str | None = None
         self.frame_outputs: dict[str, np.ndarray] = {}
         """The last step's per-frame stage outputs, ``"<slot>.<array>"`` -> array, exactly as the offline
@@ -302,9 +303,16 @@ class OnlinePerception:
                 f"(H, W, 3) = ({h}, {w}, 3) uint8 RGB array, or load the calibration of this camera")
         return arr
 
-    def step(self, left_rgb: np.ndarray, right_rgb: np.ndarray) -> OnlineObservation:
+    def step(self, left_rgb: np.ndarray, right_rgb: np.ndarray, *, jaw_midpoint_world_m: np.ndarray | None = None,
+             jaw_closed: np.ndarray | None = None) -> OnlineObservation:
         """Process one raw stereo frame: ``left_rgb``, ``right_rgb`` (H, W, 3) uint8 RGB at the calibration's
         size. Frame 0 (after construction or :meth:`reset`) initialises masks, queries and the object frame.
+
+        ``jaw_midpoint_world_m`` (n_tools, 3) and ``jaw_closed`` (n_tools,), in the prompts' tool order and the
+        calibration's world frame: the robot's own jaw state at this frame (kinematics and the jaw command), when
+        the caller has it. Given, the jaw carry (``splines.carry_radius_mm``) uses them instead of the ``tools``
+        stage's image estimates (a robot knows whether its jaw is closed, and how far it moved); the observation's
+        jaw fields stay the tools stage's.
 
         Raises :class:`InputError` for images of the wrong shape or dtype; a stage failure is raised as
         :class:`StageError` and the session must be :meth:`reset` before the next step.
@@ -339,6 +347,14 @@ class OnlinePerception:
         cpu["rectify"] = cpu.get("rectify", 0.0) + remap_cpu
         self.frame_outputs = frame
         to, co = time.perf_counter(), time.process_time()
+        self._proprio = None
+        if jaw_midpoint_world_m is not None and jaw_closed is not None:
+            mid = np.asarray(jaw_midpoint_world_m, dtype=np.float64).reshape(-1, 3)
+            cl = np.asarray(jaw_closed, dtype=bool).reshape(-1)
+            if mid.shape[0] != self.num_tools or cl.shape[0] != self.num_tools:
+                raise InputError(f"OnlinePerception.step: jaw_midpoint_world_m {mid.shape} and jaw_closed {cl.shape} "
+                                 f"must hold one row per prompted tool ({self.num_tools})")
+            self._proprio = (mid, cl)
         obs = self._observation(t, frame)
         timings["observation"] = (time.perf_counter() - to) * 1e3
         cpu["observation"] = (time.process_time() - co) * 1e3
@@ -411,10 +427,17 @@ class OnlinePerception:
         if self.carry_radius_m > 0:  # the splines stage's jaw carry, causal: a lost query held by a closed jaw
             from flowkit.geometry.carry import JawCarry
 
-            if self._carry is None:
-                self._carry = JawCarry(k_real, jaw.shape[0], radius_m=self.carry_radius_m)
-            pos, carried = self._carry.step(q, seen, jaw, closed)
+            c_jaw, c_closed = jaw, closed
+            if self._proprio is not None:  # the robot's own jaw state (step's jaw_midpoint_world_m / jaw_closed)
+                # the object frame has the world's orientation: p_obj = p_world - origin_world_m
+                origin = np.asarray(self._episode["lift3d"]["origin_world_m"], dtype=np.float64)
+                c_jaw, c_closed = self._proprio[0] - origin, self._proprio[1]
+            if self._carry is None:  # the robot's own jaw state is trusted (no closure misread: trust_jaw)
+                self._carry = JawCarry(k_real, c_jaw.shape[0], radius_m=self.carry_radius_m,
+                                       trust_jaw=self._proprio is not None)
+            pos, carried = self._carry.step(q, seen, c_jaw, c_closed)
             self._q_last[:k_real][carried] = pos[carried]
+            visible[:k_real] &= ~carried  # a track left behind by the jaw is not the object's
         return OnlineObservation(
             frame_index=t,
             cloud_obj_m=cloud,

@@ -19,6 +19,12 @@ the jaw. :class:`JawCarry` applies it causally, frame by frame, in the canonical
   query is not carried; it stays where it is and is re-anchored to the jaw there. A static, visible object says the
   jaw is not carrying it.
 
+With ``trust_jaw`` (the jaw state is the robot's own: kinematics and the jaw command, as a deploy loop has it) the
+closure is not misread, so there is no veto; instead a *visible* query inside a closed jaw's radius that stays
+behind the jaw is taken for a track left on the background: once the jaw has moved ``min_jaw_move_m`` since the
+query was attached and the query less than ``follow_ratio`` of that, it is carried (and reported not visible) like
+a lost one. A rigid needle lifted out of its tracks is the case (docs/benchmarks.md, session 11).
+
 The offline ``splines`` stage (``carry_radius_mm``) runs it over the episode before smoothing; the online driver
 (:mod:`flowkit.etl.online`) runs the same class frame by frame. Pure numpy; no I/O.
 """
@@ -34,7 +40,8 @@ class JawCarry:
     """Causal jaw carry of lost queries (module docstring). Call :meth:`step` once per frame, in order."""
 
     def __init__(self, num_queries: int, num_tools: int, *, radius_m: float, min_visible_veto: int = 3,
-                 follow_ratio: float = 0.5, min_jaw_step_m: float = 5e-4):
+                 follow_ratio: float = 0.5, min_jaw_step_m: float = 5e-4, trust_jaw: bool = False,
+                 min_jaw_move_m: float = 0.003):
         if not radius_m > 0:
             raise ConfigError(f"JawCarry radius_m must be > 0 metres, got {radius_m!r}")
         if not 0.0 < follow_ratio <= 1.0:
@@ -44,6 +51,7 @@ class JawCarry:
         K, n = int(num_queries), int(num_tools)
         self.radius_m, self.min_visible_veto = float(radius_m), int(min_visible_veto)
         self.follow_ratio, self.min_jaw_step_m = float(follow_ratio), float(min_jaw_step_m)
+        self.trust_jaw, self.min_jaw_move_m = bool(trust_jaw), float(min_jaw_move_m)
         self._n = n
         self._last_q = np.full((K, 3), np.nan)  # last seen (or last carried) position
         self._attached = np.full(K, -1)
@@ -53,6 +61,9 @@ class JawCarry:
         self._prev_vis = np.zeros(K, dtype=bool)
         self._prev_jaw = np.full((n, 3), np.nan)
         self._prev_closed = np.zeros(n, dtype=bool)
+        self._vis_tool = np.full(K, -1)  # trust_jaw: the closed tool a visible query sits in (-1: none)
+        self._vis_q0 = np.full((K, 3), np.nan)  # ... its observed position when it entered it
+        self._vis_jaw0 = np.full((K, 3), np.nan)  # ... and that jaw's midpoint then
 
     def step(self, queries_m: np.ndarray, visible: np.ndarray, jaw_m: np.ndarray, closed: np.ndarray
              ) -> tuple[np.ndarray, np.ndarray]:
@@ -69,6 +80,11 @@ class JawCarry:
                              f"got {q.shape}, {vis.shape}, {jaw.shape}, {closed.shape}")
         closed = closed & np.isfinite(jaw).all(axis=-1)
 
+        if self.trust_jaw:  # a track left behind by its closed jaw (now or before) is carried, not believed
+            self._left_behind(q, vis, jaw, closed)
+            stuck = vis & (self._attached >= 0)
+            stuck &= closed[np.maximum(self._attached, 0)] if n else False
+            vis = vis & ~stuck
         out = np.full((K, 3), np.nan)
         carried = np.zeros(K, dtype=bool)
         out[vis] = q[vis]
@@ -83,7 +99,7 @@ class JawCarry:
                 a = self._attach(k, jaw, closed)
             if a < 0:
                 continue
-            if self._vetoed(a, jaw, q, vis):
+            if not self.trust_jaw and self._vetoed(a, jaw, q, vis):
                 self._offset[k] = self._last_q[k] - jaw[a]  # re-anchored where it is: it stays, for now
                 continue
             out[k] = jaw[a] + self._offset[k]
@@ -106,6 +122,33 @@ class JawCarry:
         self._attached[k] = a
         self._offset[k] = self._last_q[k] - (ref if np.isfinite(ref).all() else jaw[a])
         return a
+
+    def _left_behind(self, q: np.ndarray, vis: np.ndarray, jaw: np.ndarray, closed: np.ndarray) -> np.ndarray:
+        """trust_jaw: (K,) the visible queries found, this frame, to stay behind the closed jaw they sit in (module
+        docstring); each is attached to that jaw from where it entered it."""
+        K = q.shape[0]
+        behind = np.zeros(K, dtype=bool)
+        for k in np.flatnonzero(vis):
+            a = self._vis_tool[k]
+            if a >= 0 and not closed[a]:
+                self._vis_tool[k] = a = -1
+            if a < 0 and self._attached[k] < 0:
+                d = np.where(closed, np.linalg.norm(jaw - q[k], axis=-1), np.inf)
+                b = int(np.argmin(d)) if d.size else -1
+                if b >= 0 and d[b] <= self.radius_m:
+                    self._vis_tool[k], self._vis_q0[k], self._vis_jaw0[k] = b, q[k], jaw[b]
+                continue
+            if a < 0:
+                continue
+            jaw_moved = float(np.linalg.norm(jaw[a] - self._vis_jaw0[k]))
+            q_moved = float(np.linalg.norm(q[k] - self._vis_q0[k]))
+            if jaw_moved >= self.min_jaw_move_m and q_moved < self.follow_ratio * jaw_moved:
+                behind[k] = True  # a track on the background: carry it from where it entered the jaw
+                self._attached[k] = a
+                self._offset[k] = self._vis_q0[k] - self._vis_jaw0[k]
+                self._last_q[k] = self._vis_q0[k]
+                self._vis_tool[k] = -1
+        return behind
 
     def _vetoed(self, a: int, jaw: np.ndarray, q: np.ndarray, vis: np.ndarray) -> bool:
         """The veto: this frame, the jaw moved at least ``min_jaw_step_m`` while at least ``min_visible_veto``

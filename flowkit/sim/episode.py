@@ -202,6 +202,7 @@ def run_episode(cfg: EpisodeConfig, driver=None) -> EpisodeData:
         rec = _Recorder(cfg, rig, lighting, world, scene, arms, graspers, tool_ids)
         ctx.rgb_left_frames, ctx.rgb_right_frames = rec.buf["rgb_left"], rec.buf["rgb_right"]
         ctx.object_visible_history = rec.buf["visible"]
+        ctx.jaw_points_history, ctx.jaw_closed_history = rec.buf["jaw_points"], rec.buf["jaw_closed"]
         outcome: Outcome | None = None
         step = 0
         try:

@@ -172,3 +172,21 @@ def test_push_feed_refuses_a_stage_that_reads_ahead():
     feed.push({"left": np.zeros((2, 2, 3), np.uint8)}, 0)
     with pytest.raises(StageError, match=r"tracks2d: whole_clip asked for frame 1 before yielding frame 0: it is not causal"):
         next(gen)
+
+
+def test_the_jaw_carry_online_needs_the_tools_stage_online(recording):
+    import dataclasses
+
+    from flowkit.calib.loaders import load_calibration
+    from flowkit.etl.pipeline import load_pipeline
+    from flowkit.etl.prompts import load_prompts
+
+    ep, _, frames = recording
+    calib, prompts = load_calibration(ep / "calibration.json"), load_prompts(ep / "prompts.json", episode=ep.name)
+    on = load_pipeline("default", ("splines.carry_radius_mm=6",))
+    op = OnlinePerception(calib, prompts, on)
+    assert op.carry_radius_m == pytest.approx(0.006)
+    op.step(*frames[0])  # runs; nothing is lost at frame 0, so nothing is carried
+    no_tools = dataclasses.replace(on, stages=tuple(s for s in on.stages if s.name not in ("tools", "contact")))
+    with pytest.raises(ConfigError, match="carry_radius_mm > 0 needs the tools stage online"):
+        OnlinePerception(calib, prompts, no_tools)

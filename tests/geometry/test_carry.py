@@ -91,3 +91,26 @@ def test_an_opened_jaw_releases_and_a_seen_query_is_its_own():
         carry.step(np.zeros((2, 3)), np.ones(2, bool), np.zeros((1, 3)), np.ones(1, bool))
     with pytest.raises(ConfigError, match="radius_m"):
         JawCarry(1, 1, radius_m=0.0)
+
+
+def test_with_the_robots_own_jaw_state_a_track_left_behind_is_carried():
+    # trust_jaw: query 0 stays "visible" where the needle was (a track on the tissue) while the closed jaw lifts
+    # 1 mm a frame; once the jaw has moved 3 mm it is carried from where it entered the jaw, and reported carried.
+    # Query 1 really follows the jaw and stays the tracker's. Without trust_jaw the stuck track is believed.
+    T = 8
+    jaw = np.zeros((T, 1, 3))
+    jaw[:, 0, 0] = 1 * MM
+    jaw[2:, 0, 2] = (np.arange(2, T) - 1) * MM
+    closed = np.ones((T, 1), bool)
+    q = np.zeros((T, 2, 3))
+    q[:, 1] = jaw[:, 0] + np.array([1 * MM, 0, 0])
+    vis = np.ones((T, 2), bool)
+    out, carried = carry_with_jaws(q, vis, jaw, closed, radius_m=6 * MM)
+    assert not carried.any() and np.allclose(out, q)
+    carry = JawCarry(2, 1, radius_m=6 * MM, trust_jaw=True)
+    res = [carry.step(q[t], vis[t], jaw[t], closed[t]) for t in range(T)]
+    c0 = np.array([c[0] for _, c in res])
+    assert not c0[:4].any() and c0[4:].all()  # the jaw is 3 mm up at frame 4
+    np.testing.assert_allclose(res[-1][0][0], jaw[-1, 0] - jaw[0, 0], atol=1e-12)
+    assert not any(c[1] for _, c in res)
+    np.testing.assert_allclose(res[-1][0][1], q[-1, 1], atol=1e-12)

@@ -79,6 +79,11 @@ class EpisodeContext:
     object_visible_history: list[np.ndarray] = field(default_factory=list)
     """Per recorded frame, (M,) bool: which tracked object points the left camera sees (``gt/track_visible``;
     empty when frames are not rendered)."""
+    jaw_points_history: list[np.ndarray] = field(default_factory=list)
+    """Per recorded frame, (n_arms, 3, 3) every arm's jaw points (branch tips, pivot), world frame, robot order:
+    the robot's own kinematics (``gt/jaw_points_world_m``), for a closed-loop driver's proprioception."""
+    jaw_closed_history: list = field(default_factory=list)
+    """Per recorded frame, (n_arms,) whether each arm's jaw is closed (``gt/jaw_closed``), robot order."""
     task: Task | None = None
     """The task being run (its success check, for a closed-loop driver that stops on success)."""
 
