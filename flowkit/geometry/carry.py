@@ -10,7 +10,8 @@ the jaw. :class:`JawCarry` applies it causally, frame by frame, in the canonical
   grasped when the jaw closes on it). The nearest such tool wins.
 - An attached query moves with the jaw midpoint from where it was at the attachment: ``q_t = q_a + (p^jaw_t -
   p^jaw_a)`` (translation only: the jaw's own rotation is not observed well enough from three keypoints; the
-  scripted carries are translations). It does not jump when it is attached.
+  scripted carries are translations), with ``p^jaw_a`` the jaw at the attachment, or at the frame before when the
+  query was seen there under the closed jaw (it then moves with that frame's step). It never jumps to the jaw.
 - It stays attached while that jaw is closed and the query is not visible; seen again, or the jaw open, it is
   released (an opened jaw leaves the query where it was last carried).
 - A veto keeps a closure misread on the approach (a jaw that reads closed while it descends beside a static
