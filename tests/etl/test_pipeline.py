@@ -14,8 +14,9 @@ from flowkit.etl.stages.disparity import SGBMConfig, SGBMDisparityStage
 
 def test_default_pipeline_resolves_with_every_field():
     p = load_pipeline("default")
+    # tools before splines: the jaw carry (splines.carry_radius_mm) reads the tools stage
     assert p.stage_names == ["rectify", "masks", "disparity", "depth", "queries", "tracks2d", "lift3d",
-                             "splines", "tools", "contact", "pointclouds"]
+                             "tools", "splines", "contact", "pointclouds"]
     resolved = p.resolved()
     assert resolved["stages"]["disparity"]["impl"] == "sgbm"
     # the search range comes from each episode's calibration over the working distance (issue 13)
