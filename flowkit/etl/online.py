@@ -321,6 +321,14 @@ class OnlinePerception:
 
         left_raw = self._check_image("left_rgb", left_rgb)
         right_raw = self._check_image("right_rgb", right_rgb)
+        self._proprio = None  # checked before any stage runs: a bad call leaves the session as it was
+        if jaw_midpoint_world_m is not None and jaw_closed is not None:
+            mid = np.asarray(jaw_midpoint_world_m, dtype=np.float64).reshape(-1, 3)
+            cl = np.asarray(jaw_closed, dtype=bool).reshape(-1)
+            if mid.shape[0] != self.num_tools or cl.shape[0] != self.num_tools:
+                raise InputError(f"OnlinePerception.step: jaw_midpoint_world_m {mid.shape} and jaw_closed {cl.shape} "
+                                 f"must hold one row per prompted tool ({self.num_tools})")
+            self._proprio = (mid, cl)
         if self._failed is not None:
             raise StageError(f"OnlinePerception: {self._failed} failed at an earlier frame; call reset() to start over")
         t, timings, cpu = self._t, {}, {}
@@ -347,14 +355,6 @@ class OnlinePerception:
         cpu["rectify"] = cpu.get("rectify", 0.0) + remap_cpu
         self.frame_outputs = frame
         to, co = time.perf_counter(), time.process_time()
-        self._proprio = None
-        if jaw_midpoint_world_m is not None and jaw_closed is not None:
-            mid = np.asarray(jaw_midpoint_world_m, dtype=np.float64).reshape(-1, 3)
-            cl = np.asarray(jaw_closed, dtype=bool).reshape(-1)
-            if mid.shape[0] != self.num_tools or cl.shape[0] != self.num_tools:
-                raise InputError(f"OnlinePerception.step: jaw_midpoint_world_m {mid.shape} and jaw_closed {cl.shape} "
-                                 f"must hold one row per prompted tool ({self.num_tools})")
-            self._proprio = (mid, cl)
         obs = self._observation(t, frame)
         timings["observation"] = (time.perf_counter() - to) * 1e3
         cpu["observation"] = (time.process_time() - co) * 1e3

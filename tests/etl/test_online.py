@@ -187,6 +187,14 @@ def test_the_jaw_carry_online_needs_the_tools_stage_online(recording):
     op = OnlinePerception(calib, prompts, on)
     assert op.carry_radius_m == pytest.approx(0.006)
     op.step(*frames[0])  # runs; nothing is lost at frame 0, so nothing is carried
+    n = op.num_tools
+    # The robot's own jaw state: one row per prompted tool, else a clear error naming the arrays.
+    with pytest.raises(InputError, match="one row per prompted tool"):
+        op.step(*frames[1], jaw_midpoint_world_m=np.zeros((n + 1, 3)), jaw_closed=np.zeros(n + 1, bool))
+    assert op.frame_index == 1  # refused before any stage ran
+    op.reset()
+    obs = op.step(*frames[0], jaw_midpoint_world_m=np.zeros((n, 3)), jaw_closed=np.zeros(n, bool))
+    assert op._carry is not None and op._carry.trust_jaw and obs.query_visible.any()
     no_tools = dataclasses.replace(on, stages=tuple(s for s in on.stages if s.name not in ("tools", "contact")))
     with pytest.raises(ConfigError, match="carry_radius_mm > 0 needs the tools stage online"):
         OnlinePerception(calib, prompts, no_tools)
