@@ -85,6 +85,10 @@ class ModelConfig(Config):
     """Neighbours grouped per centre at each level (ball query, padded with the first hit)."""
     sa_mlp: tuple[int, ...] = (64, 128)
     """Output width of each level's shared MLP."""
+    position_scale_m: float | None = None
+    """Query and token positions (object frame) enter their position embedding divided by this, metres. None: 4 x the
+    last ``sa_radii`` (0.08 m by default). A smaller scale makes absolute position, and with it a goal fixed in the
+    object frame, a larger input (docs/benchmarks.md, session 11)."""
     query_knn: int = 3
     """k of the inverse-distance interpolation giving per-query features z^q_t from P_t."""
     cloud_tokens: int = 128
@@ -124,6 +128,8 @@ class ModelConfig(Config):
             f"width ({self.width}) must be divisible by num_heads",
         )
         _check(self.mlp_ratio > 0, c, "mlp_ratio", self.mlp_ratio, "use a positive ratio")
+        _check(self.position_scale_m is None or self.position_scale_m > 0, c, "position_scale_m",
+               self.position_scale_m, "give metres > 0, or null for 4 x the last sa_radii")
         n = len(self.sa_points)
         _check(n >= 1, c, "sa_points", self.sa_points, "give at least one set-abstraction level")
         for name in ("sa_radii", "sa_samples", "sa_mlp"):

@@ -296,7 +296,7 @@ class ObservationEncoder(nn.Module):
         self.backbone = PointNet2Backbone(
             cfg.sa_points, cfg.sa_radii, cfg.sa_samples, cfg.sa_mlp, c, point_features=3 if cfg.motion_scale_m > 0 else 0
         )
-        self.pos_scale = float(cfg.sa_radii[-1]) * 4.0
+        self.pos_scale = float(cfg.position_scale_m) if cfg.position_scale_m else float(cfg.sa_radii[-1]) * 4.0
         self.pos_embed = nn.Sequential(nn.Linear(3, c), nn.GELU(), nn.Linear(c, c))
         # Token types: 0 = P_{t-1}, 1 = P_t, 2 = query. Lets attention tell the two frames apart (motion).
         self.type_embed = nn.Parameter(torch.zeros(3, c))

@@ -115,6 +115,7 @@ def test_euler_steps_integrate_a_constant_velocity_exactly():
         ({"sa_radii": (0.01,)}, "sa_radii"),
         ({"sa_points": (8, 32), "sa_samples": (4, 4), "sa_mlp": (8, 8), "sa_radii": (0.1, 0.1)}, "sa_points"),
         ({"euler_steps": 0}, "euler_steps"),
+        ({"position_scale_m": 0.0}, "position_scale_m"),
     ],
 )
 def test_model_config_errors_name_the_field(changes, field):
@@ -127,6 +128,27 @@ def test_model_config_round_trip_and_unknown_fields():
     assert ModelConfig.from_dict(cfg.to_dict()) == cfg
     with pytest.raises(ConfigError, match="widht"):
         ModelConfig.from_dict({"widht": 3}, where="x.yaml: model")
+
+
+def test_position_scale_divides_the_positions_the_embedding_sees():
+    from flowkit.model.encoder import ObservationEncoder
+
+    assert ObservationEncoder(tiny_model_config()).pos_scale == pytest.approx(4 * tiny_model_config().sa_radii[-1])
+    torch.manual_seed(0)
+    a = ObservationEncoder(tiny_model_config(position_scale_m=0.02))
+    assert a.pos_scale == pytest.approx(0.02)
+    b = ObservationEncoder(tiny_model_config(position_scale_m=0.04))
+    b.load_state_dict(a.state_dict())  # the same weights: only the scale differs
+    g = torch.Generator().manual_seed(1)
+    cloud = 0.01 * torch.randn(1, 64, 3, generator=g)
+    q = cloud[:, :4] + torch.tensor([0.017, 0.0, 0.024])
+    with torch.no_grad():
+        # the forward pass uses the scale: same weights and inputs, different query features
+        fa, fb = a(cloud, cloud, q).query_features, b(cloud, cloud, q).query_features
+        assert not torch.allclose(fa, fb, atol=1e-4)
+    # a checkpoint's config.yaml from before the field loads with the old scale
+    old = {k: v for k, v in tiny_model_config().to_dict().items() if k != "position_scale_m"}
+    assert ModelConfig.from_dict(old).position_scale_m is None
 
 
 def test_downsampled_tokens_and_query_features_match_the_full_propagation():
