@@ -181,15 +181,15 @@ class _OnlinePerception:
         self.frame_ms: list[float] = []
 
     def observe(self, ctx) -> Observation:
+        from flowkit.sim.truth_dataset import jaw_midpoint_world
+
         frames = len(ctx.rgb_left_frames)
         while self.fed < frames:
             t0 = time.perf_counter()
             # The robot's own jaw state at that frame (kinematics and jaw command, prompt order = robot order):
             # the jaw carry of a lifted object uses it (OnlinePerception.step).
-            pts = np.asarray(ctx.jaw_points_history[self.fed], dtype=np.float64)  # (n_arms, 3, 3)
-            mid = 0.5 * (pts[:, 2] + 0.5 * (pts[:, 0] + pts[:, 1]))  # Arm.jaw_midpoint_world
             self.last = self.driver.step(ctx.rgb_left_frames[self.fed], ctx.rgb_right_frames[self.fed],
-                                         jaw_midpoint_world_m=mid,
+                                         jaw_midpoint_world_m=jaw_midpoint_world(ctx.jaw_points_history[self.fed]),
                                          jaw_closed=np.asarray(ctx.jaw_closed_history[self.fed], bool))
             self.frame_ms.append(1000 * (time.perf_counter() - t0))
             self.fed += 1

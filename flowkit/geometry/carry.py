@@ -56,10 +56,9 @@ class JawCarry:
         self._n = n
         self._last_q = np.full((K, 3), np.nan)  # last seen (or last carried) position
         self._attached = np.full(K, -1)
-        self._seen_prev = np.zeros(K, dtype=bool)  # visible at the previous frame
         self._offset = np.zeros((K, 3))
         self._prev_q = np.full((K, 3), np.nan)
-        self._prev_vis = np.zeros(K, dtype=bool)
+        self._prev_vis = np.zeros(K, dtype=bool)  # visible at the previous frame
         self._prev_jaw = np.full((n, 3), np.nan)
         self._prev_closed = np.zeros(n, dtype=bool)
         self._vis_tool = np.full(K, -1)  # trust_jaw: the closed tool a visible query sits in (-1: none)
@@ -106,8 +105,8 @@ class JawCarry:
             out[k] = jaw[a] + self._offset[k]
             carried[k] = True
             self._last_q[k] = out[k]
-        self._prev_q, self._prev_vis, self._prev_jaw = np.where(vis[:, None], q, np.nan), vis, jaw.copy()
-        self._seen_prev, self._prev_closed = vis.copy(), closed.copy()
+        self._prev_q, self._prev_vis = np.where(vis[:, None], q, np.nan), vis.copy()
+        self._prev_jaw, self._prev_closed = jaw.copy(), closed.copy()
         return out, carried
 
     def _attach(self, k: int, jaw: np.ndarray, closed: np.ndarray) -> int:
@@ -119,16 +118,14 @@ class JawCarry:
         a = int(np.argmin(d)) if d.size else -1
         if a < 0 or not d[a] <= self.radius_m:
             return -1
-        ref = self._prev_jaw[a] if self._seen_prev[k] and self._prev_closed[a] else jaw[a]
+        ref = self._prev_jaw[a] if self._prev_vis[k] and self._prev_closed[a] else jaw[a]
         self._attached[k] = a
         self._offset[k] = self._last_q[k] - (ref if np.isfinite(ref).all() else jaw[a])
         return a
 
-    def _left_behind(self, q: np.ndarray, vis: np.ndarray, jaw: np.ndarray, closed: np.ndarray) -> np.ndarray:
-        """trust_jaw: (K,) the visible queries found, this frame, to stay behind the closed jaw they sit in (module
-        docstring); each is attached to that jaw from where it entered it."""
-        K = q.shape[0]
-        behind = np.zeros(K, dtype=bool)
+    def _left_behind(self, q: np.ndarray, vis: np.ndarray, jaw: np.ndarray, closed: np.ndarray) -> None:
+        """trust_jaw: a visible query found, this frame, to stay behind the closed jaw it sits in (module docstring) is
+        attached to that jaw, from where it entered it."""
         for k in np.flatnonzero(vis):
             a = self._vis_tool[k]
             if a >= 0 and not closed[a]:
@@ -144,12 +141,10 @@ class JawCarry:
             jaw_moved = float(np.linalg.norm(jaw[a] - self._vis_jaw0[k]))
             q_moved = float(np.linalg.norm(q[k] - self._vis_q0[k]))
             if jaw_moved >= self.min_jaw_move_m and q_moved < self.follow_ratio * jaw_moved:
-                behind[k] = True  # a track on the background: carry it from where it entered the jaw
-                self._attached[k] = a
+                self._attached[k] = a  # a track on the background: carry it from where it entered the jaw
                 self._offset[k] = self._vis_q0[k] - self._vis_jaw0[k]
                 self._last_q[k] = self._vis_q0[k]
                 self._vis_tool[k] = -1
-        return behind
 
     def _vetoed(self, a: int, jaw: np.ndarray, q: np.ndarray, vis: np.ndarray) -> bool:
         """The veto: this frame, the jaw moved at least ``min_jaw_step_m`` while at least ``min_visible_veto``
